@@ -1,0 +1,21 @@
+VENV ?= .venv
+PY := $(VENV)/bin/python
+export OMP_NUM_THREADS ?= 2
+export HF_HUB_OFFLINE := 1
+export TRANSFORMERS_OFFLINE := 1
+
+.PHONY: venv demo test bench
+
+venv:
+	scripts/setup.sh $(VENV)
+
+## install + main job: train focused and unfocused policies on the synthetic task, compare, draw
+demo: venv
+	$(PY) -m cbfocus.demo --out outputs/demo
+
+## install + tests
+test: venv
+	$(PY) -m pytest -q
+
+bench: venv
+	$(PY) bench/policy_latency.py

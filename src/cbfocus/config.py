@@ -1,0 +1,171 @@
+"""Typed configuration of the method (pydantic models, one style everywhere).
+
+Presets:
+
+* ``paper``: the published configuration (DP3 PointNet without LayerNorm, GAT 128 -> 4x128
+  -> 512, U-Net [256, 512, 1024], DDPM with 100 steps at inference), except that relation
+  edges really reach the attention (``edge_dim``), which the published code omits.
+* ``cpu`` (the default): the same graph encoder with LayerNorm (DP3's own default) and a role
+  embedding, a U-Net of [64, 128, 256] and DDIM with 8 steps at inference.
+* ``tiny``: a very small network for tests and quick experiments.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class _Cfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class PointNetConfig(_Cfg):
+    """DP3-style PointNet: per-point MLP, max-pool, projection."""
+
+    in_channels: int = 3
+    hidden_dims: tuple[int, ...] = (64, 128, 256)
+    out_dim: int = 64
+    use_layernorm: bool = True  # DP3's own default; the published Compose-by-Focus code turns it off
+    final_norm: Literal["layernorm", "none"] = "layernorm"
+
+
+class NodeConfig(_Cfg):
+    """Node feature = [PointNet(points), MLP(robot state)] (+ role embedding, added)."""
+
+    state_mlp_dims: tuple[int, ...] = (64, 64)
+    role_embedding: bool = True
+
+
+class GATConfig(_Cfg):
+    """Two GAT layers: ``heads`` concatenated + ELU, then one head; mean pool."""
+
+    hidden_dim: int = 128
+    heads: int = 4
+    out_dim: int = 512
+    edge_dim: int = 32            # relation-type embedding size (edge features reach attention)
+    negative_slope: float = 0.2
+    context_edges: bool = True    # connect every node pair; pairs without relation get type "none"
+    max_nodes: int = 8
+
+
+class TextConfig(_Cfg):
+    encoder: Literal["minilm", "open_clip"] = "minilm"
+    embed_dim: int = 384          # 384 for MiniLM-L6, 512 for CLIP ViT-B/32
+    proj_dims: tuple[int, ...] = (512, 512, 512)  # 3-layer MLP, as in the published code
+    open_clip_model: str = "ViT-B-32"
+    open_clip_checkpoint: str | None = None
+
+
+class UNetConfig(_Cfg):
+    down_dims: tuple[int, ...] = (64, 128, 256)
+    kernel_size: int = 5
+    n_groups: int = 8
+    diffusion_step_embed_dim: int = 256
+    cond_predict_scale: bool = True  # FiLM with scale and bias
+
+    @model_validator(mode="after")
+    def _check(self) -> "UNetConfig":
+        if any(d % self.n_groups for d in self.down_dims):
+            raise ValueError(f"down_dims {self.down_dims} must be multiples of n_groups={self.n_groups}")
+        return self
+
+
+Sampler = Literal["ddpm", "ddim"]
+
+
+class DiffusionConfig(_Cfg):
+    num_train_timesteps: int = 100
+    beta_schedule: str = "squaredcos_cap_v2"
+    clip_sample: bool = True
+    prediction_type: Literal["epsilon"] = "epsilon"
+    sampler: Sampler = "ddim"        # default sampler at inference
+    num_inference_steps: int = 8     # default step count at inference
+
+
+class PolicyConfig(_Cfg):
+    preset: str = "cpu"
+    state_dim: int = 9               # 7 arm joints + 2 finger joints
+    action_dim: int = 8              # 7 joint targets + gripper
+    horizon: int = 16                # predicted action-chunk length
+    n_obs_steps: int = 2             # observation history T_o
+    n_action_steps: int = 8          # executed actions per chunk
+    points_per_node: int = 100
+    pointnet: PointNetConfig = Field(default_factory=PointNetConfig)
+    node: NodeConfig = Field(default_factory=NodeConfig)
+    gat: GATConfig = Field(default_factory=GATConfig)
+    text: TextConfig = Field(default_factory=TextConfig)
+    unet: UNetConfig = Field(default_factory=UNetConfig)
+    diffusion: DiffusionConfig = Field(default_factory=DiffusionConfig)
+
+    @model_validator(mode="after")
+    def _check(self) -> "PolicyConfig":
+        if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:
+            raise ValueError("n_obs_steps - 1 + n_action_steps must not exceed horizon")
+        if self.horizon % (2 ** (len(self.unet.down_dims) - 1)):
+            raise ValueError(f"horizon {self.horizon} must be divisible by 2^(len(down_dims)-1)")
+        return self
+
+    @property
+    def node_dim(self) -> int:
+        return self.pointnet.out_dim + self.node.state_mlp_dims[-1]
+
+    @property
+    def obs_feature_dim(self) -> int:
+        return self.gat.out_dim + self.state_dim + self.text.proj_dims[-1]
+
+    @property
+    def global_cond_dim(self) -> int:
+        return self.obs_feature_dim * self.n_obs_steps
+
+
+class TrainConfig(_Cfg):
+    """Optimisation settings; the published values are the defaults."""
+
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    betas: tuple[float, float] = (0.95, 0.999)
+    warmup_steps: int = 500
+    ema_power: float = 0.75
+    batch_size: int = 64
+    num_steps: int = 10_000
+    checkpoint_every: int = 1000
+    log_every: int = 50
+    seed: int = 0
+    device: str = "auto"             # "auto": CUDA when present
+    num_workers: int = 0
+
+
+def preset(name: str, **overrides) -> PolicyConfig:
+    """A named preset, with top-level field overrides."""
+    if name == "paper":
+        cfg = PolicyConfig(
+            preset="paper",
+            pointnet=PointNetConfig(use_layernorm=False, final_norm="none"),
+            node=NodeConfig(role_embedding=False),
+            unet=UNetConfig(down_dims=(256, 512, 1024)),
+            diffusion=DiffusionConfig(sampler="ddpm", num_inference_steps=100),
+        )
+    elif name == "cpu":
+        cfg = PolicyConfig(preset="cpu")
+    elif name == "tiny":
+        cfg = PolicyConfig(
+            preset="tiny",
+            points_per_node=32,
+            pointnet=PointNetConfig(hidden_dims=(32, 64), out_dim=32),
+            node=NodeConfig(state_mlp_dims=(32,)),
+            gat=GATConfig(hidden_dim=32, heads=4, out_dim=64, edge_dim=16),
+            text=TextConfig(proj_dims=(64, 64, 64)),
+            unet=UNetConfig(down_dims=(32, 64), diffusion_step_embed_dim=32),
+            diffusion=DiffusionConfig(num_inference_steps=8),
+        )
+    else:
+        raise ValueError(f"unknown preset {name!r}; choose paper, cpu or tiny")
+    if overrides:
+        cfg = cfg.model_copy(update=overrides)
+        cfg = PolicyConfig.model_validate(cfg.model_dump())
+    return cfg
+
+
+PRESETS = ("paper", "cpu", "tiny")

@@ -1,0 +1,137 @@
+"""Focus: build the scene graph of a sub-goal's relevant objects from RGB-D frames.
+
+segment (per camera) -> lift masked depth to world points (fused over cameras) ->
+farthest point sampling -> nodes; relation backend -> edges. This is the one path from
+observations to graphs: the services and the dataset conversion both call it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cbfocus.graph.scene_graph import Edge, FrameMeta, Node, Role, SceneGraph
+from cbfocus.perception.camera import Camera, depth_to_points
+from cbfocus.perception.fps import farthest_point_sample
+from cbfocus.perception.gripper import gripper_model_points
+from cbfocus.perception.segment import Segmenter, SegmentationError
+from cbfocus.relations.base import GripperState, ObjectCloud, RelationBackend, RelationQuery
+
+GRIPPER = "gripper"
+
+
+class FocusError(ValueError):
+    """The focused graph cannot be built (e.g. an object is not visible in any camera)."""
+
+
+@dataclass
+class CameraFrame:
+    depth: np.ndarray
+    camera: Camera
+    rgb: np.ndarray | None = None
+    extras: dict[str, Any] = field(default_factory=dict)  # segmentation, id_to_name, boxes
+
+
+@dataclass
+class FocusObject:
+    name: str
+    role: Role = Role.OBJECT
+
+    def __post_init__(self) -> None:
+        self.role = Role(self.role)
+
+
+@dataclass
+class BuildResult:
+    graph: SceneGraph
+    masks: list[dict[str, np.ndarray]]   # per camera, per object name (gripper included when segmented)
+    relation_backend: str
+    relation_fallback: str | None = None
+
+
+class GraphBuilder:
+    def __init__(self, segmenter: Segmenter, relations: RelationBackend, points_per_node: int = 100,
+                 seed: int = 0, gripper_links: tuple[str, ...] = ("panda_hand", "panda_leftfinger", "panda_rightfinger"),
+                 include_gripper: bool = True) -> None:
+        self.segmenter = segmenter
+        self.relations = relations
+        self.points_per_node = points_per_node
+        self.seed = seed
+        self.gripper_links = gripper_links
+        self.include_gripper = include_gripper
+
+    def _gripper_points(self, frames: list[CameraFrame], masks_out: list[dict[str, np.ndarray]],
+                        tcp_pose: np.ndarray | None, width: float) -> np.ndarray:
+        pts = []
+        for f, masks in zip(frames, masks_out):
+            id_map = f.extras.get("id_to_name") or {}
+            known = {str(v).lower() for v in id_map.values()}
+            links = [link for link in self.gripper_links if link.lower() in known]
+            if links and f.extras.get("segmentation") is not None:
+                lm = self.segmenter_links(f, links)
+                masks[GRIPPER] = lm
+                pts.append(depth_to_points(f.depth, f.camera, lm))
+        cloud = np.concatenate(pts) if pts else np.zeros((0, 3), np.float32)
+        if len(cloud) >= 8:
+            return cloud
+        if tcp_pose is None:
+            raise FocusError("gripper points need hand-link segmentation or the TCP pose")
+        return gripper_model_points(tcp_pose, width, n=self.points_per_node, seed=self.seed)
+
+    @staticmethod
+    def segmenter_links(frame: CameraFrame, links: list[str]) -> np.ndarray:
+        seg = np.asarray(frame.extras["segmentation"])
+        if seg.ndim == 3:
+            seg = seg[..., 0]
+        ids = [int(k) for k, v in frame.extras["id_to_name"].items() if str(v).lower() in {l.lower() for l in links}]
+        return np.isin(seg, ids)
+
+    def build(self, frames: list[CameraFrame], objects: list[FocusObject], *,
+              gripper: GripperState | None = None, tcp_pose: np.ndarray | None = None,
+              robot_state: np.ndarray | None = None, meta: FrameMeta | None = None,
+              goals: dict[str, np.ndarray] | None = None) -> BuildResult:
+        if not frames:
+            raise FocusError("at least one camera frame is needed")
+        names = [o.name for o in objects]
+        if len(set(names)) != len(names):
+            raise FocusError(f"object names repeat: {names}")
+        if GRIPPER in names:
+            raise FocusError(f"{GRIPPER!r} is reserved for the gripper node")
+        masks_out: list[dict[str, np.ndarray]] = []
+        clouds: dict[str, list[np.ndarray]] = {n: [] for n in names}
+        areas = dict.fromkeys(names, 0)
+        for f in frames:
+            masks = self.segmenter.segment(f.rgb, f.depth, names, f.extras)
+            masks_out.append(dict(masks))
+            for n in names:
+                m = np.asarray(masks[n], bool)
+                areas[n] += int(m.sum())
+                clouds[n].append(depth_to_points(f.depth, f.camera, m))
+        nodes: list[Node] = []
+        if self.include_gripper:
+            width = gripper.width if gripper is not None else 0.08
+            gp = self._gripper_points(frames, masks_out, tcp_pose, width)
+            nodes.append(Node(GRIPPER, Role.GRIPPER, farthest_point_sample(gp, self.points_per_node, self.seed)))
+        object_clouds = []
+        for o in objects:
+            cloud = np.concatenate(clouds[o.name])
+            if len(cloud) == 0:
+                raise FocusError(f"object {o.name!r} is not visible in any camera (no valid depth in its mask)")
+            sampled = farthest_point_sample(cloud, self.points_per_node, self.seed)
+            nodes.append(Node(o.name, o.role, sampled, mask_area=areas[o.name]))
+            object_clouds.append(ObjectCloud(o.name, sampled))
+        if gripper is not None:
+            gripper = GripperState(gripper.position, gripper.width, gripper.closing, GRIPPER)
+        query = RelationQuery(objects=object_clouds, gripper=gripper if self.include_gripper else None,
+                              goals=dict(goals or {}), rgb=frames[0].rgb)
+        res = self.relations.infer(query)
+        keep = {n.name for n in nodes}
+        edges = [e for e in res.edges if e.src in keep and e.dst in keep]
+        graph = SceneGraph(nodes=nodes, edges=edges, meta=meta or FrameMeta(), robot_state=robot_state)
+        return BuildResult(graph, masks_out, res.backend, res.fallback_reason)
+
+
+__all__ = ["BuildResult", "CameraFrame", "FocusError", "FocusObject", "GraphBuilder", "GRIPPER",
+           "Edge", "SegmentationError"]

@@ -1,0 +1,31 @@
+"""Farthest point sampling, vectorized over the candidate points."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def farthest_point_sample(points: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """Return ``n`` points of ``points`` (M, 3) chosen by farthest point sampling.
+
+    The first point is drawn with ``seed``, so the result is deterministic for a seed.
+    With fewer than ``n`` points, all points are kept and the rest is padded by repeating
+    them in order (``M`` must be > 0). Returns (n, 3) float32.
+    """
+    pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    m = len(pts)
+    if n <= 0:
+        raise ValueError("n must be positive")
+    if m == 0:
+        raise ValueError("cannot sample points from an empty cloud")
+    if m <= n:
+        idx = np.resize(np.arange(m), n)
+        return pts[idx]
+    rng = np.random.default_rng(seed)
+    chosen = np.empty(n, dtype=np.int64)
+    chosen[0] = rng.integers(m)
+    dist = np.sum((pts - pts[chosen[0]]) ** 2, axis=1)
+    for i in range(1, n):
+        chosen[i] = int(np.argmax(dist))
+        np.minimum(dist, np.sum((pts - pts[chosen[i]]) ** 2, axis=1), out=dist)
+    return pts[chosen]

@@ -1,0 +1,1 @@
+"""Planner logic without HTTP: sub-goals, atomic skills, decomposition, completion."""

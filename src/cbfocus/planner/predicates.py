@@ -1,0 +1,104 @@
+"""Completion predicates over scene graphs (JSON-friendly, typed).
+
+A predicate is one of:
+
+* ``{"kind": "relation", "src": a, "relation": r, "dst": b, "negate": false}``: the graph
+  holds (or, negated, lacks) the edge ``a <r> b``;
+* ``{"kind": "region", "node": a, "center": [x, y], "radius": m}``: a's centroid lies within
+  ``radius`` of ``center`` in the table plane;
+* ``{"kind": "displaced", "node": a, "direction": [dx, dy, dz], "distance": m}``: a's centroid
+  has moved at least ``distance`` along ``direction`` since the sub-goal started;
+* ``{"kind": "all", "of": [...]}`` / ``{"kind": "any", "of": [...]}``.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal, Union
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from cbfocus.graph.scene_graph import SceneGraph
+from cbfocus.relations.vocab import Relation
+
+
+class _P(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class RelationPredicate(_P):
+    kind: Literal["relation"] = "relation"
+    src: str
+    relation: Relation
+    dst: str
+    negate: bool = False
+
+    def holds(self, g: SceneGraph, start: SceneGraph | None) -> bool:
+        return g.has(self.src, self.relation, self.dst) != self.negate
+
+    def nodes(self) -> set[str]:
+        return {self.src, self.dst}
+
+
+class RegionPredicate(_P):
+    kind: Literal["region"] = "region"
+    node: str
+    center: tuple[float, float] = (0.0, 0.0)
+    radius: float = 0.05
+
+    def holds(self, g: SceneGraph, start: SceneGraph | None) -> bool:
+        c = g.node(self.node).centroid
+        return float(np.hypot(c[0] - self.center[0], c[1] - self.center[1])) <= self.radius
+
+    def nodes(self) -> set[str]:
+        return {self.node}
+
+
+class DisplacedPredicate(_P):
+    kind: Literal["displaced"] = "displaced"
+    node: str
+    direction: tuple[float, float, float]
+    distance: float = 0.1
+
+    def holds(self, g: SceneGraph, start: SceneGraph | None) -> bool:
+        if start is None:
+            return False
+        d = np.asarray(self.direction, np.float64)
+        d /= max(np.linalg.norm(d), 1e-9)
+        moved = g.node(self.node).centroid - start.node(self.node).centroid
+        return float(moved @ d) >= self.distance
+
+    def nodes(self) -> set[str]:
+        return {self.node}
+
+
+class AllOf(_P):
+    kind: Literal["all"] = "all"
+    of: list["Predicate"]
+
+    def holds(self, g: SceneGraph, start: SceneGraph | None) -> bool:
+        return all(p.holds(g, start) for p in self.of)
+
+    def nodes(self) -> set[str]:
+        return set().union(*(p.nodes() for p in self.of)) if self.of else set()
+
+
+class AnyOf(_P):
+    kind: Literal["any"] = "any"
+    of: list["Predicate"]
+
+    def holds(self, g: SceneGraph, start: SceneGraph | None) -> bool:
+        return any(p.holds(g, start) for p in self.of)
+
+    def nodes(self) -> set[str]:
+        return set().union(*(p.nodes() for p in self.of)) if self.of else set()
+
+
+Predicate = Annotated[Union[RelationPredicate, RegionPredicate, DisplacedPredicate, AllOf, AnyOf],
+                      Field(discriminator="kind")]
+AllOf.model_rebuild()
+AnyOf.model_rebuild()
+
+
+def rel(src: str, relation: str, dst: str, negate: bool = False) -> RelationPredicate:
+    return RelationPredicate(src=src, relation=Relation.parse(relation), dst=dst, negate=negate)

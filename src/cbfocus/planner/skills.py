@@ -1,0 +1,85 @@
+"""The 13 atomic skills of the benchmark's five task families, in one registry.
+
+Each skill names the roles of its focused objects and builds its completion predicate
+for concrete object names. The names in ``objects`` are the defaults of the benchmark
+scenes; a sub-goal may bind other names to the same roles.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+from cbfocus.graph.scene_graph import Role
+from cbfocus.planner.predicates import AllOf, DisplacedPredicate, Predicate, RegionPredicate, rel
+
+GRIPPER = "gripper"
+TOWARDS_ROBOT = (-1.0, 0.0, 0.0)   # the robot base sits at -x of the table centre
+AWAY_FROM_ROBOT = (1.0, 0.0, 0.0)
+TABLE_CENTER = (0.0, 0.0)
+
+
+def _released(obj: str) -> Predicate:
+    return rel(GRIPPER, "grasping", obj, negate=True)
+
+
+@dataclass(frozen=True)
+class AtomicSkill:
+    name: str
+    family: str
+    description: str                       # template; {slots} filled with object names
+    roles: tuple[tuple[str, Role], ...]    # (slot, role) in node order after the gripper
+    predicate: Callable[..., Predicate]     # slot values -> completion predicate
+    step_budget: int = 200
+
+    def text(self, **names: str) -> str:
+        return self.description.format(**names)
+
+
+def _s(name, family, description, roles, predicate, budget=200):
+    return AtomicSkill(name, family, description, tuple(roles), predicate, budget)
+
+
+SKILLS: dict[str, AtomicSkill] = {s.name: s for s in [
+    # 1. cube out and in
+    _s("take_out_of_bin", "cube_in_out", "remove the {obj} from the {bin}",
+       [("obj", Role.OBJECT), ("bin", Role.TARGET)],
+       lambda obj, bin: AllOf(of=[rel(obj, "inside", bin, negate=True), _released(obj)])),
+    _s("put_into_bin", "cube_in_out", "put the {obj} into the {bin}",
+       [("obj", Role.OBJECT), ("bin", Role.TARGET)],
+       lambda obj, bin: AllOf(of=[rel(obj, "inside", bin), _released(obj)])),
+    # 2. sort by colour
+    *[_s(f"place_{kind}_on_ellipse", "sort_by_color", "place the {obj} onto the {target}",
+         [("obj", Role.OBJECT), ("target", Role.TARGET)],
+         lambda obj, target: AllOf(of=[rel(obj, "on", target), _released(obj)]))
+      for kind in ("apple", "banana", "cube")],
+    # 3. blocks stacking game
+    _s("push_stack_to_center", "stacking", "push the stacked {obj} and {top} together to the center",
+       [("obj", Role.OBJECT), ("top", Role.OBJECT)],
+       lambda obj, top: AllOf(of=[RegionPredicate(node=obj, center=TABLE_CENTER, radius=0.05), rel(top, "on", obj)])),
+    _s("lift_cube_to_center", "stacking", "lift the {obj} over the {obstacle} and move it to the center",
+       [("obj", Role.OBJECT), ("obstacle", Role.OBSTACLE)],
+       lambda obj, obstacle: AllOf(of=[RegionPredicate(node=obj, center=TABLE_CENTER, radius=0.05), _released(obj)])),
+    _s("stack_cube", "stacking", "stack the {obj} on the {target}",
+       [("obj", Role.OBJECT), ("target", Role.TARGET)],
+       lambda obj, target: AllOf(of=[rel(obj, "on", target), _released(obj)])),
+    # 4. tools usage
+    _s("pull_cube_with_tool", "tools", "pull back the {obj} with the {tool}",
+       [("obj", Role.OBJECT), ("tool", Role.TOOL)],
+       lambda obj, tool: DisplacedPredicate(node=obj, direction=TOWARDS_ROBOT, distance=0.1), 300),
+    _s("push_cube_with_stick", "tools", "push away the {obj} with the {tool}",
+       [("obj", Role.OBJECT), ("tool", Role.TOOL)],
+       lambda obj, tool: DisplacedPredicate(node=obj, direction=AWAY_FROM_ROBOT, distance=0.1), 300),
+    # 5. obstacle avoidance
+    _s("pull_around_obstacle_left", "obstacles", "pull back the {obj} with the {tool} around the left of the {obstacle}",
+       [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)],
+       lambda obj, tool, obstacle: DisplacedPredicate(node=obj, direction=TOWARDS_ROBOT, distance=0.1), 300),
+    _s("pull_around_obstacle_right", "obstacles", "pull back the {obj} with the {tool} around the right of the {obstacle}",
+       [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)],
+       lambda obj, tool, obstacle: DisplacedPredicate(node=obj, direction=TOWARDS_ROBOT, distance=0.1), 300),
+    _s("push_past_obstacle", "obstacles", "push away the {obj} with the {tool} avoiding the {obstacle}",
+       [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)],
+       lambda obj, tool, obstacle: DisplacedPredicate(node=obj, direction=AWAY_FROM_ROBOT, distance=0.1), 300),
+]}
+
+FAMILIES = ("cube_in_out", "sort_by_color", "stacking", "tools", "obstacles")

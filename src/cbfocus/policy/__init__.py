@@ -1,0 +1,1 @@
+"""Inference and persistence: normalizer, diffusion sampling, checkpoints, ONNX backend."""

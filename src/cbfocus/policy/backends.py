@@ -1,0 +1,141 @@
+"""Inference backends: the same three calls in torch and in ONNX Runtime.
+
+* ``encode_graphs(points, node_mask, roles, edges, state_n) -> (B, G)``
+* ``cond_cache(graph_feat (B, To, G), state_n (B, To, S), text_emb (B, Dt)) -> (B, K)``
+* ``denoise(sample (B, H, A), timestep (B,), cache (B, K)) -> (B, H, A)``
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cbfocus.config import PolicyConfig
+from cbfocus.graph.tensors import NUM_RELATIONS
+
+GRAPH_ONNX, COND_ONNX, DENOISER_ONNX = "graph_encoder.onnx", "cond.onnx", "denoiser.onnx"
+
+
+class TorchBackend:
+    name = "torch"
+
+    def __init__(self, net: torch.nn.Module, device: str = "cpu") -> None:
+        self.net = net.eval().to(device)
+        self.device = torch.device(device)
+
+    def _t(self, a: np.ndarray, dtype=torch.float32) -> torch.Tensor:
+        return torch.as_tensor(a, device=self.device).to(dtype)
+
+    @torch.inference_mode()
+    def encode_graphs(self, points, node_mask, roles, edges, state_n) -> np.ndarray:
+        f = self.net.encode_graph(self._t(points), self._t(node_mask, torch.bool), self._t(roles, torch.long),
+                                  self._t(edges), self._t(state_n))
+        return f.float().cpu().numpy()
+
+    @torch.inference_mode()
+    def cond_cache(self, graph_feat, state_n, text_emb) -> torch.Tensor:
+        return self.net.cond_cache(self._t(graph_feat), self._t(state_n), self._t(text_emb))
+
+    @torch.inference_mode()
+    def denoise(self, sample: torch.Tensor, timestep: torch.Tensor, cache) -> torch.Tensor:
+        return self.net.unet.denoise(sample.to(self.device), timestep.to(self.device), cache)
+
+
+class OnnxBackend:
+    name = "onnx"
+
+    def __init__(self, onnx_dir: str | os.PathLike, threads: int | None = None) -> None:
+        import onnxruntime as ort
+
+        d = Path(onnx_dir)
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads or torch.get_num_threads()
+        so.inter_op_num_threads = 1
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        missing = [f for f in (GRAPH_ONNX, COND_ONNX, DENOISER_ONNX) if not (d / f).is_file()]
+        if missing:
+            raise FileNotFoundError(f"ONNX folder {str(d)!r} lacks {missing}; export it with cbfocus.policy.onnx_export")
+        prov = ["CPUExecutionProvider"]
+        self.graph = ort.InferenceSession(str(d / GRAPH_ONNX), so, providers=prov)
+        self.cond = ort.InferenceSession(str(d / COND_ONNX), so, providers=prov)
+        self.den = ort.InferenceSession(str(d / DENOISER_ONNX), so, providers=prov)
+
+    def encode_graphs(self, points, node_mask, roles, edges, state_n) -> np.ndarray:
+        return self.graph.run(None, {
+            "points": np.asarray(points, np.float32), "node_mask": np.asarray(node_mask, bool),
+            "roles": np.asarray(roles, np.int64), "edges": np.asarray(edges, np.float32),
+            "state": np.asarray(state_n, np.float32)})[0]
+
+    def cond_cache(self, graph_feat, state_n, text_emb) -> np.ndarray:
+        return self.cond.run(None, {"graph_feat": np.asarray(graph_feat, np.float32),
+                                    "state": np.asarray(state_n, np.float32),
+                                    "text_emb": np.asarray(text_emb, np.float32)})[0]
+
+    def denoise(self, sample: torch.Tensor, timestep: torch.Tensor, cache) -> torch.Tensor:
+        out = self.den.run(None, {"sample": sample.cpu().numpy().astype(np.float32),
+                                  "timestep": timestep.cpu().numpy().astype(np.int64), "cache": cache})[0]
+        return torch.from_numpy(out)
+
+
+class _GraphModule(torch.nn.Module):
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+
+    def forward(self, points, node_mask, roles, edges, state):
+        return self.net.encode_graph(points, node_mask, roles, edges, state)
+
+
+class _CondModule(torch.nn.Module):
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+
+    def forward(self, graph_feat, state, text_emb):
+        return self.net.cond_cache(graph_feat, state, text_emb)
+
+
+class _DenoiseModule(torch.nn.Module):
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+
+    def forward(self, sample, timestep, cache):
+        return self.net.unet.denoise(sample, timestep, cache)
+
+
+def export_onnx(net: torch.nn.Module, cfg: PolicyConfig, out_dir: str | os.PathLike, opset: int = 17) -> Path:
+    """Export the graph encoder, the conditioning and the denoiser to ``out_dir``."""
+    import warnings
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    net = net.eval().cpu()
+    B, N, P, R = 2, cfg.gat.max_nodes, cfg.points_per_node, NUM_RELATIONS
+    To, S, A, H = cfg.n_obs_steps, cfg.state_dim, cfg.action_dim, cfg.horizon
+    mask = torch.zeros(B, N, dtype=torch.bool)
+    mask[:, :3] = True
+    g_args = (torch.randn(B, N, P, 3), mask, torch.zeros(B, N, dtype=torch.long), torch.zeros(B, N, N, R), torch.randn(B, S))
+    gfeat = torch.randn(B, To, cfg.gat.out_dim)
+    c_args = (gfeat, torch.randn(B, To, S), torch.randn(B, cfg.text.embed_dim))
+    with torch.no_grad():
+        cache = net.cond_cache(*c_args)
+    d_args = (torch.randn(B, H, A), torch.full((B,), 10, dtype=torch.long), cache)
+    specs = [
+        (_GraphModule(net), g_args, GRAPH_ONNX, ["points", "node_mask", "roles", "edges", "state"],
+         {"points": {0: "b", 1: "n"}, "node_mask": {0: "b", 1: "n"}, "roles": {0: "b", 1: "n"},
+          "edges": {0: "b", 1: "n", 2: "n"}, "state": {0: "b"}, "feature": {0: "b"}}, ["feature"]),
+        (_CondModule(net), c_args, COND_ONNX, ["graph_feat", "state", "text_emb"],
+         {"graph_feat": {0: "b"}, "state": {0: "b"}, "text_emb": {0: "b"}, "cache": {0: "b"}}, ["cache"]),
+        (_DenoiseModule(net), d_args, DENOISER_ONNX, ["sample", "timestep", "cache"],
+         {"sample": {0: "b"}, "timestep": {0: "b"}, "cache": {0: "b"}, "eps": {0: "b"}}, ["eps"]),
+    ]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for mod, args, fname, inames, axes, onames in specs:
+            torch.onnx.export(mod, args, str(out / fname), input_names=inames, output_names=onames,
+                              dynamic_axes=axes, opset_version=opset, dynamo=False)
+    return out

@@ -1,0 +1,140 @@
+"""Checkpoints: a folder with ``config.json`` and ``model.safetensors``. No pickle.
+
+``config.json``::
+
+    {"format": "cbfocus-policy", "version": 1, "library_version": "...",
+     "policy": {...PolicyConfig...}, "relations": [...], "roles": [...],
+     "checkpoint_id": "<sha256 prefix of the weights file>", "meta": {...}}
+
+``model.safetensors`` holds the network weights under ``net.*`` and the normalizer under
+``normalizer.state.{lo,hi}`` / ``normalizer.action.{lo,hi}``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from pydantic import ValidationError
+from safetensors import SafetensorError
+from safetensors.numpy import load_file as np_load
+from safetensors.torch import save_file
+
+import cbfocus
+from cbfocus.config import PolicyConfig
+from cbfocus.graph.scene_graph import ROLES
+from cbfocus.policy.normalizer import PolicyNormalizer
+from cbfocus.relations.vocab import RELATIONS
+
+FORMAT = "cbfocus-policy"
+VERSION = 1
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+
+
+class CheckpointError(RuntimeError):
+    pass
+
+
+@dataclass
+class Checkpoint:
+    config: PolicyConfig
+    state_dict: dict[str, torch.Tensor]
+    normalizer: PolicyNormalizer
+    checkpoint_id: str
+    meta: dict[str, Any] = field(default_factory=dict)
+    path: Path | None = None
+
+
+def _digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:16]
+
+
+def save_checkpoint(path: str | os.PathLike, net: torch.nn.Module, config: PolicyConfig,
+                    normalizer: PolicyNormalizer, meta: dict[str, Any] | None = None) -> str:
+    """Write atomically (temp folder, then rename); returns the checkpoint id."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".tmp-ckpt-", dir=path.parent))
+    tensors = {f"net.{k}": v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
+    tensors.update({k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in normalizer.tensors().items()})
+    save_file(tensors, str(tmp / WEIGHTS_FILE))
+    cid = _digest(tmp / WEIGHTS_FILE)
+    doc = {
+        "format": FORMAT, "version": VERSION, "library_version": cbfocus.__version__,
+        "policy": json.loads(config.model_dump_json()),
+        "relations": [r.value for r in RELATIONS], "roles": [r.value for r in ROLES],
+        "checkpoint_id": cid, "meta": meta or {},
+    }
+    (tmp / CONFIG_FILE).write_text(json.dumps(doc, indent=2))
+    if path.exists():
+        old = path.parent / f".old-{path.name}-{os.getpid()}"
+        path.rename(old)
+        tmp.rename(path)
+        for f in old.iterdir():
+            f.unlink()
+        old.rmdir()
+    else:
+        tmp.rename(path)
+    return cid
+
+
+def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
+    path = Path(path)
+    cfg_file, w_file = path / CONFIG_FILE, path / WEIGHTS_FILE
+    if not path.is_dir():
+        raise CheckpointError(f"checkpoint {str(path)!r} is not a folder")
+    for f in (cfg_file, w_file):
+        if not f.is_file():
+            raise CheckpointError(f"checkpoint {str(path)!r} lacks {f.name}")
+    try:
+        doc = json.loads(cfg_file.read_text())
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{cfg_file}: not valid JSON ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise CheckpointError(f"{cfg_file}: not a {FORMAT} checkpoint")
+    if doc.get("version") != VERSION:
+        raise CheckpointError(f"{cfg_file}: checkpoint version {doc.get('version')} is not supported "
+                              f"(this library reads version {VERSION})")
+    if doc.get("relations") != [r.value for r in RELATIONS] or doc.get("roles") != [r.value for r in ROLES]:
+        raise CheckpointError(f"{cfg_file}: relation or role vocabulary differs from this library's")
+    try:
+        config = PolicyConfig.model_validate(doc["policy"])
+    except (KeyError, ValidationError) as exc:
+        raise CheckpointError(f"{cfg_file}: invalid policy config: {exc}") from None
+    try:
+        arrays = np_load(str(w_file))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{w_file}: cannot read weights ({exc})") from None
+    try:
+        normalizer = PolicyNormalizer.from_tensors(arrays)
+    except KeyError as exc:
+        raise CheckpointError(f"{w_file}: missing normalizer tensor {exc.args[0]}") from None
+    state = {k[4:]: torch.from_numpy(v) for k, v in arrays.items() if k.startswith("net.")}
+    cid = doc.get("checkpoint_id") or _digest(w_file)
+    return Checkpoint(config, state, normalizer, cid, doc.get("meta") or {}, path)
+
+
+def build_net(ckpt: Checkpoint):
+    from cbfocus.models.policy_net import FocusPolicyNet
+
+    net = FocusPolicyNet(ckpt.config)
+    try:
+        missing, unexpected = net.load_state_dict(ckpt.state_dict, strict=False)
+    except RuntimeError as exc:  # shape mismatches
+        raise CheckpointError(f"checkpoint weights do not match the config: {exc}") from None
+    if missing or unexpected:
+        raise CheckpointError(f"checkpoint weights do not match the config: missing {missing[:5]}, "
+                              f"unexpected {unexpected[:5]}")
+    return net.eval()

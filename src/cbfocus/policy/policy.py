@@ -1,0 +1,142 @@
+"""``FocusPolicy``: observation history of scene graphs + sub-goal text -> action chunk."""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from cbfocus.config import PolicyConfig
+from cbfocus.graph.scene_graph import SceneGraph
+from cbfocus.graph.tensors import graph_arrays
+from cbfocus.models.text import TextEncoder, make_text_encoder
+from cbfocus.policy.backends import OnnxBackend, TorchBackend
+from cbfocus.policy.checkpoint import build_net, load_checkpoint
+from cbfocus.policy.diffusion import SchedulerCache
+from cbfocus.policy.normalizer import PolicyNormalizer
+
+
+class PolicyInputError(ValueError):
+    """Bad inputs to the policy (shapes, history length, sampler settings)."""
+
+
+@dataclass
+class ActionChunk:
+    actions: np.ndarray        # (horizon, action_dim), unnormalized
+    executable: np.ndarray     # (n_action_steps, action_dim): actions[T_o-1 : T_o-1+n_action_steps]
+    sampler: str
+    steps: int
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def stack_graphs(graphs: Sequence[SceneGraph], cfg: PolicyConfig) -> dict[str, np.ndarray]:
+    arrs = [graph_arrays(g, cfg.gat.max_nodes, cfg.points_per_node) for g in graphs]
+    return {k: np.stack([a[k] for a in arrs]) for k in arrs[0]}
+
+
+class FocusPolicy:
+    def __init__(self, cfg: PolicyConfig, normalizer: PolicyNormalizer, backend, text_encoder: TextEncoder,
+                 checkpoint_id: str = "untrained") -> None:
+        self.cfg, self.normalizer, self.backend = cfg, normalizer, backend
+        self.text_encoder = text_encoder
+        self.checkpoint_id = checkpoint_id
+        self.schedulers = SchedulerCache(cfg.diffusion)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, backend: str = "torch", onnx_dir: str | None = None,
+                        text_encoder: TextEncoder | None = None, device: str = "cpu") -> "FocusPolicy":
+        ck = load_checkpoint(path)
+        if backend == "torch":
+            be = TorchBackend(build_net(ck), device)
+        elif backend == "onnx":
+            d = onnx_dir or os.path.join(str(path), "onnx")
+            if not os.path.isdir(d):
+                from cbfocus.policy.backends import export_onnx
+                export_onnx(build_net(ck), ck.config, d)
+            be = OnnxBackend(d)
+        else:
+            raise ValueError(f"unknown backend {backend!r}; choose torch or onnx")
+        te = text_encoder or make_text_encoder(ck.config.text)
+        if te.dim != ck.config.text.embed_dim:
+            raise ValueError(f"text encoder gives {te.dim}-d embeddings, the checkpoint expects {ck.config.text.embed_dim}")
+        return cls(ck.config, ck.normalizer, be, te, ck.checkpoint_id)
+
+    # ---- graph features (the graph service caches these per frame) ---------------------
+    def graph_features(self, graphs: Sequence[SceneGraph]) -> np.ndarray:
+        """(len(graphs), G) GAT features; each graph's robot_state is part of its node features."""
+        if not graphs:
+            raise PolicyInputError("no graphs given")
+        for g in graphs:
+            if g.robot_state is None or g.robot_state.shape != (self.cfg.state_dim,):
+                raise PolicyInputError(f"graph robot_state must have shape ({self.cfg.state_dim},)")
+        try:
+            b = stack_graphs(graphs, self.cfg)
+        except ValueError as exc:
+            raise PolicyInputError(str(exc)) from None
+        states = self.normalizer.state.normalize(np.stack([g.robot_state for g in graphs]))
+        return self.backend.encode_graphs(b["points"], b["node_mask"], b["roles"], b["edges"], states)
+
+    # ---- action chunks ------------------------------------------------------------------
+    def _pad_history(self, x: np.ndarray) -> np.ndarray:
+        To = self.cfg.n_obs_steps
+        if len(x) >= To:
+            return x[-To:]
+        return np.concatenate([np.repeat(x[:1], To - len(x), axis=0), x], axis=0)
+
+    def predict_from_features(self, features: np.ndarray, states: np.ndarray, text: str,
+                              sampler: str | None = None, steps: int | None = None,
+                              seed: int | None = None) -> ActionChunk:
+        """features (t, G) and robot states (t, S) for the last t <= T_o frames (oldest first;
+        a shorter history is padded by repeating its first frame)."""
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        features = np.asarray(features, np.float32)
+        states = np.asarray(states, np.float32)
+        if features.ndim != 2 or features.shape[1] != cfg.gat.out_dim or len(features) == 0:
+            raise PolicyInputError(f"features must have shape (t, {cfg.gat.out_dim}), got {features.shape}")
+        if states.shape != (len(features), cfg.state_dim):
+            raise PolicyInputError(f"states must have shape ({len(features)}, {cfg.state_dim}), got {states.shape}")
+        if not (np.isfinite(features).all() and np.isfinite(states).all()):
+            raise PolicyInputError("features or states contain NaN or inf")
+        if not isinstance(text, str) or not text.strip():
+            raise PolicyInputError("the sub-goal text must be a non-empty string")
+        sampler = sampler or cfg.diffusion.sampler
+        steps = int(steps or cfg.diffusion.num_inference_steps)
+        try:
+            sched = self.schedulers.get(sampler, steps)
+        except ValueError as exc:
+            raise PolicyInputError(str(exc)) from None
+        feats = self._pad_history(features)[None]
+        st = self.normalizer.state.normalize(self._pad_history(states))[None]
+        temb = self.text_encoder.encode([text])
+        t1 = time.perf_counter()
+        cache = self.backend.cond_cache(feats, st, temb)
+        t2 = time.perf_counter()
+        gen = torch.Generator().manual_seed(int(seed)) if seed is not None else None
+        x = torch.randn((1, cfg.horizon, cfg.action_dim), generator=gen)
+        for t in sched.timesteps:
+            tt = torch.full((1,), int(t), dtype=torch.long)
+            eps = self.backend.denoise(x, tt, cache)
+            x = sched.step(eps.cpu(), int(t), x, generator=gen).prev_sample
+        t3 = time.perf_counter()
+        actions = self.normalizer.action.unnormalize(x[0].numpy())
+        start = cfg.n_obs_steps - 1
+        return ActionChunk(actions, actions[start:start + cfg.n_action_steps], sampler, steps,
+                           {"text_ms": (t1 - t0) * 1e3, "cond_ms": (t2 - t1) * 1e3, "denoise_ms": (t3 - t2) * 1e3})
+
+    def predict(self, history: Sequence[SceneGraph], text: str, sampler: str | None = None,
+                steps: int | None = None, seed: int | None = None) -> ActionChunk:
+        """Observation history (oldest first, robot_state set on each graph) + sub-goal text."""
+        if not history:
+            raise PolicyInputError("the observation history is empty")
+        hist = list(history)[-self.cfg.n_obs_steps:]
+        t0 = time.perf_counter()
+        feats = self.graph_features(hist)
+        t1 = time.perf_counter()
+        chunk = self.predict_from_features(feats, np.stack([g.robot_state for g in hist]), text, sampler, steps, seed)
+        chunk.timings_ms["graph_ms"] = (t1 - t0) * 1e3
+        return chunk

@@ -1,0 +1,169 @@
+"""Episode store of scene-graph frames (zarr) and the sequence sampler.
+
+Why zarr: it is what Diffusion Policy's replay buffer uses, it appends episode by episode
+without rewriting, it is chunked and compressed, and any zarr reader can open the data
+without this library. Layout of one store (a zarr v3 group)::
+
+    points     (T, N, P, 3) float32   node points, zero padded to N nodes
+    node_mask  (T, N)       bool
+    roles      (T, N)       int8      index into cbfocus.graph.scene_graph.ROLES
+    edge_bits  (T, N, N)    uint32    bit r of [s, d] set iff "node s <RELATIONS[r]> node d"
+    state      (T, S)       float32   robot joint state
+    action     (T, A)       float32   action taken at that frame
+    text_id    (T,)         int32     index into attrs["texts"] (the skill description)
+    attrs: format, max_nodes, points_per_node, state_dim, action_dim, texts,
+           episode_ends (cumulative frame counts), episodes (per-episode skill, seed, node names)
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import zarr
+
+from cbfocus.graph.scene_graph import SceneGraph
+from cbfocus.graph.tensors import NUM_RELATIONS, edge_bits, edges_from_bits, graph_arrays
+
+STORE_FORMAT = "cbfocus-episodes-v1"
+
+
+@dataclass
+class Frame:
+    graph: SceneGraph   # focused graph; its robot_state is the frame's state
+    action: np.ndarray  # (A,)
+    text: str           # the sub-goal / atomic-skill description
+
+
+@dataclass
+class EpisodeInfo:
+    skill: str
+    seed: int | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class EpisodeStore:
+    """Append-only episode store. Open an existing store or create one with the dims."""
+
+    def __init__(self, path: str | os.PathLike, mode: str = "r", *, max_nodes: int | None = None,
+                 points_per_node: int | None = None, state_dim: int | None = None, action_dim: int | None = None) -> None:
+        self.path = Path(path)
+        exists = (self.path / "zarr.json").exists()
+        if mode == "r" and not exists:
+            raise FileNotFoundError(f"no episode store at {str(self.path)!r}")
+        self.root = zarr.open_group(str(self.path), mode="r" if mode == "r" else "a")
+        if not exists:
+            if None in (max_nodes, points_per_node, state_dim, action_dim):
+                raise ValueError("a new store needs max_nodes, points_per_node, state_dim and action_dim")
+            N, P, S, A = int(max_nodes), int(points_per_node), int(state_dim), int(action_dim)
+            spec = {"points": ((0, N, P, 3), "float32", (256, N, P, 3)), "node_mask": ((0, N), "bool", (4096, N)),
+                    "roles": ((0, N), "int8", (4096, N)), "edge_bits": ((0, N, N), "uint32", (4096, N, N)),
+                    "state": ((0, S), "float32", (4096, S)), "action": ((0, A), "float32", (4096, A)),
+                    "text_id": ((0,), "int32", (4096,))}
+            for name, (shape, dtype, chunks) in spec.items():
+                self.root.create_array(name, shape=shape, dtype=dtype, chunks=chunks)
+            self.root.attrs.update({"format": STORE_FORMAT, "max_nodes": N, "points_per_node": P, "state_dim": S,
+                                    "action_dim": A, "texts": [], "episode_ends": [], "episodes": []})
+        elif self.root.attrs.get("format") != STORE_FORMAT:
+            raise ValueError(f"{str(self.path)!r} is not a {STORE_FORMAT} store")
+        a = self.root.attrs
+        self.max_nodes, self.points_per_node = int(a["max_nodes"]), int(a["points_per_node"])
+        self.state_dim, self.action_dim = int(a["state_dim"]), int(a["action_dim"])
+
+    @property
+    def texts(self) -> list[str]:
+        return list(self.root.attrs["texts"])
+
+    @property
+    def episode_ends(self) -> np.ndarray:
+        return np.asarray(self.root.attrs["episode_ends"], np.int64)
+
+    @property
+    def episodes(self) -> list[dict[str, Any]]:
+        return list(self.root.attrs["episodes"])
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.root.attrs["episode_ends"])
+
+    def add_episode(self, frames: Sequence[Frame], info: EpisodeInfo) -> int:
+        if not frames:
+            raise ValueError("an episode needs at least one frame")
+        texts = self.texts
+        arrs = {k: [] for k in ("points", "node_mask", "roles", "edge_bits", "state", "action", "text_id")}
+        for f in frames:
+            if f.graph.robot_state is None or f.graph.robot_state.shape != (self.state_dim,):
+                raise ValueError(f"every frame's graph needs robot_state of shape ({self.state_dim},)")
+            act = np.asarray(f.action, np.float32).reshape(-1)
+            if act.shape != (self.action_dim,):
+                raise ValueError(f"action must have shape ({self.action_dim},), got {act.shape}")
+            g = graph_arrays(f.graph, self.max_nodes, self.points_per_node)
+            if f.text not in texts:
+                texts.append(f.text)
+            arrs["points"].append(g["points"])
+            arrs["node_mask"].append(g["node_mask"])
+            arrs["roles"].append(g["roles"].astype(np.int8))
+            arrs["edge_bits"].append(edge_bits(g["edges"]))
+            arrs["state"].append(f.graph.robot_state)
+            arrs["action"].append(act)
+            arrs["text_id"].append(texts.index(f.text))
+        for k, v in arrs.items():
+            self.root[k].append(np.stack(v).astype(self.root[k].dtype), axis=0)
+        ends = list(self.root.attrs["episode_ends"])
+        ends.append((ends[-1] if ends else 0) + len(frames))
+        eps = self.episodes
+        eps.append({"skill": info.skill, "seed": info.seed, "node_names": frames[0].graph.names, **info.extra})
+        # attrs last: a crash above leaves the episode out of episode_ends (readers use it)
+        self.root.attrs.update({"texts": texts, "episode_ends": ends, "episodes": eps})
+        return len(ends) - 1
+
+    def load(self) -> dict[str, np.ndarray]:
+        """All frames in memory, cut to the recorded episodes."""
+        n = int(self.episode_ends[-1]) if self.n_episodes else 0
+        return {k: np.asarray(self.root[k][:n]) for k in
+                ("points", "node_mask", "roles", "edge_bits", "state", "action", "text_id")}
+
+
+def sequence_indices(episode_ends: np.ndarray, horizon: int, pad_before: int, pad_after: int) -> np.ndarray:
+    """(M, horizon) frame indices of every training sequence, padded at episode edges by
+    repeating the first / last frame (Diffusion Policy's sampler)."""
+    out = []
+    start = 0
+    for end in episode_ends:
+        L = int(end) - start
+        for s in range(-pad_before, L - horizon + pad_after + 1):
+            idx = np.clip(np.arange(s, s + horizon), 0, L - 1) + start
+            out.append(idx)
+        start = int(end)
+    return np.asarray(out, np.int64).reshape(-1, horizon)
+
+
+class SequenceSampler:
+    """Random batches of (observation history, action chunk) from an in-memory store."""
+
+    def __init__(self, data: dict[str, np.ndarray], episode_ends: np.ndarray, horizon: int,
+                 n_obs_steps: int, n_action_steps: int) -> None:
+        self.data = data
+        self.n_obs_steps = n_obs_steps
+        self.indices = sequence_indices(episode_ends, horizon, n_obs_steps - 1, n_action_steps - 1)
+        if len(self.indices) == 0:
+            raise ValueError("the store has no frames")
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def batch(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        idx = self.indices[rows]                    # (B, H)
+        obs = idx[:, : self.n_obs_steps]            # (B, To)
+        d = self.data
+        return {
+            "points": d["points"][obs], "node_mask": d["node_mask"][obs], "roles": d["roles"][obs].astype(np.int64),
+            "edges": edges_from_bits(d["edge_bits"][obs], NUM_RELATIONS), "state": d["state"][obs],
+            "action": d["action"][idx], "text_id": d["text_id"][idx[:, 0]],
+        }
+
+    def sample(self, rng: np.random.Generator, batch_size: int) -> dict[str, np.ndarray]:
+        return self.batch(rng.integers(0, len(self.indices), size=batch_size))
