@@ -1,0 +1,49 @@
+import torch
+
+from cbfocus.config import NodeConfig, PointNetConfig, UNetConfig, preset
+from cbfocus.models.pointnet import NodeEncoder, PointNetEncoder
+from cbfocus.models.unet import ConditionalUnet1D
+
+
+def test_pointnet_shapes_layernorm_and_order_invariance():
+    on = PointNetEncoder(PointNetConfig())
+    off = PointNetEncoder(PointNetConfig(use_layernorm=False, final_norm="none"))
+    assert any(isinstance(m, torch.nn.LayerNorm) for m in on.modules())
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in off.modules())
+    # paper structure: 3 -> 64 -> 128 -> 256, max-pool, -> 64
+    lin = [m for m in off.modules() if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in lin] == [(3, 64), (64, 128), (128, 256), (256, 64)]
+    p = torch.randn(2, 5, 100, 3)
+    f = on(p)
+    assert f.shape == (2, 5, 64)
+    assert (on(p[:, :, torch.randperm(100)]) - f).abs().max() < 1e-5
+
+
+def test_node_encoder_dims():
+    enc = NodeEncoder(PointNetConfig(), NodeConfig(), state_dim=9, num_roles=5)
+    out = enc(torch.randn(2, 3, 100, 3), torch.zeros(2, 3, dtype=torch.long), torch.randn(2, 9))
+    assert out.shape == (2, 3, 128)
+
+
+def test_unet_precomputed_conditioning_matches_forward():
+    torch.manual_seed(0)
+    for cfg in (UNetConfig(down_dims=(32, 64, 128)), UNetConfig(down_dims=(16, 32), cond_predict_scale=False)):
+        net = ConditionalUnet1D(8, 40, cfg).eval()
+        x, t, g = torch.randn(3, 16, 8), torch.tensor([0, 5, 99]), torch.randn(3, 40)
+        out = net(x, t, g)
+        assert out.shape == x.shape
+        cache = net.project_global(g)
+        assert cache.shape == (3, net.cache_dim)
+        assert (net.denoise(x, t, cache) - out).abs().max() < 1e-5
+        # conditioning matters
+        assert (net(x, t, g + 1) - out).abs().max() > 1e-4
+
+
+def test_paper_preset_dims():
+    cfg = preset("paper")
+    assert cfg.unet.down_dims == (256, 512, 1024) and cfg.unet.kernel_size == 5 and cfg.unet.n_groups == 8
+    assert cfg.diffusion.sampler == "ddpm" and cfg.diffusion.num_inference_steps == 100
+    assert cfg.diffusion.beta_schedule == "squaredcos_cap_v2"
+    assert cfg.node_dim == 128 and cfg.gat.heads == 4 and cfg.gat.out_dim == 512
+    assert cfg.global_cond_dim == (512 + 9 + 512) * 2
+    assert (cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps, cfg.action_dim) == (16, 2, 8, 8)
