@@ -13,6 +13,7 @@ import csv
 import json
 import os
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -117,8 +118,10 @@ class Trainer:
                 state.setdefault(int(pid), {})[name] = v.cpu() if name == "step" else v
         self.opt.load_state_dict({"state": state, "param_groups": doc["param_groups"]})
         self.step = int(doc["step"])
-        for _ in range(self.step):  # the LR schedule is a pure function of the step
-            self.lr_sched.step()
+        with warnings.catch_warnings():  # replaying the schedule: no optimizer steps in between
+            warnings.simplefilter("ignore", UserWarning)
+            for _ in range(self.step):  # the LR schedule is a pure function of the step
+                self.lr_sched.step()
         return True
 
     def save_policy(self, name: str = "checkpoint") -> Path:

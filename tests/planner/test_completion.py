@@ -1,0 +1,46 @@
+import numpy as np
+
+from cbfocus.graph.scene_graph import Edge, Node, Role, SceneGraph
+from cbfocus.planner.completion import CompletionContext, default_detector
+from cbfocus.planner.decompose import make_sub_goal
+from cbfocus.planner.plan import Plan
+from cbfocus.planner.predicates import RegionPredicate
+
+
+def g(pos, edges=()):
+    nodes = [Node(n, Role.OBJECT if n != "gripper" else Role.GRIPPER, np.asarray(p) + np.zeros((4, 3)))
+             for n, p in pos.items()]
+    return SceneGraph(nodes, [Edge(a, b, r) for a, r, b in edges])
+
+
+def test_relation_predicate_and_release():
+    sg = make_sub_goal("put_into_bin", obj="blue cube", bin="bin")
+    det = default_detector()
+    pos = {"gripper": [0, 0, 0.1], "blue cube": [0, 0, 0.02], "bin": [0, 0, 0.02]}
+    held = g(pos, [("blue cube", "inside", "bin"), ("gripper", "grasping", "blue cube")])
+    assert not det.check(CompletionContext(sg, held, None, 5)).done
+    released = g(pos, [("blue cube", "inside", "bin")])
+    r = det.check(CompletionContext(sg, released, None, 5))
+    assert r.done and r.success and r.detector == "geometric"
+
+
+def test_displacement_and_budget():
+    sg = make_sub_goal("pull_cube_with_tool", obj="blue cube", tool="red tool")
+    det = default_detector()
+    start = g({"blue cube": [0.2, 0, 0.02], "red tool": [0.1, 0, 0.01]})
+    now = g({"blue cube": [0.05, 0, 0.02], "red tool": [0.0, 0, 0.01]})
+    assert det.check(CompletionContext(sg, now, start, 10)).success
+    little = g({"blue cube": [0.15, 0, 0.02], "red tool": [0.0, 0, 0.01]})
+    assert not det.check(CompletionContext(sg, little, start, 10)).done
+    r = det.check(CompletionContext(sg, little, start, sg.step_budget))
+    assert r.done and not r.success and r.detector == "step_budget"
+    # a graph that lacks the sub-goal's nodes is not done (until the budget ends it)
+    assert not det.check(CompletionContext(sg, g({"other": [0, 0, 0]}), start, 1)).done
+
+
+def test_region_and_plan_json_roundtrip():
+    assert RegionPredicate(node="red cube", radius=0.05).holds(g({"red cube": [0.03, 0.03, 0.02]}), None)
+    plan = Plan(instruction="x", sub_goals=[make_sub_goal("lift_cube_to_center", obj="red cube", obstacle="green cube")])
+    back = Plan.model_validate_json(plan.model_dump_json())
+    assert back == plan
+    assert back.sub_goals[0].predicate.holds(g({"red cube": [0.0, 0.01, 0.02], "gripper": [0, 0, 0.3]}), None)

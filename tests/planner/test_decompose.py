@@ -1,0 +1,79 @@
+import numpy as np
+import pytest
+
+from cbfocus.graph.scene_graph import Edge, Node, Role, SceneGraph
+from cbfocus.planner.decompose import DecompositionError, RuleBasedDecomposer
+from cbfocus.planner.skills import FAMILIES, SKILLS
+
+
+def scene(names, edges=(), centroids=None):
+    nodes = []
+    for i, n in enumerate(["gripper", *names]):
+        c = np.asarray((centroids or {}).get(n, [i * 0.1, 0, 0.02]))
+        nodes.append(Node(n, Role.GRIPPER if n == "gripper" else Role.OBJECT, c + np.zeros((4, 3))))
+    return SceneGraph(nodes, [Edge(a, b, r) for a, r, b in edges])
+
+
+D = RuleBasedDecomposer()
+
+
+def skills(plan):
+    return [(g.skill, [o.name for o in g.objects]) for g in plan.sub_goals]
+
+
+def test_thirteen_atomic_skills_in_five_families():
+    assert len(SKILLS) == 13
+    assert {s.family for s in SKILLS.values()} == set(FAMILIES)
+
+
+def test_cube_out_and_in():
+    p = D.decompose("Put the blue cube into the bin so that only the blue cube remains inside.")
+    assert skills(p) == [("take_out_of_bin", ["red cube", "bin"]), ("put_into_bin", ["blue cube", "bin"])]
+    assert p.sub_goals[0].text == "remove the red cube from the bin"
+    s = scene(["red cube", "green cube", "blue cube", "bin"], [("green cube", "inside", "bin")])
+    p2 = D.decompose("put the blue cube into the bin so that only the blue cube remains inside", s)
+    assert skills(p2)[0] == ("take_out_of_bin", ["green cube", "bin"]) and len(p2.sub_goals) == 2
+
+
+def test_sort_by_colour():
+    p = D.decompose("put the three objects onto the ellipses of same color.")
+    assert [g.skill for g in p.sub_goals] == ["place_apple_on_ellipse", "place_banana_on_ellipse", "place_cube_on_ellipse"]
+    assert p.sub_goals[1].objects[1].name == "yellow ellipse"
+    p2 = D.decompose("put the three objects onto the ellipses of same colour",
+                     scene(["purple cube", "red apple", "red ellipse", "purple ellipse"]))
+    assert skills(p2) == [("place_cube_on_ellipse", ["purple cube", "purple ellipse"]),
+                          ("place_apple_on_ellipse", ["red apple", "red ellipse"])]
+
+
+def test_stacking_game_branches_on_the_scene():
+    text = ("move the red cube to the center while avoiding the green cube, and then stack the purple cube "
+            "on top of the red cube if there is no other cube on it.")
+    p = D.decompose(text)
+    assert skills(p) == [("lift_cube_to_center", ["red cube", "green cube"]), ("stack_cube", ["purple cube", "red cube"])]
+    pre = p.sub_goals[1].precondition
+    assert pre is not None and pre.holds(scene(["red cube", "green cube", "purple cube"]), None)
+    stacked = scene(["red cube", "green cube", "purple cube"], [("green cube", "on", "red cube")])
+    assert not pre.holds(stacked, None)
+    p2 = D.decompose(text, stacked)
+    assert skills(p2)[0] == ("push_stack_to_center", ["red cube", "green cube"])
+
+
+def test_tools_and_obstacles():
+    p = D.decompose("pull back the blue cube with red tool and push away the green cube with yellow tool")
+    assert skills(p) == [("pull_cube_with_tool", ["blue cube", "red tool"]),
+                         ("push_cube_with_stick", ["green cube", "yellow tool"])]
+    text = "pull one cube back with red tool and push another cube away with yellow tool, while avoiding the obstacles."
+    with pytest.raises(DecompositionError, match="scene's objects"):
+        D.decompose(text)
+    s = scene(["blue cube", "green cube", "red tool", "yellow tool", "obstacle"],
+              centroids={"blue cube": [0.1, 0.0, 0.02], "obstacle": [0.0, 0.05, 0.02]})
+    p2 = D.decompose(text, s)
+    assert skills(p2) == [("pull_around_obstacle_right", ["blue cube", "red tool", "obstacle"]),
+                          ("push_past_obstacle", ["green cube", "yellow tool", "obstacle"])]
+
+
+def test_unparseable_is_explicit():
+    with pytest.raises(DecompositionError, match="cannot parse"):
+        D.decompose("make me a sandwich")
+    with pytest.raises(DecompositionError, match="empty"):
+        D.decompose("   ")

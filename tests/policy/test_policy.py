@@ -1,0 +1,141 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from cbfocus.config import preset
+from cbfocus.graph.scene_graph import Edge, Node, Role, SceneGraph
+from cbfocus.models.policy_net import FocusPolicyNet
+from cbfocus.policy.backends import OnnxBackend, TorchBackend, export_onnx
+from cbfocus.policy.checkpoint import CheckpointError, build_net, load_checkpoint, save_checkpoint
+from cbfocus.policy.normalizer import PolicyNormalizer, RangeNormalizer
+from cbfocus.policy.policy import FocusPolicy, PolicyInputError
+
+ONNX_TOL = 1e-4  # max abs difference of actions, torch vs onnxruntime (same noise)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    torch.manual_seed(0)
+    cfg = preset("tiny")
+    net = FocusPolicyNet(cfg).eval()
+    rng = np.random.default_rng(0)
+    norm = PolicyNormalizer.fit(rng.normal(size=(100, 9)), rng.uniform(-2, 3, size=(100, 8)))
+    return cfg, net, norm
+
+
+def graphs(cfg, rng, n=2, nodes=3):
+    out = []
+    for t in range(n):
+        ns = [Node("gripper", Role.GRIPPER, rng.normal(size=(cfg.points_per_node, 3)))]
+        ns += [Node(f"obj{i}", Role.OBJECT if i else Role.TARGET, rng.normal(size=(cfg.points_per_node, 3)))
+               for i in range(nodes - 1)]
+        out.append(SceneGraph(ns, [Edge("gripper", "obj0", "grasping")], robot_state=rng.normal(size=9)))
+    return out
+
+
+def test_normalizer_fit_roundtrip():
+    x = np.random.default_rng(0).uniform(-3, 5, size=(50, 4)).astype(np.float32)
+    x[:, 2] = 1.5  # constant dim
+    n = RangeNormalizer.fit(x)
+    y = n.normalize(x)
+    assert y[:, [0, 1, 3]].min() >= -1 - 1e-6 and y[:, [0, 1, 3]].max() <= 1 + 1e-6
+    np.testing.assert_allclose(y[:, 2], 0.0)
+    np.testing.assert_allclose(n.unnormalize(y), x, atol=1e-5)
+    with pytest.raises(ValueError):
+        RangeNormalizer.fit(np.full((3, 2), np.nan))
+
+
+def test_checkpoint_roundtrip_and_errors(tmp_path, tiny):
+    cfg, net, norm = tiny
+    cid = save_checkpoint(tmp_path / "ck", net, cfg, norm, {"note": "x"})
+    ck = load_checkpoint(tmp_path / "ck")
+    assert ck.checkpoint_id == cid and ck.config == cfg and ck.meta["note"] == "x"
+    np.testing.assert_array_equal(ck.normalizer.action.hi, norm.action.hi)
+    net2 = build_net(ck)
+    for (k, a), (_, b) in zip(net.state_dict().items(), net2.state_dict().items()):
+        assert torch.equal(a, b), k
+    # overwrite in place keeps a valid checkpoint
+    save_checkpoint(tmp_path / "ck", net, cfg, norm)
+    load_checkpoint(tmp_path / "ck")
+    with pytest.raises(CheckpointError, match="not a folder"):
+        load_checkpoint(tmp_path / "missing")
+    doc = json.loads((tmp_path / "ck" / "config.json").read_text())
+    doc["version"] = 99
+    (tmp_path / "ck" / "config.json").write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match="version 99"):
+        load_checkpoint(tmp_path / "ck")
+    doc["version"] = 1
+    doc["policy"]["unet"]["down_dims"] = [48, 96]
+    (tmp_path / "ck" / "config.json").write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match="do not match"):
+        build_net(load_checkpoint(tmp_path / "ck"))
+    (tmp_path / "ck" / "model.safetensors").write_bytes(b"garbage")
+    with pytest.raises(CheckpointError, match="cannot read weights"):
+        load_checkpoint(tmp_path / "ck")
+    (tmp_path / "ck" / "config.json").write_text("{")
+    with pytest.raises(CheckpointError, match="not valid JSON"):
+        load_checkpoint(tmp_path / "ck")
+    # never pickle: the weights file is safetensors (8-byte header length + JSON header)
+    save_checkpoint(tmp_path / "ck2", net, cfg, norm)
+    raw = (tmp_path / "ck2" / "model.safetensors").read_bytes()
+    hlen = int.from_bytes(raw[:8], "little")
+    json.loads(raw[8:8 + hlen])
+
+
+def test_predict_shapes_history_and_settings(tiny, minilm, rng):
+    cfg, net, norm = tiny
+    pol = FocusPolicy(cfg, norm, TorchBackend(net), minilm)
+    hist = graphs(cfg, rng)
+    c = pol.predict(hist, "put the red cube into the bin", seed=1)
+    assert c.actions.shape == (16, 8) and c.executable.shape == (8, 8)
+    np.testing.assert_array_equal(c.executable, c.actions[1:9])
+    assert (c.sampler, c.steps) == ("ddim", 8)
+    # deterministic under a seed; clipped to the normalizer's range
+    np.testing.assert_array_equal(pol.predict(hist, "put the red cube into the bin", seed=1).actions, c.actions)
+    assert c.actions.min() >= norm.action.lo.min() - 1e-4 and c.actions.max() <= norm.action.hi.max() + 1e-4
+    d = pol.predict(hist[:1], "put the red cube into the bin", sampler="ddpm", steps=5, seed=1)
+    assert (d.sampler, d.steps) == ("ddpm", 5)
+    f = pol.graph_features(hist)
+    assert f.shape == (2, cfg.gat.out_dim)
+    e = pol.predict_from_features(f, np.stack([g.robot_state for g in hist]), "put the red cube into the bin", seed=1)
+    np.testing.assert_allclose(e.actions, c.actions, atol=1e-5)
+    with pytest.raises(PolicyInputError, match="sampler"):
+        pol.predict(hist, "x", sampler="euler")
+    with pytest.raises(PolicyInputError, match="steps"):
+        pol.predict(hist, "x", steps=1000)
+    with pytest.raises(PolicyInputError, match="empty"):
+        pol.predict([], "x")
+    with pytest.raises(PolicyInputError, match="non-empty"):
+        pol.predict(hist, "  ")
+    with pytest.raises(PolicyInputError, match="at most"):
+        pol.predict(graphs(cfg, rng, nodes=9), "x")
+    with pytest.raises(PolicyInputError, match="NaN"):
+        pol.predict_from_features(np.full_like(f, np.nan), np.zeros((2, 9)), "x")
+
+
+def test_onnx_backend_matches_torch(tmp_path, tiny, minilm, rng):
+    cfg, net, norm = tiny
+    export_onnx(net, cfg, tmp_path / "onnx")
+    pt = FocusPolicy(cfg, norm, TorchBackend(net), minilm)
+    ox = FocusPolicy(cfg, norm, OnnxBackend(tmp_path / "onnx"), minilm)
+    for nodes, n_hist in ((3, 2), (5, 1)):
+        hist = graphs(cfg, rng, n=n_hist, nodes=nodes)
+        np.testing.assert_allclose(ox.graph_features(hist), pt.graph_features(hist), atol=1e-5)
+        for sampler in ("ddim", "ddpm"):
+            a = pt.predict(hist, "stack the purple cube", sampler=sampler, steps=6, seed=3).actions
+            b = ox.predict(hist, "stack the purple cube", sampler=sampler, steps=6, seed=3).actions
+            assert np.abs(a - b).max() < ONNX_TOL
+
+
+def test_from_checkpoint_both_backends(tmp_path, tiny, minilm, rng):
+    cfg, net, norm = tiny
+    save_checkpoint(tmp_path / "ck", net, cfg, norm)
+    p1 = FocusPolicy.from_checkpoint(tmp_path / "ck", text_encoder=minilm)
+    p2 = FocusPolicy.from_checkpoint(tmp_path / "ck", backend="onnx", text_encoder=minilm)
+    assert (tmp_path / "ck" / "onnx" / "denoiser.onnx").is_file()
+    hist = graphs(cfg, rng)
+    assert np.abs(p1.predict(hist, "go", seed=0).actions - p2.predict(hist, "go", seed=0).actions).max() < ONNX_TOL
+    with pytest.raises(ValueError, match="backend"):
+        FocusPolicy.from_checkpoint(tmp_path / "ck", backend="tensorrt", text_encoder=minilm)

@@ -1,0 +1,55 @@
+import numpy as np
+import pytest
+
+from cbfocus.graph.scene_graph import Edge, Node, Role, SceneGraph
+from cbfocus.training.dataset import EpisodeInfo, EpisodeStore, Frame, SequenceSampler, sequence_indices
+
+
+def frame(t, n_nodes=3, P=8):
+    nodes = [Node("gripper", Role.GRIPPER, np.full((P, 3), t, np.float32))]
+    nodes += [Node(f"o{i}", Role.OBJECT, np.full((P, 3), t + i, np.float32)) for i in range(1, n_nodes)]
+    g = SceneGraph(nodes, [Edge("gripper", "o1", "grasping")], robot_state=np.full(2, t, np.float32))
+    return Frame(g, np.full(3, t, np.float32), f"skill {n_nodes}")
+
+
+def test_store_append_reopen_and_contents(tmp_path):
+    s = EpisodeStore(tmp_path / "d", "a", max_nodes=4, points_per_node=8, state_dim=2, action_dim=3)
+    s.add_episode([frame(t) for t in range(5)], EpisodeInfo("reach", seed=7))
+    s.add_episode([frame(t, n_nodes=2) for t in range(3)], EpisodeInfo("push", seed=8))
+    r = EpisodeStore(tmp_path / "d")
+    assert r.n_episodes == 2 and r.episode_ends.tolist() == [5, 8]
+    assert r.texts == ["skill 3", "skill 2"]
+    assert r.episodes[1] == {"skill": "push", "seed": 8, "node_names": ["gripper", "o1"]}
+    d = r.load()
+    assert d["points"].shape == (8, 4, 8, 3) and d["node_mask"][5].tolist() == [True, True, False, False]
+    assert d["edge_bits"][0, 0, 1] == 1 and d["text_id"].tolist() == [0] * 5 + [1] * 3
+    with pytest.raises(ValueError, match="robot_state"):
+        bad = frame(0)
+        bad.graph.robot_state = np.zeros(5, np.float32)
+        s.add_episode([bad], EpisodeInfo("x"))
+    assert EpisodeStore(tmp_path / "d").n_episodes == 2  # the failed append recorded nothing
+    with pytest.raises(FileNotFoundError):
+        EpisodeStore(tmp_path / "nothing")
+
+
+def test_sequence_padding_repeats_edge_frames():
+    idx = sequence_indices(np.array([4, 7]), horizon=4, pad_before=1, pad_after=2)
+    first = idx[0].tolist()
+    assert first == [0, 0, 1, 2]
+    assert idx[:, 0].min() == 0 and idx.max() == 6
+    # no sequence crosses an episode boundary
+    for row in idx:
+        assert (row < 4).all() or (row >= 4).all()
+    ep0 = idx[(idx < 4).all(1)]
+    assert ep0[-1].tolist() == [2, 3, 3, 3]
+
+
+def test_sampler_batches(tmp_path):
+    s = EpisodeStore(tmp_path / "d", "a", max_nodes=4, points_per_node=8, state_dim=2, action_dim=3)
+    s.add_episode([frame(t) for t in range(6)], EpisodeInfo("reach"))
+    sp = SequenceSampler(s.load(), s.episode_ends, horizon=4, n_obs_steps=2, n_action_steps=2)
+    b = sp.sample(np.random.default_rng(0), 5)
+    assert b["points"].shape == (5, 2, 4, 8, 3) and b["edges"].shape == (5, 2, 4, 4, 6)
+    assert b["action"].shape == (5, 4, 3) and b["state"].shape == (5, 2, 2)
+    # the observation frames are the first frames of the action sequence
+    np.testing.assert_array_equal(b["state"][:, :, 0], b["action"][:, :2, 0])

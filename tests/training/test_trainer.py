@@ -1,0 +1,33 @@
+import csv
+
+import numpy as np
+import torch
+
+from cbfocus.config import TrainConfig
+from cbfocus.policy.checkpoint import load_checkpoint
+from cbfocus.training.synthetic import make_dataset, task_config
+from cbfocus.training.trainer import Trainer
+
+
+def test_resume_gives_the_same_weights(tmp_path, minilm):
+    cfg = task_config()
+    store = make_dataset(str(tmp_path / "data"), 4, True, cfg)
+    tc = TrainConfig(num_steps=6, batch_size=8, warmup_steps=2, checkpoint_every=3, log_every=1)
+    full = Trainer(store, cfg, tc, tmp_path / "full", minilm, progress=False)
+    full.train()
+    half = Trainer(store, cfg, tc.model_copy(update={"num_steps": 3}), tmp_path / "resumed", minilm, progress=False)
+    half.train()
+    resumed = Trainer(store, cfg, tc, tmp_path / "resumed", minilm, progress=False)
+    resumed.train(resume=True)
+    assert resumed.step == 6
+    for (k, a), (_, b) in zip(full.net.state_dict().items(), resumed.net.state_dict().items()):
+        assert torch.allclose(a, b, atol=1e-6), k
+    rows = list(csv.DictReader(open(tmp_path / "resumed" / "loss.csv")))
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4, 5, 6]
+    assert (tmp_path / "full" / "loss.png").stat().st_size > 1000
+    ck = load_checkpoint(tmp_path / "full" / "checkpoint")
+    assert ck.meta["step"] == 6 and ck.meta["texts"]
+    # normalizer fitted from the data, not hard-coded
+    data = store.load()
+    np.testing.assert_allclose(ck.normalizer.action.lo, data["action"].min(0))
+    np.testing.assert_allclose(ck.normalizer.state.hi, data["state"].max(0))
