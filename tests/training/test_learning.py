@@ -11,7 +11,7 @@ from cbfocus.training.trainer import Trainer
 
 FOCUS_MIN_SUCCESS = 0.8   # stated threshold for the focused policy
 MIN_MARGIN = 0.3          # focused minus unfocused success rate
-TRAIN = TrainConfig(num_steps=1200, batch_size=64, warmup_steps=50, lr=1e-3, checkpoint_every=10**9, log_every=100)
+TRAIN = TrainConfig(num_steps=1500, batch_size=64, warmup_steps=50, lr=1e-3, checkpoint_every=10**9, log_every=100)
 
 
 def train_and_eval(tmp_path, minilm, focus):

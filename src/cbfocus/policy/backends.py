@@ -47,13 +47,17 @@ class TorchBackend:
 class OnnxBackend:
     name = "onnx"
 
-    def __init__(self, onnx_dir: str | os.PathLike, threads: int | None = None) -> None:
+    def __init__(self, onnx_dir: str | os.PathLike, threads: int = 1) -> None:
+        """``threads``: ONNX Runtime intra-op threads. One is fastest for these small graphs
+        (measured in bench/policy_latency.py): the calls run in the caller's thread, and no
+        spinning pool competes with torch's scheduler steps between denoiser calls."""
         import onnxruntime as ort
 
         d = Path(onnx_dir)
         so = ort.SessionOptions()
-        so.intra_op_num_threads = threads or torch.get_num_threads()
+        so.intra_op_num_threads = threads
         so.inter_op_num_threads = 1
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         missing = [f for f in (GRAPH_ONNX, COND_ONNX, DENOISER_ONNX) if not (d / f).is_file()]
         if missing:
@@ -62,12 +66,14 @@ class OnnxBackend:
         self.graph = ort.InferenceSession(str(d / GRAPH_ONNX), so, providers=prov)
         self.cond = ort.InferenceSession(str(d / COND_ONNX), so, providers=prov)
         self.den = ort.InferenceSession(str(d / DENOISER_ONNX), so, providers=prov)
+        # the exporter drops unused inputs (e.g. roles without a role embedding)
+        self.graph_inputs = {i.name for i in self.graph.get_inputs()}
 
     def encode_graphs(self, points, node_mask, roles, edges, state_n) -> np.ndarray:
-        return self.graph.run(None, {
-            "points": np.asarray(points, np.float32), "node_mask": np.asarray(node_mask, bool),
-            "roles": np.asarray(roles, np.int64), "edges": np.asarray(edges, np.float32),
-            "state": np.asarray(state_n, np.float32)})[0]
+        feed = {"points": np.asarray(points, np.float32), "node_mask": np.asarray(node_mask, bool),
+                "roles": np.asarray(roles, np.int64), "edges": np.asarray(edges, np.float32),
+                "state": np.asarray(state_n, np.float32)}
+        return self.graph.run(None, {k: v for k, v in feed.items() if k in self.graph_inputs})[0]
 
     def cond_cache(self, graph_feat, state_n, text_emb) -> np.ndarray:
         return self.cond.run(None, {"graph_feat": np.asarray(graph_feat, np.float32),

@@ -34,7 +34,11 @@ class ActionChunk:
 
 
 def stack_graphs(graphs: Sequence[SceneGraph], cfg: PolicyConfig) -> dict[str, np.ndarray]:
-    arrs = [graph_arrays(g, cfg.gat.max_nodes, cfg.points_per_node) for g in graphs]
+    """Pad to the largest graph of the batch, not to ``max_nodes``: padding costs PointNet time."""
+    n = max(len(g.nodes) for g in graphs)
+    if n > cfg.gat.max_nodes:
+        raise ValueError(f"scene graph has {n} nodes, the model takes at most {cfg.gat.max_nodes}")
+    arrs = [graph_arrays(g, n, cfg.points_per_node) for g in graphs]
     return {k: np.stack([a[k] for a in arrs]) for k in arrs[0]}
 
 
