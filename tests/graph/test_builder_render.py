@@ -64,3 +64,20 @@ def test_colour_segmentation_path_and_errors():
         GraphBuilder(OracleSegmenter(), GeometricRelations()).build(frames(), [FocusObject("lamp")], tcp_pose=tcp)
     with pytest.raises(FocusError, match="reserved"):
         b.build(fr, [FocusObject("gripper")], tcp_pose=tcp)
+
+
+def test_gripper_points_from_hand_link_segmentation():
+    hand = (9, [-0.03, -0.01, 0.15], [0.03, 0.01, 0.19], (200, 200, 200))
+    ids = {**ID_MAP, 9: "panda_hand"}
+    fr = []
+    for eye in ([0.45, 0.05, 0.45], [-0.35, -0.3, 0.5]):
+        cam = look_at_camera(eye, size=96)
+        d, seg, rgb = render_boxes(cam, BOXES + [hand], size=96)
+        fr.append(CameraFrame(d, cam, rgb, {"segmentation": seg, "id_to_name": ids}))
+    far_pose = np.eye(4)
+    far_pose[:3, 3] = [1.0, 1.0, 1.0]  # the model fallback would put the gripper here
+    res = GraphBuilder(OracleSegmenter(), GeometricRelations(), points_per_node=32).build(
+        fr, [FocusObject("red cube")], tcp_pose=far_pose)
+    gp = res.graph.node("gripper").points
+    assert np.all(gp[:, 2] > 0.149) and np.all(np.abs(gp[:, 0]) < 0.031)
+    assert res.masks[0]["gripper"].any()

@@ -139,3 +139,17 @@ def test_from_checkpoint_both_backends(tmp_path, tiny, minilm, rng):
     assert np.abs(p1.predict(hist, "go", seed=0).actions - p2.predict(hist, "go", seed=0).actions).max() < ONNX_TOL
     with pytest.raises(ValueError, match="backend"):
         FocusPolicy.from_checkpoint(tmp_path / "ck", backend="tensorrt", text_encoder=minilm)
+
+
+def test_onnx_export_follows_the_checkpoint_weights(tmp_path, tiny, minilm, rng):
+    cfg, net, norm = tiny
+    save_checkpoint(tmp_path / "ck", net, cfg, norm)
+    ox_dir = str(tmp_path / "ox")
+    FocusPolicy.from_checkpoint(tmp_path / "ck", backend="onnx", onnx_dir=ox_dir, text_encoder=minilm)
+    torch.manual_seed(5)
+    other = FocusPolicyNet(cfg).eval()
+    save_checkpoint(tmp_path / "ck", other, cfg, norm)
+    ox = FocusPolicy.from_checkpoint(tmp_path / "ck", backend="onnx", onnx_dir=ox_dir, text_encoder=minilm)
+    pt = FocusPolicy.from_checkpoint(tmp_path / "ck", text_encoder=minilm)
+    hist = graphs(cfg, rng)
+    assert np.abs(ox.predict(hist, "go", seed=0).actions - pt.predict(hist, "go", seed=0).actions).max() < ONNX_TOL

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from cbfocus.graph.scene_graph import Edge, FrameMeta, Node, Role, SceneGraph
+from cbfocus.graph.scene_graph import FrameMeta, Node, Role, SceneGraph
 from cbfocus.perception.camera import Camera, depth_to_points
 from cbfocus.perception.fps import farthest_point_sample
 from cbfocus.perception.gripper import gripper_model_points
@@ -85,7 +85,8 @@ class GraphBuilder:
         seg = np.asarray(frame.extras["segmentation"])
         if seg.ndim == 3:
             seg = seg[..., 0]
-        ids = [int(k) for k, v in frame.extras["id_to_name"].items() if str(v).lower() in {l.lower() for l in links}]
+        wanted = {link.lower() for link in links}
+        ids = [int(k) for k, v in frame.extras["id_to_name"].items() if str(v).lower() in wanted]
         return np.isin(seg, ids)
 
     def build(self, frames: list[CameraFrame], objects: list[FocusObject], *,
@@ -133,5 +134,4 @@ class GraphBuilder:
         return BuildResult(graph, masks_out, res.backend, res.fallback_reason)
 
 
-__all__ = ["BuildResult", "CameraFrame", "FocusError", "FocusObject", "GraphBuilder", "GRIPPER",
-           "Edge", "SegmentationError"]
+__all__ = ["BuildResult", "CameraFrame", "FocusError", "FocusObject", "GraphBuilder", "GRIPPER", "SegmentationError"]

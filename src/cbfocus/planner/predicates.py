@@ -72,26 +72,24 @@ class DisplacedPredicate(_P):
         return {self.node}
 
 
-class AllOf(_P):
+class _Combination(_P):
+    of: list["Predicate"]
+    _combine = staticmethod(all)
+
+    def holds(self, g: SceneGraph, start: SceneGraph | None) -> bool:
+        return self._combine(p.holds(g, start) for p in self.of)
+
+    def nodes(self) -> set[str]:
+        return set().union(*(p.nodes() for p in self.of))
+
+
+class AllOf(_Combination):
     kind: Literal["all"] = "all"
-    of: list["Predicate"]
-
-    def holds(self, g: SceneGraph, start: SceneGraph | None) -> bool:
-        return all(p.holds(g, start) for p in self.of)
-
-    def nodes(self) -> set[str]:
-        return set().union(*(p.nodes() for p in self.of)) if self.of else set()
 
 
-class AnyOf(_P):
+class AnyOf(_Combination):
     kind: Literal["any"] = "any"
-    of: list["Predicate"]
-
-    def holds(self, g: SceneGraph, start: SceneGraph | None) -> bool:
-        return any(p.holds(g, start) for p in self.of)
-
-    def nodes(self) -> set[str]:
-        return set().union(*(p.nodes() for p in self.of)) if self.of else set()
+    _combine = staticmethod(any)
 
 
 Predicate = Annotated[Union[RelationPredicate, RegionPredicate, DisplacedPredicate, AllOf, AnyOf],

@@ -14,7 +14,7 @@ from cbfocus.config import PolicyConfig
 from cbfocus.graph.scene_graph import SceneGraph
 from cbfocus.graph.tensors import graph_arrays
 from cbfocus.models.text import TextEncoder, make_text_encoder
-from cbfocus.policy.backends import OnnxBackend, TorchBackend
+from cbfocus.policy.backends import OnnxBackend, TorchBackend, export_onnx
 from cbfocus.policy.checkpoint import build_net, load_checkpoint
 from cbfocus.policy.diffusion import SchedulerCache
 from cbfocus.policy.normalizer import PolicyNormalizer
@@ -58,9 +58,12 @@ class FocusPolicy:
             be = TorchBackend(build_net(ck), device)
         elif backend == "onnx":
             d = onnx_dir or os.path.join(str(path), "onnx")
-            if not os.path.isdir(d):
-                from cbfocus.policy.backends import export_onnx
+            stamp = os.path.join(d, "checkpoint_id")
+            current = open(stamp).read().strip() if os.path.isfile(stamp) else None
+            if current != ck.checkpoint_id:  # missing or exported from other weights
                 export_onnx(build_net(ck), ck.config, d)
+                with open(stamp, "w") as f:
+                    f.write(ck.checkpoint_id)
             be = OnnxBackend(d)
         else:
             raise ValueError(f"unknown backend {backend!r}; choose torch or onnx")

@@ -1,0 +1,47 @@
+"""Train a policy on an episode store.
+
+    python -m cbfocus.training --store data/episodes.zarr --out runs/cpu --preset cpu [--steps N]
+
+Resumes from ``--out`` when a training state is there (``--fresh`` starts over).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+
+from cbfocus.config import PRESETS, TrainConfig, preset
+from cbfocus.models.text import make_text_encoder
+from cbfocus.training.dataset import EpisodeStore
+from cbfocus.training.trainer import Trainer
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--store", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--preset", choices=PRESETS, default="cpu")
+    ap.add_argument("--steps", type=int, default=TrainConfig().num_steps)
+    ap.add_argument("--batch-size", type=int, default=TrainConfig().batch_size)
+    ap.add_argument("--lr", type=float, default=TrainConfig().lr)
+    ap.add_argument("--checkpoint-every", type=int, default=TrainConfig().checkpoint_every)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--fresh", action="store_true", help="discard an existing training state in --out")
+    args = ap.parse_args(argv)
+    store = EpisodeStore(args.store)
+    cfg = preset(args.preset, state_dim=store.state_dim, action_dim=store.action_dim,
+                 points_per_node=store.points_per_node)
+    if store.max_nodes > cfg.gat.max_nodes:
+        cfg = cfg.model_copy(update={"gat": cfg.gat.model_copy(update={"max_nodes": store.max_nodes})})
+    tc = TrainConfig(num_steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                     checkpoint_every=args.checkpoint_every, seed=args.seed, device=args.device)
+    if args.fresh:
+        shutil.rmtree(args.out, ignore_errors=True)
+    path = Trainer(store, cfg, tc, args.out, make_text_encoder(cfg.text)).train(resume=True)
+    print(f"checkpoint: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
