@@ -39,6 +39,7 @@ class CachedTextEncoder:
         self.name, self.dim = inner.name, inner.dim
         self._cache: OrderedDict[str, np.ndarray] = OrderedDict()
         self._lock = threading.Lock()
+        self._encode_lock = threading.Lock()  # tokenizers/models are not promised to be thread-safe
         self.hits = self.misses = 0
 
     def encode(self, texts: list[str]) -> np.ndarray:
@@ -50,7 +51,8 @@ class CachedTextEncoder:
             self.hits += len(texts) - len(missing)
             self.misses += len(missing)
         if missing:
-            new = dict(zip(missing, np.asarray(self.inner.encode(missing), np.float32)))
+            with self._encode_lock:
+                new = dict(zip(missing, np.asarray(self.inner.encode(missing), np.float32)))
             with self._lock:
                 self._cache.update(new)
                 while len(self._cache) > self.max_entries:
