@@ -17,7 +17,7 @@ from cbfocus.perception.camera import Camera, depth_to_points
 from cbfocus.perception.fps import farthest_point_sample
 from cbfocus.perception.gripper import gripper_model_points
 from cbfocus.perception.segment import Segmenter, SegmentationError
-from cbfocus.relations.base import GripperState, ObjectCloud, RelationBackend, RelationQuery
+from cbfocus.relations.base import GripperState, ObjectCloud, RelationBackend, RelationQuery, RelationResult
 
 GRIPPER = "gripper"
 
@@ -41,6 +41,12 @@ class FocusObject:
 
     def __post_init__(self) -> None:
         self.role = Role(self.role)
+
+
+@dataclass
+class Perception:
+    nodes: list[Node]                    # gripper first (when included), then the objects in order
+    masks: list[dict[str, np.ndarray]]   # per camera, per object name (gripper when segmented)
 
 
 @dataclass
@@ -89,10 +95,9 @@ class GraphBuilder:
         ids = [int(k) for k, v in frame.extras["id_to_name"].items() if str(v).lower() in wanted]
         return np.isin(seg, ids)
 
-    def build(self, frames: list[CameraFrame], objects: list[FocusObject], *,
-              gripper: GripperState | None = None, tcp_pose: np.ndarray | None = None,
-              robot_state: np.ndarray | None = None, meta: FrameMeta | None = None,
-              goals: dict[str, np.ndarray] | None = None) -> BuildResult:
+    def perceive(self, frames: list[CameraFrame], objects: list[FocusObject], *,
+                 tcp_pose: np.ndarray | None = None, gripper_width: float = 0.08) -> Perception:
+        """Segment, lift, fuse and sample: the nodes (gripper first) and the masks."""
         if not frames:
             raise FocusError("at least one camera frame is needed")
         names = [o.name for o in objects]
@@ -112,26 +117,38 @@ class GraphBuilder:
                 clouds[n].append(depth_to_points(f.depth, f.camera, m))
         nodes: list[Node] = []
         if self.include_gripper:
-            width = gripper.width if gripper is not None else 0.08
-            gp = self._gripper_points(frames, masks_out, tcp_pose, width)
+            gp = self._gripper_points(frames, masks_out, tcp_pose, gripper_width)
             nodes.append(Node(GRIPPER, Role.GRIPPER, farthest_point_sample(gp, self.points_per_node, self.seed)))
-        object_clouds = []
         for o in objects:
             cloud = np.concatenate(clouds[o.name])
             if len(cloud) == 0:
                 raise FocusError(f"object {o.name!r} is not visible in any camera (no valid depth in its mask)")
             sampled = farthest_point_sample(cloud, self.points_per_node, self.seed)
             nodes.append(Node(o.name, o.role, sampled, mask_area=areas[o.name]))
-            object_clouds.append(ObjectCloud(o.name, sampled))
-        if gripper is not None:
-            gripper = GripperState(gripper.position, gripper.width, gripper.closing, GRIPPER)
-        query = RelationQuery(objects=object_clouds, gripper=gripper if self.include_gripper else None,
-                              goals=dict(goals or {}), rgb=frames[0].rgb)
-        res = self.relations.infer(query)
-        keep = {n.name for n in nodes}
-        edges = [e for e in res.edges if e.src in keep and e.dst in keep]
-        graph = SceneGraph(nodes=nodes, edges=edges, meta=meta or FrameMeta(), robot_state=robot_state)
-        return BuildResult(graph, masks_out, res.backend, res.fallback_reason)
+        return Perception(nodes, masks_out)
+
+    def build(self, frames: list[CameraFrame], objects: list[FocusObject], *,
+              gripper: GripperState | None = None, tcp_pose: np.ndarray | None = None,
+              robot_state: np.ndarray | None = None, meta: FrameMeta | None = None,
+              goals: dict[str, np.ndarray] | None = None) -> BuildResult:
+        width = gripper.width if gripper is not None else 0.08
+        p = self.perceive(frames, objects, tcp_pose=tcp_pose, gripper_width=width)
+        res = infer_edges(self.relations, p.nodes, gripper if self.include_gripper else None, goals, frames[0].rgb)
+        graph = SceneGraph(nodes=p.nodes, edges=res.edges, meta=meta or FrameMeta(), robot_state=robot_state)
+        return BuildResult(graph, p.masks, res.backend, res.fallback_reason)
 
 
-__all__ = ["BuildResult", "CameraFrame", "FocusError", "FocusObject", "GraphBuilder", "GRIPPER", "SegmentationError"]
+def infer_edges(backend: RelationBackend, nodes: list[Node], gripper: GripperState | None = None,
+                goals: dict[str, np.ndarray] | None = None, rgb: np.ndarray | None = None) -> RelationResult:
+    """Relations among the object nodes (and the gripper), keeping only edges between ``nodes``."""
+    objs = [ObjectCloud(n.name, n.points) for n in nodes if n.role != Role.GRIPPER]
+    if gripper is not None:
+        gripper = GripperState(gripper.position, gripper.width, gripper.closing, GRIPPER)
+    res = backend.infer(RelationQuery(objects=objs, gripper=gripper, goals=dict(goals or {}), rgb=rgb))
+    keep = {n.name for n in nodes}
+    res.edges = [e for e in res.edges if e.src in keep and e.dst in keep]
+    return res
+
+
+__all__ = ["BuildResult", "CameraFrame", "FocusError", "FocusObject", "GraphBuilder", "GRIPPER", "Perception",
+           "SegmentationError", "infer_edges"]
