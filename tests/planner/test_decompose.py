@@ -77,3 +77,9 @@ def test_unparseable_is_explicit():
         D.decompose("make me a sandwich")
     with pytest.raises(DecompositionError, match="empty"):
         D.decompose("   ")
+
+
+def test_scene_as_names_only():
+    p = D.decompose("pull one cube back with red tool and push another cube away with yellow tool, while avoiding "
+                    "the obstacles", ["blue cube", "green cube", "red tool", "yellow tool", "obstacle"])
+    assert [g.skill for g in p.sub_goals] == ["pull_around_obstacle_right", "push_past_obstacle"]

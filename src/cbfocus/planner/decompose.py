@@ -31,7 +31,7 @@ class DecompositionError(ValueError):
 class Decomposer(Protocol):
     name: str
 
-    def decompose(self, instruction: str, scene: SceneGraph | None = None) -> Plan: ...
+    def decompose(self, instruction: str, scene: SceneGraph | list[str] | None = None) -> Plan: ...
 
 
 def make_sub_goal(skill: str, precondition=None, **names: str) -> SubGoal:
@@ -55,12 +55,16 @@ class RuleBasedDecomposer:
     def __init__(self, bin_name: str = "bin") -> None:
         self.bin = bin_name
 
-    def decompose(self, instruction: str, scene: SceneGraph | None = None) -> Plan:
+    def decompose(self, instruction: str, scene: SceneGraph | list[str] | None = None) -> Plan:
+        """``scene``: a graph of the whole scene, or just the names of its objects."""
         if not isinstance(instruction, str) or not instruction.strip():
             raise DecompositionError("the instruction is empty")
         text = _norm(instruction)
-        objs = [n.name.lower() for n in scene.nodes if n.name != "gripper"] if scene else []
-        edges = {(e.src.lower(), e.relation.value, e.dst.lower()) for e in scene.edges} if scene else set()
+        if isinstance(scene, list):
+            objs, edges, scene = [str(n).lower() for n in scene if n != "gripper"], set(), None
+        else:
+            objs = [n.name.lower() for n in scene.nodes if n.name != "gripper"] if scene else []
+            edges = {(e.src.lower(), e.relation.value, e.dst.lower()) for e in scene.edges} if scene else set()
         for rule in (self._cube_in_out, self._sort, self._stacking, self._obstacles, self._tools):
             goals = rule(text, objs, edges, scene)
             if goals:

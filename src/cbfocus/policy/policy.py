@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -43,12 +44,22 @@ def stack_graphs(graphs: Sequence[SceneGraph], cfg: PolicyConfig) -> dict[str, n
 
 
 class FocusPolicy:
-    def __init__(self, cfg: PolicyConfig, normalizer: PolicyNormalizer, backend, text_encoder: TextEncoder,
+    def __init__(self, cfg: PolicyConfig, normalizer: PolicyNormalizer, backend, text_encoder: TextEncoder | None = None,
                  checkpoint_id: str = "untrained") -> None:
+        """``text_encoder=None`` makes the configured one on first use (a graph-feature-only
+        user never loads it)."""
         self.cfg, self.normalizer, self.backend = cfg, normalizer, backend
-        self.text_encoder = text_encoder
+        self._text_encoder = text_encoder
         self.checkpoint_id = checkpoint_id
         self.schedulers = SchedulerCache(cfg.diffusion)
+        self._te_lock = threading.Lock()
+
+    @property
+    def text_encoder(self) -> TextEncoder:
+        with self._te_lock:
+            if self._text_encoder is None:
+                self._text_encoder = make_text_encoder(self.cfg.text)
+            return self._text_encoder
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, backend: str = "torch", onnx_dir: str | None = None,
@@ -67,10 +78,34 @@ class FocusPolicy:
             be = OnnxBackend(d)
         else:
             raise ValueError(f"unknown backend {backend!r}; choose torch or onnx")
-        te = text_encoder or make_text_encoder(ck.config.text)
-        if te.dim != ck.config.text.embed_dim:
-            raise ValueError(f"text encoder gives {te.dim}-d embeddings, the checkpoint expects {ck.config.text.embed_dim}")
-        return cls(ck.config, ck.normalizer, be, te, ck.checkpoint_id)
+        if text_encoder is not None and text_encoder.dim != ck.config.text.embed_dim:
+            raise ValueError(f"text encoder gives {text_encoder.dim}-d embeddings, "
+                             f"the checkpoint expects {ck.config.text.embed_dim}")
+        return cls(ck.config, ck.normalizer, be, text_encoder, ck.checkpoint_id)
+
+    @classmethod
+    def fresh(cls, preset_name: str = "cpu", backend: str = "torch", seed: int = 0, work_dir: str | None = None,
+              text_encoder: TextEncoder | None = None) -> "FocusPolicy":
+        """An untrained policy with seeded weights: every process that asks for the same preset
+        and seed gets the same weights (so separate graph and policy services agree)."""
+        import tempfile
+
+        from cbfocus.config import preset
+        from cbfocus.models.policy_net import FocusPolicyNet
+        from cbfocus.policy.normalizer import RangeNormalizer
+
+        cfg = preset(preset_name)
+        torch.manual_seed(seed)
+        net = FocusPolicyNet(cfg).eval()
+        ones = lambda n: RangeNormalizer(-np.ones(n, np.float32), np.ones(n, np.float32))  # noqa: E731
+        norm = PolicyNormalizer(ones(cfg.state_dim), ones(cfg.action_dim))
+        cid = f"fresh-{preset_name}-seed{seed}"
+        if backend == "onnx":
+            d = export_onnx(net, cfg, work_dir or tempfile.mkdtemp(prefix="cbfocus-fresh-"))
+            be = OnnxBackend(d)
+        else:
+            be = TorchBackend(net)
+        return cls(cfg, norm, be, text_encoder, cid)
 
     # ---- graph features (the graph service caches these per frame) ---------------------
     def graph_features(self, graphs: Sequence[SceneGraph]) -> np.ndarray:

@@ -1,0 +1,22 @@
+"""The policy the graph and policy services share: the configured checkpoint, or a seeded
+untrained one (announced loudly) when none is configured."""
+
+from __future__ import annotations
+
+import logging
+
+from cbfocus.policy.policy import FocusPolicy
+from services.common.settings import StackSettings
+
+log = logging.getLogger("cbfocus.services")
+
+
+def load_policy(s: StackSettings) -> tuple[FocusPolicy, bool]:
+    """(policy, fresh)."""
+    if s.checkpoint:
+        return FocusPolicy.from_checkpoint(s.checkpoint, backend=s.policy_backend), False
+    log.warning("=" * 72)
+    log.warning("NO CHECKPOINT CONFIGURED (CBF_CHECKPOINT): using a freshly initialised, UNTRAINED %r policy. "
+                "Its actions are meaningless.", s.policy_preset)
+    log.warning("=" * 72)
+    return FocusPolicy.fresh(s.policy_preset, backend=s.policy_backend), True

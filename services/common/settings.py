@@ -1,0 +1,74 @@
+"""Typed settings of the whole stack, from ``CBF_*`` environment variables (one class, so
+every service and the launcher read the same names; the README's config table lists them)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+SERVICES = ("planner", "perception", "relations", "graph", "policy")
+
+
+class StackSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="CBF_", extra="ignore")
+
+    host: str = "127.0.0.1"
+    planner_port: int = 8000
+    perception_port: int = 8001
+    relations_port: int = 8002
+    graph_port: int = 8003
+    policy_port: int = 8004
+    redis_port: int = 6379
+    # where the planner finds the others (default: host + port above)
+    perception_url: str | None = None
+    relations_url: str | None = None
+    graph_url: str | None = None
+    policy_url: str | None = None
+    redis_url: str | None = None
+
+    auth_token: str | None = None          # bearer token; off when unset (loopback dev)
+    max_body_mb: float = 32.0
+    max_array_elements: int = 16 * 1024 * 1024
+    inference_workers: int = 1             # threads running model calls off the event loop
+    inference_queue: int = 8               # waiting calls beyond the workers before 503
+    torch_threads: int = 1                 # per service process; set deliberately on shared boxes
+    cache_ttl_s: int = 3600
+    episode_ttl_s: int = 24 * 3600
+    request_timeout_s: float = 10.0        # planner -> service calls
+    retries: int = 2                       # bounded retries of idempotent internal calls
+
+    segmenter: Literal["oracle", "color", "onnx"] = "oracle"
+    sam_encoder: str | None = None
+    sam_decoder: str | None = None
+    points_per_node: int = 100
+
+    relations_backend: Literal["geometric", "vlm"] = "geometric"
+    vlm_base_url: str | None = None
+    vlm_model: str | None = None
+    vlm_api_key: str | None = None
+    vlm_timeout_s: float = 5.0
+
+    checkpoint: str | None = None          # policy checkpoint folder
+    policy_backend: Literal["torch", "onnx"] = "onnx"
+    policy_preset: Literal["paper", "cpu", "tiny"] = "cpu"  # for a fresh, untrained policy
+
+    decomposer: Literal["rule", "llm"] = "rule"
+    completion: Literal["geometric", "llm"] = "geometric"
+    llm_base_url: str | None = None
+    llm_model: str | None = None
+    llm_api_key: str | None = None
+    llm_timeout_s: float = 5.0
+
+    def port(self, service: str) -> int:
+        return getattr(self, f"{service}_port")
+
+    def url(self, service: str) -> str:
+        return getattr(self, f"{service}_url", None) or f"http://{self.host}:{self.port(service)}"
+
+    def redis(self) -> str:
+        return self.redis_url or f"redis://{self.host}:{self.redis_port}/0"
+
+    @property
+    def max_body_bytes(self) -> int:
+        return int(self.max_body_mb * 1024 * 1024)

@@ -1,0 +1,107 @@
+"""Schemas of the perception service (also used inside the planner's /act observation)."""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from cbfocus.graph.builder import CameraFrame, FocusObject
+from cbfocus.graph.scene_graph import Role
+from cbfocus.perception.camera import Camera
+from services.common.protocol import NDArray, ServiceError, check_array
+
+MAX_SIDE = 2048
+
+
+class _M(BaseModel):
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
+
+
+class CameraFrameIn(_M):
+    depth: NDArray = Field(description="(H, W) float metres or integer millimetres; 0 = invalid")
+    intrinsics: NDArray = Field(description="(3, 3) OpenCV camera matrix")
+    extrinsics: NDArray = Field(description="(4, 4) camera-to-world pose of the OpenCV camera frame")
+    rgb: NDArray | None = Field(None, description="(H, W, 3) uint8")
+    segmentation: NDArray | None = Field(None, description="(H, W) integer simulator ids")
+    id_to_name: dict[int, str] | None = None
+    boxes: dict[str, list[float]] | None = Field(None, description="box prompts (x0, y0, x1, y1) for the onnx segmenter")
+    far: float = Field(10.0, gt=0)
+
+
+class ObjectIn(_M):
+    name: str = Field(min_length=1, max_length=128)
+    role: Role = Role.OBJECT
+
+
+class GripperIn(_M):
+    tcp_pose: NDArray | None = Field(None, description="(4, 4) TCP-to-world pose")
+    position: list[float] | None = Field(None, min_length=3, max_length=3, description="TCP position (from tcp_pose if unset)")
+    width: float = Field(0.08, ge=0, le=0.2)
+    closing: bool = False
+
+
+class SegmentRequest(_M):
+    frames: list[CameraFrameIn] = Field(min_length=1, max_length=8)
+    objects: list[ObjectIn] = Field(min_length=1, max_length=16)
+    gripper: GripperIn | None = None
+
+
+class NodeOut(_M):
+    name: str
+    role: Role
+    mask_area: int
+    points: NDArray
+
+
+class SegmentResponse(_M):
+    nodes: list[NodeOut]
+    gripper_source: str
+    timing_ms: dict[str, float] = {}
+
+
+def to_camera_frames(frames: list[CameraFrameIn], field: str = "frames") -> list[CameraFrame]:
+    out = []
+    for i, f in enumerate(frames):
+        p = f"{field}.{i}"
+        d = check_array(f.depth, f"{p}.depth", dtypes=("float", "uint", "int"), ndim=2)
+        h, w = d.shape
+        if not (1 <= h <= MAX_SIDE and 1 <= w <= MAX_SIDE):
+            raise ServiceError(422, f"image size {h}x{w} outside 1..{MAX_SIDE}", f"{p}.depth")
+        if np.issubdtype(d.dtype, np.floating) and not np.isfinite(d).all():
+            raise ServiceError(422, "depth contains NaN or inf; send 0 for invalid pixels", f"{p}.depth")
+        K = check_array(f.intrinsics, f"{p}.intrinsics", dtypes=("float",), shape=(3, 3), finite=True)
+        T = check_array(f.extrinsics, f"{p}.extrinsics", dtypes=("float",), shape=(4, 4), finite=True)
+        if f.rgb is not None:
+            check_array(f.rgb, f"{p}.rgb", dtypes=("uint8",), shape=(h, w, 3))
+        extras: dict = {}
+        if f.segmentation is not None:
+            extras["segmentation"] = check_array(f.segmentation, f"{p}.segmentation", dtypes=("int", "uint"), shape=(h, w))
+            if f.id_to_name is None:
+                raise ServiceError(422, "segmentation needs id_to_name", f"{p}.id_to_name")
+        if f.id_to_name is not None:
+            extras["id_to_name"] = f.id_to_name
+        if f.boxes is not None:
+            extras["boxes"] = f.boxes
+        try:
+            cam = Camera(K, T, far=f.far, name=p)
+        except ValueError as exc:
+            raise ServiceError(422, str(exc), f"{p}.intrinsics") from None
+        out.append(CameraFrame(d, cam, f.rgb, extras))
+    return out
+
+
+def to_focus_objects(objects: list[ObjectIn]) -> list[FocusObject]:
+    return [FocusObject(o.name, o.role) for o in objects]
+
+
+def tcp_of(g: GripperIn | None, field: str = "gripper") -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(tcp_pose 4x4 or None, position 3 or None)."""
+    if g is None:
+        return None, None
+    pose = None
+    if g.tcp_pose is not None:
+        pose = check_array(g.tcp_pose, f"{field}.tcp_pose", dtypes=("float",), shape=(4, 4), finite=True).astype(np.float64)
+    pos = np.asarray(g.position, np.float64) if g.position is not None else (pose[:3, 3] if pose is not None else None)
+    if pos is not None and not np.isfinite(pos).all():
+        raise ServiceError(422, "contains NaN or inf", f"{field}.position")
+    return pose, pos

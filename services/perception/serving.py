@@ -1,0 +1,42 @@
+"""Serving logic of the perception service: segmentation, lifting, sampling."""
+
+from __future__ import annotations
+
+from cbfocus.graph.builder import FocusError, GraphBuilder, Perception
+from cbfocus.perception.segment import SegmentationError, make_segmenter
+from cbfocus.relations.geometric import GeometricRelations
+from services.common.protocol import ServiceError
+from services.common.settings import StackSettings
+from services.perception.protocol import (
+    NodeOut, SegmentRequest, SegmentResponse, tcp_of, to_camera_frames, to_focus_objects,
+)
+
+
+def make_builder(s: StackSettings) -> GraphBuilder:
+    kw = {}
+    if s.segmenter == "onnx":
+        kw = {"encoder_path": s.sam_encoder or "", "decoder_path": s.sam_decoder or ""}
+    return GraphBuilder(make_segmenter(s.segmenter, **kw), GeometricRelations(), points_per_node=s.points_per_node)
+
+
+def perceive(builder: GraphBuilder, req: SegmentRequest) -> Perception:
+    frames = to_camera_frames(req.frames)
+    pose, _ = tcp_of(req.gripper)
+    width = req.gripper.width if req.gripper is not None else 0.08
+    try:
+        return builder.perceive(frames, to_focus_objects(req.objects), tcp_pose=pose, gripper_width=width)
+    except (SegmentationError, FocusError) as exc:
+        raise ServiceError(422, str(exc), "objects") from None
+
+
+class PerceptionServing:
+    def __init__(self, settings: StackSettings) -> None:
+        self.settings = settings
+        self.builder = make_builder(settings)
+
+    def segment(self, req: SegmentRequest) -> SegmentResponse:
+        p = perceive(self.builder, req)
+        seg = any("gripper" in m for m in p.masks)
+        return SegmentResponse(
+            nodes=[NodeOut(name=n.name, role=n.role, mask_area=n.mask_area, points=n.points) for n in p.nodes],
+            gripper_source="segmentation" if seg else "model")

@@ -1,0 +1,50 @@
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+
+from services.common.app import Metrics, create_app
+from services.common.protocol import body_schema, encode, parse, read_body
+from services.common.settings import StackSettings
+from services.planner.protocol import ActRequest, EpisodeRequest, EpisodeStatus
+from services.planner.serving import PlannerServing
+
+
+def make_app(settings: StackSettings):
+    metrics = Metrics("planner")
+    serving = PlannerServing(settings, metrics)
+    router = APIRouter()
+
+    async def body(request: Request):
+        return await read_body(request, settings.max_body_bytes, settings.max_array_elements)
+
+    @router.post("/episodes", openapi_extra=body_schema(EpisodeRequest), tags=["planner"])
+    async def episodes(request: Request):
+        resp = await serving.create_episode(parse(EpisodeRequest, await body(request)))
+        return encode(resp, request, status=201)
+
+    @router.get("/episodes/{episode_id}", response_model=EpisodeStatus, tags=["planner"])
+    async def status(episode_id: str):
+        return await serving.status(episode_id)
+
+    @router.post("/act", openapi_extra=body_schema(ActRequest), tags=["planner"])
+    async def act(request: Request):
+        req = parse(ActRequest, await body(request))
+        return encode(await serving.act(req, request.state.request_id), request)
+
+    async def ready():
+        redis_ok = await serving.redis.ping()
+        deps = {}
+        for s in ("perception", "relations", "graph", "policy"):
+            try:
+                r = await serving.down.client.get(serving.down.urls[s] + "/readyz", timeout=1.0)
+                deps[s] = "ready" if r.status_code == 200 else f"status {r.status_code}"
+            except Exception as exc:  # noqa: BLE001 - any failure means not ready
+                deps[s] = f"unreachable ({type(exc).__name__})"
+        ok = all(v == "ready" for v in deps.values())
+        return ok, {"dependencies": deps, "redis": "up" if redis_ok else "down", "degraded": not redis_ok}
+
+    async def shutdown():
+        await serving.down.close()
+        await serving.redis.close()
+
+    return create_app("planner", settings, router, ready, shutdown=shutdown, metrics=metrics)

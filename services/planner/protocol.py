@@ -1,0 +1,72 @@
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from cbfocus.planner.plan import Plan
+from services.common.protocol import NDArray
+from services.perception.protocol import CameraFrameIn, GripperIn
+
+
+class _M(BaseModel):
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
+
+
+class EpisodeRequest(_M):
+    instruction: str = Field(min_length=1, max_length=2000)
+    episode_id: str | None = Field(None, min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.\-]+$")
+    scene_objects: list[str] | None = Field(None, max_length=64, description="names of the objects in the scene")
+
+
+class EpisodeResponse(_M):
+    episode_id: str
+    plan: Plan
+
+
+class ObservationIn(_M):
+    frames: list[CameraFrameIn] = Field(min_length=1, max_length=8)
+    robot_state: NDArray = Field(description="(S,) joint state")
+    gripper: GripperIn
+    goals: dict[str, list[float]] = Field(default_factory=dict, description="object -> straight-line goal, for 'blocking'")
+
+
+class ActRequest(_M):
+    episode_id: str = Field(min_length=1, max_length=128)
+    step: int = Field(ge=0)
+    observation: ObservationIn
+    sampler: str | None = None
+    steps: int | None = Field(None, ge=1, le=1000)
+    seed: int | None = Field(None, ge=0)
+
+
+class ActResponse(_M):
+    episode_id: str
+    step: int
+    actions: NDArray                 # (n_action_steps, action_dim); (0, action_dim) once the episode is done
+    sub_goal_index: int
+    sub_goal: str | None
+    sub_goal_done: bool              # a sub-goal ended at this step
+    episode_done: bool
+    graph_key: str | None = None
+    completion: str | None = None    # why the last sub-goal ended
+    timing_ms: dict[str, float] = {}
+
+
+class SubGoalResult(_M):
+    index: int
+    text: str
+    success: bool
+    reason: str
+    start_step: int
+    end_step: int
+
+
+class EpisodeStatus(_M):
+    episode_id: str
+    instruction: str
+    plan: Plan
+    sub_goal_index: int
+    episode_done: bool
+    last_step: int
+    results: list[SubGoalResult]
+    score: float                     # fraction of sub-goals achieved
+    state_backend: str

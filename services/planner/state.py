@@ -1,0 +1,59 @@
+"""Episode state in Redis (so planner replicas are interchangeable), with a process-memory
+fallback while Redis is down. Every write bumps a version; a read takes the newer copy."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from cbfocus import wire
+from cbfocus.planner.plan import Plan
+from services.common.store import RedisStore
+from services.planner.protocol import SubGoalResult
+
+
+class EpisodeState(BaseModel):
+    model_config = ConfigDict(arbitrary_types_allowed=True)
+    episode_id: str
+    instruction: str
+    plan: Plan
+    index: int = 0
+    start_step: int | None = None
+    start_graph: dict[str, Any] | None = None   # SceneGraph.to_dict() at the sub-goal's start
+    history: list[dict[str, Any]] = Field(default_factory=list)  # [{"feature", "state"}], oldest first
+    last_step: int = -1
+    done: bool = False
+    results: list[SubGoalResult] = Field(default_factory=list)
+    version: int = 0
+
+
+class EpisodeStore:
+    def __init__(self, redis: RedisStore, ttl_s: int) -> None:
+        self.redis, self.ttl = redis, ttl_s
+        self.memory: dict[str, bytes] = {}
+
+    @staticmethod
+    def _key(eid: str) -> str:
+        return f"cbf:episode:{eid}"
+
+    @staticmethod
+    def _load(raw: bytes | None) -> EpisodeState | None:
+        return None if raw is None else EpisodeState.model_validate(wire.unpackb(raw))
+
+    async def get(self, eid: str) -> EpisodeState | None:
+        a = self._load(await self.redis.get(self._key(eid)))
+        b = self._load(self.memory.get(eid))
+        if a is None or (b is not None and b.version > a.version):
+            return b
+        return a
+
+    async def put(self, st: EpisodeState) -> str:
+        st.version += 1
+        raw = wire.packb(st.model_dump())
+        self.memory[st.episode_id] = raw
+        if len(self.memory) > 10_000:  # bounded: drop the oldest episodes
+            for k in list(self.memory)[:1000]:
+                del self.memory[k]
+        ok = await self.redis.set(self._key(st.episode_id), raw, self.ttl)
+        return "redis" if ok else "memory"

@@ -1,0 +1,47 @@
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from services.common.protocol import NDArray
+
+
+class _M(BaseModel):
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
+
+
+class PredictRequest(_M):
+    features: NDArray = Field(description="(t, G) graph features of the last t <= T_o frames, oldest first")
+    states: NDArray = Field(description="(t, S) robot states of the same frames")
+    text: str = Field(min_length=1, max_length=1000, description="sub-goal text")
+    sampler: Literal["ddpm", "ddim"] | None = None
+    steps: int | None = Field(None, ge=1, le=1000)
+    seed: int | None = Field(None, ge=0, le=2**63 - 1)
+
+
+class PredictResponse(_M):
+    actions: NDArray
+    executable: NDArray
+    sampler: str
+    steps: int
+    checkpoint_id: str
+    timing_ms: dict[str, float] = {}
+
+
+class Metadata(_M):
+    checkpoint_id: str
+    fresh: bool
+    preset: str
+    backend: str
+    sampler: str
+    steps: int
+    state_dim: int
+    action_dim: int
+    graph_feature_dim: int
+    horizon: int
+    n_obs_steps: int
+    n_action_steps: int
+    max_nodes: int
+    points_per_node: int
+    text_encoder: str

@@ -1,0 +1,40 @@
+"""Serving logic of the policy service: features + states + text -> action chunk."""
+
+from __future__ import annotations
+
+from cbfocus.policy.policy import PolicyInputError
+from services.common.model import load_policy
+from services.common.protocol import ServiceError, check_array
+from services.common.settings import StackSettings
+from services.policy.protocol import Metadata, PredictRequest, PredictResponse
+
+
+class PolicyServing:
+    def __init__(self, settings: StackSettings) -> None:
+        self.settings = settings
+        self.policy, self.fresh = load_policy(settings)
+        self.policy.text_encoder  # load the text encoder now, not on the first request
+
+    def metadata(self) -> Metadata:
+        c = self.policy.cfg
+        return Metadata(checkpoint_id=self.policy.checkpoint_id, fresh=self.fresh, preset=c.preset,
+                        backend=self.policy.backend.name, sampler=c.diffusion.sampler,
+                        steps=c.diffusion.num_inference_steps, state_dim=c.state_dim, action_dim=c.action_dim,
+                        graph_feature_dim=c.gat.out_dim, horizon=c.horizon, n_obs_steps=c.n_obs_steps,
+                        n_action_steps=c.n_action_steps, max_nodes=c.gat.max_nodes, points_per_node=c.points_per_node,
+                        text_encoder=c.text.encoder)
+
+    def predict(self, req: PredictRequest) -> PredictResponse:
+        c = self.policy.cfg
+        f = check_array(req.features, "features", dtypes=("float",), shape=(None, c.gat.out_dim), finite=True)
+        s = check_array(req.states, "states", dtypes=("float",), shape=(len(f), c.state_dim), finite=True)
+        if not 1 <= len(f) <= c.n_obs_steps:
+            raise ServiceError(422, f"history length must be 1..{c.n_obs_steps}, got {len(f)}", "features")
+        if req.steps is not None and req.steps > c.diffusion.num_train_timesteps:
+            raise ServiceError(422, f"steps must be at most {c.diffusion.num_train_timesteps}", "steps")
+        try:
+            chunk = self.policy.predict_from_features(f, s, req.text, req.sampler, req.steps, req.seed)
+        except PolicyInputError as exc:
+            raise ServiceError(422, str(exc), None) from None
+        return PredictResponse(actions=chunk.actions, executable=chunk.executable, sampler=chunk.sampler,
+                               steps=chunk.steps, checkpoint_id=self.policy.checkpoint_id, timing_ms=chunk.timings_ms)

@@ -1,0 +1,87 @@
+"""Relations from a VLM behind any OpenAI-compatible chat-completions endpoint.
+
+The frame goes as a PNG data URL with the object names; ``response_format`` demands a JSON
+schema whose relation field is limited to the vocabulary; the answer is parsed strictly
+(unknown names or relations are invalid). On a timeout, an HTTP error or an invalid answer
+the geometric backend answers instead, and the result says why.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+
+import cv2
+import httpx
+import numpy as np
+
+from cbfocus.graph.scene_graph import Edge
+from cbfocus.relations.base import RelationBackend, RelationQuery, RelationResult
+from cbfocus.relations.vocab import RELATIONS, Relation
+
+
+def relation_schema(names: list[str]) -> dict:
+    return {"name": "scene_relations", "strict": True, "schema": {
+        "type": "object", "additionalProperties": False, "required": ["relations"],
+        "properties": {"relations": {"type": "array", "items": {
+            "type": "object", "additionalProperties": False, "required": ["src", "relation", "dst"],
+            "properties": {"src": {"type": "string", "enum": names},
+                           "relation": {"type": "string", "enum": [r.value for r in RELATIONS]},
+                           "dst": {"type": "string", "enum": names}}}}}}}
+
+
+def parse_relations(content: str, names: list[str]) -> list[Edge]:
+    doc = json.loads(content)
+    if not isinstance(doc, dict) or not isinstance(doc.get("relations"), list) or set(doc) != {"relations"}:
+        raise ValueError("answer must be an object with exactly the key 'relations'")
+    edges = []
+    for r in doc["relations"]:
+        if not isinstance(r, dict) or set(r) != {"src", "relation", "dst"}:
+            raise ValueError(f"relation entry {r!r} must have exactly src, relation, dst")
+        if r["src"] not in names or r["dst"] not in names or r["src"] == r["dst"]:
+            raise ValueError(f"relation {r!r} names unknown objects")
+        if r["relation"] not in {x.value for x in RELATIONS}:
+            raise ValueError(f"relation {r['relation']!r} is not in the vocabulary")
+        edges.append(Edge(r["src"], r["dst"], Relation(r["relation"])))
+    return edges
+
+
+class VLMRelations:
+    name = "vlm"
+
+    def __init__(self, base_url: str, model: str, api_key: str | None, timeout_s: float,
+                 fallback: RelationBackend) -> None:
+        if not base_url or not model:
+            raise ValueError("the vlm relation backend needs CBF_VLM_BASE_URL and CBF_VLM_MODEL")
+        self.url = base_url.rstrip("/") + "/chat/completions"
+        self.model, self.fallback = model, fallback
+        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self.client = httpx.Client(timeout=timeout_s, headers=headers)
+
+    def _ask(self, query: RelationQuery) -> list[Edge]:
+        names = [o.name for o in query.objects] + ([query.gripper.name] if query.gripper else [])
+        content: list[dict] = [{"type": "text", "text": (
+            "Objects in the scene: " + ", ".join(names) + ". List every relation that holds, as directed "
+            "triples (src relation dst) with relations from: " + ", ".join(r.value for r in RELATIONS) + ".")}]
+        if query.rgb is not None:
+            ok, png = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(query.rgb), cv2.COLOR_RGB2BGR))
+            if ok:
+                content.append({"type": "image_url", "image_url": {
+                    "url": "data:image/png;base64," + base64.b64encode(png.tobytes()).decode()}})
+        body = {"model": self.model, "messages": [{"role": "user", "content": content}],
+                "response_format": {"type": "json_schema", "json_schema": relation_schema(names)}, "temperature": 0}
+        r = self.client.post(self.url, json=body)
+        r.raise_for_status()
+        return parse_relations(r.json()["choices"][0]["message"]["content"], names)
+
+    def infer(self, query: RelationQuery) -> RelationResult:
+        try:
+            return RelationResult(self._ask(query), self.name)
+        except httpx.TimeoutException:
+            reason = "vlm timed out"
+        except httpx.HTTPError as exc:
+            reason = f"vlm request failed: {exc}"
+        except (ValueError, KeyError, IndexError, TypeError) as exc:
+            reason = f"vlm answer invalid: {exc}"
+        res = self.fallback.infer(query)
+        return RelationResult(res.edges, self.fallback.name, fallback_reason=reason)
