@@ -1,0 +1,77 @@
+"""One full episode through /act on a synthetic scene, every stage exercised, over real
+uvicorn processes and a real redis-server; plus the other endpoints of every service."""
+
+import httpx
+import numpy as np
+
+from cbfocus import wire
+from cbfocus.scenes import bin_scene, default_cameras, observation
+
+MP = {"Content-Type": "application/msgpack", "Accept": "application/msgpack"}
+INSTRUCTION = "put the blue cube into the bin so that only the blue cube remains inside"
+
+
+def act(planner, eid, step, obs, **kw):
+    return planner.post("/act", content=wire.packb({"episode_id": eid, "step": step, "observation": obs, **kw}), headers=MP)
+
+
+def test_full_episode(planner, stack):
+    r = planner.post("/episodes", json={"instruction": INSTRUCTION})
+    assert r.status_code == 201
+    eid = r.json()["episode_id"]
+    assert [g["skill"] for g in r.json()["plan"]["sub_goals"]] == ["take_out_of_bin", "put_into_bin"]
+    scene, cams = bin_scene(), default_cameras(64)
+    seen, keys = [], []
+    for step in range(0, 200, 8):
+        if step == 16:
+            scene.move("red cube", [0.0, -0.2, -0.005])     # the red cube leaves the bin
+        if step == 40:
+            scene.move("blue cube", [-0.17, -0.12, 0.005])  # the blue cube lands in it
+        r = act(planner, eid, step, observation(scene, cams, 64), seed=step)
+        assert r.status_code == 200, r.text
+        d = wire.unpackb(r.content)
+        seen.append((d["sub_goal_index"], d["sub_goal_done"], d["episode_done"]))
+        if d["episode_done"]:
+            assert d["actions"].shape == (0, 8)
+            break
+        assert d["actions"].shape == (8, 8) and d["actions"].dtype == np.float32
+        assert {"perception", "relations", "graph", "policy", "completion"} <= set(d["timing_ms"])
+        keys.append(d["graph_key"])
+    assert seen[0] == (0, False, False)
+    assert (1, True, False) in seen and seen[-1] == (2, True, True)
+    status = planner.get(f"/episodes/{eid}").json()
+    assert status["score"] == 1.0 and status["episode_done"] and status["state_backend"] == "redis"
+    assert [r["success"] for r in status["results"]] == [True, True]
+    # the graph of a frame is stored and drawn; its feature is cached
+    g = httpx.get(stack.s.url("graph") + f"/graphs/{keys[-1]}").json()
+    assert [n["name"] for n in g["nodes"]] == ["gripper", "blue cube", "bin"]
+    png = httpx.get(stack.s.url("graph") + f"/graphs/{keys[-1]}.png")
+    assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
+    again = httpx.post(stack.s.url("graph") + "/encode", json={"key": keys[-1]})
+    assert again.status_code == 200 and again.json()["cached"] is True
+    metrics = httpx.get(stack.s.url("graph") + "/metrics").text
+    assert 'cbf_graph_cache_total{cache="feature",result="hit"}' in metrics
+    meta = httpx.get(stack.s.url("policy") + "/metadata").json()
+    assert meta["fresh"] is True and meta["preset"] == "tiny" and meta["n_action_steps"] == 8
+
+
+def test_json_and_msgpack_agree(planner):
+    eid = planner.post("/episodes", json={"instruction": INSTRUCTION}).json()["episode_id"]
+    obs = observation(bin_scene(), default_cameras(48), 48)
+    j = planner.post("/act", content=wire.dumps_json({"episode_id": eid, "step": 0, "observation": obs, "seed": 1}),
+                     headers={"Content-Type": "application/json"})
+    assert j.status_code == 200 and j.headers["content-type"].startswith("application/json")
+    a = wire.loads_json(j.content)["actions"]
+    m = act(planner, eid, 0, obs, seed=1)
+    np.testing.assert_allclose(wire.unpackb(m.content)["actions"], a, atol=1e-5)
+
+
+def test_health_ready_metrics_and_docs(stack):
+    for name in ("planner", "perception", "relations", "graph", "policy"):
+        base = stack.s.url(name)
+        assert httpx.get(base + "/healthz").json()["status"] == "alive"
+        assert httpx.get(base + "/readyz").json()["status"] == "ready"
+        m = httpx.get(base + "/metrics")
+        assert m.status_code == 200 and f"cbf_{name}_requests_total" in m.text
+        assert httpx.get(base + "/openapi.json").status_code == 200
+        assert "X-Request-ID" in httpx.get(base + "/healthz", headers={"X-Request-ID": "abc"}).headers

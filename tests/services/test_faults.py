@@ -1,0 +1,56 @@
+"""Faults: Redis dies mid-episode (the episode finishes, degraded); the graph service dies
+(/act answers 503 naming it; after a restart the episode goes on with no state lost)."""
+
+import httpx
+
+from cbfocus import wire
+from cbfocus.scenes import bin_scene, default_cameras, observation
+
+MP = {"Content-Type": "application/msgpack", "Accept": "application/msgpack"}
+INSTRUCTION = "put the blue cube into the bin so that only the blue cube remains inside"
+
+
+def act(planner, eid, step, scene):
+    return planner.post("/act", content=wire.packb({"episode_id": eid, "step": step,
+                                                    "observation": observation(scene, default_cameras(48), 48)}),
+                        headers=MP)
+
+
+def test_graph_service_killed_then_restarted(planner, stack):
+    eid = planner.post("/episodes", json={"instruction": INSTRUCTION}).json()["episode_id"]
+    scene = bin_scene()
+    assert act(planner, eid, 0, scene).status_code == 200
+    before = planner.get(f"/episodes/{eid}").json()
+    stack.stop("graph")
+    r = act(planner, eid, 8, scene)
+    assert r.status_code == 503
+    assert "graph service unavailable" in r.json()["error"]
+    assert planner.get("/readyz").status_code == 503
+    assert planner.get(f"/episodes/{eid}").json() == before  # nothing half-applied
+    stack.start_service("graph")
+    r = act(planner, eid, 8, scene)
+    assert r.status_code == 200 and wire.unpackb(r.content)["sub_goal_index"] == 0
+    assert planner.get(f"/episodes/{eid}").json()["last_step"] == 8
+
+
+def test_redis_killed_mid_episode(planner, stack):
+    eid = planner.post("/episodes", json={"instruction": INSTRUCTION}).json()["episode_id"]
+    scene = bin_scene()
+    assert act(planner, eid, 0, scene).status_code == 200
+    stack.stop("redis")
+    scene.move("red cube", [0.0, -0.2, -0.005])
+    r = act(planner, eid, 8, scene)
+    assert r.status_code == 200 and wire.unpackb(r.content)["sub_goal_index"] == 1
+    scene.move("blue cube", [-0.17, -0.12, 0.005])
+    d = wire.unpackb(act(planner, eid, 16, scene).content)
+    assert d["episode_done"]
+    status = planner.get(f"/episodes/{eid}").json()
+    assert status["score"] == 1.0 and status["state_backend"] == "memory"
+    for name in ("planner", "graph"):
+        ready = httpx.get(stack.s.url(name) + "/readyz")
+        assert ready.status_code == 200 and ready.json()["status"] == "degraded"
+        assert "status degraded" in httpx.get(stack.s.url(name) + "/metrics").text
+    assert 'cbf_graph_cache_total{cache="feature",result="bypass"}' in httpx.get(stack.s.url("graph") + "/metrics").text
+    # a new episode works without Redis too
+    eid2 = planner.post("/episodes", json={"instruction": INSTRUCTION}).json()["episode_id"]
+    assert act(planner, eid2, 0, bin_scene()).status_code == 200
