@@ -3,13 +3,14 @@ perception -> relations -> graph (store + GAT feature) -> completion -> policy."
 
 from __future__ import annotations
 
+import asyncio
 import time
 import uuid
 
 import numpy as np
 
 from cbfocus.graph.scene_graph import Edge, FrameMeta, Node, SceneGraph
-from cbfocus.planner.completion import CompletionContext, default_detector
+from cbfocus.planner.completion import CompletionChain, CompletionContext, StepBudget, default_detector
 from cbfocus.planner.decompose import DecompositionError, RuleBasedDecomposer
 from services.common.app import Metrics
 from services.common.protocol import ServiceError, check_array
@@ -22,14 +23,28 @@ from services.planner.protocol import (
 from services.planner.state import EpisodeState, EpisodeStore
 
 
+def make_backends(s: StackSettings):
+    """(decomposer, completion detector) from the settings."""
+    decomposer, detector = RuleBasedDecomposer(), default_detector()
+    if "llm" in (s.decomposer, s.completion):
+        from services.common.openai_compat import ChatJSON
+        from services.planner.llm import LLMCompletion, LLMDecomposer
+
+        chat = ChatJSON(s.llm_base_url or "", s.llm_model or "", s.llm_api_key, s.llm_timeout_s)
+        if s.decomposer == "llm":
+            decomposer = LLMDecomposer(chat)
+        if s.completion == "llm":
+            detector = CompletionChain([LLMCompletion(chat), StepBudget()])
+    return decomposer, detector
+
+
 class PlannerServing:
     def __init__(self, settings: StackSettings, metrics: Metrics) -> None:
         self.settings, self.metrics = settings, metrics
         self.redis = RedisStore(settings.redis())
         self.episodes = EpisodeStore(self.redis, settings.episode_ttl_s)
         self.down = Downstream(settings)
-        self.decomposer = RuleBasedDecomposer()
-        self.detector = default_detector()
+        self.decomposer, self.detector = make_backends(settings)
         self.meta: dict | None = None
 
     async def policy_meta(self, rid: str | None = None) -> dict:
@@ -40,7 +55,7 @@ class PlannerServing:
     # ---- episodes -----------------------------------------------------------------------
     async def create_episode(self, req: EpisodeRequest) -> EpisodeResponse:
         try:
-            plan = self.decomposer.decompose(req.instruction, req.scene_objects)
+            plan = await asyncio.to_thread(self.decomposer.decompose, req.instruction, req.scene_objects)
         except DecompositionError as exc:
             raise ServiceError(422, str(exc), "instruction") from None
         eid = req.episode_id or uuid.uuid4().hex[:12]
@@ -108,7 +123,8 @@ class PlannerServing:
                     continue
             start = SceneGraph.from_dict(st.start_graph)
             with self.metrics.time_stage("completion", timings):
-                verdict = self.detector.check(CompletionContext(sg, graph, start, req.step - (st.start_step or 0)))
+                ctx = CompletionContext(sg, graph, start, req.step - (st.start_step or 0), rgb=req.observation.frames[0].rgb)
+                verdict = await asyncio.to_thread(self.detector.check, ctx)
             if verdict.done:
                 self._finish(st, req.step, verdict.success, f"{verdict.detector}: {verdict.reason}")
                 sub_goal_done, completion = True, st.results[-1].reason

@@ -9,29 +9,26 @@ the geometric backend answers instead, and the result says why.
 from __future__ import annotations
 
 import base64
-import json
 
 import cv2
-import httpx
 import numpy as np
 
 from cbfocus.graph.scene_graph import Edge
 from cbfocus.relations.base import RelationBackend, RelationQuery, RelationResult
 from cbfocus.relations.vocab import RELATIONS, Relation
+from services.common.openai_compat import ChatJSON, LLMError
 
 
 def relation_schema(names: list[str]) -> dict:
-    return {"name": "scene_relations", "strict": True, "schema": {
-        "type": "object", "additionalProperties": False, "required": ["relations"],
-        "properties": {"relations": {"type": "array", "items": {
-            "type": "object", "additionalProperties": False, "required": ["src", "relation", "dst"],
-            "properties": {"src": {"type": "string", "enum": names},
-                           "relation": {"type": "string", "enum": [r.value for r in RELATIONS]},
-                           "dst": {"type": "string", "enum": names}}}}}}}
+    return {"type": "object", "additionalProperties": False, "required": ["relations"],
+            "properties": {"relations": {"type": "array", "items": {
+                "type": "object", "additionalProperties": False, "required": ["src", "relation", "dst"],
+                "properties": {"src": {"type": "string", "enum": names},
+                               "relation": {"type": "string", "enum": [r.value for r in RELATIONS]},
+                               "dst": {"type": "string", "enum": names}}}}}}
 
 
-def parse_relations(content: str, names: list[str]) -> list[Edge]:
-    doc = json.loads(content)
+def parse_relations(doc, names: list[str]) -> list[Edge]:
     if not isinstance(doc, dict) or not isinstance(doc.get("relations"), list) or set(doc) != {"relations"}:
         raise ValueError("answer must be an object with exactly the key 'relations'")
     edges = []
@@ -53,10 +50,8 @@ class VLMRelations:
                  fallback: RelationBackend) -> None:
         if not base_url or not model:
             raise ValueError("the vlm relation backend needs CBF_VLM_BASE_URL and CBF_VLM_MODEL")
-        self.url = base_url.rstrip("/") + "/chat/completions"
-        self.model, self.fallback = model, fallback
-        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
-        self.client = httpx.Client(timeout=timeout_s, headers=headers)
+        self.chat = ChatJSON(base_url, model, api_key, timeout_s)
+        self.fallback = fallback
 
     def _ask(self, query: RelationQuery) -> list[Edge]:
         names = [o.name for o in query.objects] + ([query.gripper.name] if query.gripper else [])
@@ -68,20 +63,14 @@ class VLMRelations:
             if ok:
                 content.append({"type": "image_url", "image_url": {
                     "url": "data:image/png;base64," + base64.b64encode(png.tobytes()).decode()}})
-        body = {"model": self.model, "messages": [{"role": "user", "content": content}],
-                "response_format": {"type": "json_schema", "json_schema": relation_schema(names)}, "temperature": 0}
-        r = self.client.post(self.url, json=body)
-        r.raise_for_status()
-        return parse_relations(r.json()["choices"][0]["message"]["content"], names)
+        return parse_relations(self.chat.ask(content, "scene_relations", relation_schema(names)), names)
 
     def infer(self, query: RelationQuery) -> RelationResult:
         try:
             return RelationResult(self._ask(query), self.name)
-        except httpx.TimeoutException:
-            reason = "vlm timed out"
-        except httpx.HTTPError as exc:
-            reason = f"vlm request failed: {exc}"
-        except (ValueError, KeyError, IndexError, TypeError) as exc:
+        except LLMError as exc:
+            reason = f"vlm {exc}"
+        except ValueError as exc:
             reason = f"vlm answer invalid: {exc}"
         res = self.fallback.infer(query)
         return RelationResult(res.edges, self.fallback.name, fallback_reason=reason)

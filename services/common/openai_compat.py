@@ -1,0 +1,39 @@
+"""A minimal client for OpenAI-compatible chat completions with JSON-schema output."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import httpx
+
+
+class LLMError(RuntimeError):
+    """Timeout, HTTP failure or an answer that is not the demanded JSON."""
+
+
+class ChatJSON:
+    def __init__(self, base_url: str, model: str, api_key: str | None, timeout_s: float) -> None:
+        if not base_url or not model:
+            raise ValueError("an OpenAI-compatible backend needs a base URL and a model name")
+        self.url = base_url.rstrip("/") + "/chat/completions"
+        self.model = model
+        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self.client = httpx.Client(timeout=timeout_s, headers=headers)
+
+    def ask(self, content: list[dict] | str, schema_name: str, schema: dict) -> Any:
+        body = {"model": self.model, "temperature": 0,
+                "messages": [{"role": "user", "content": content}],
+                "response_format": {"type": "json_schema",
+                                    "json_schema": {"name": schema_name, "strict": True, "schema": schema}}}
+        try:
+            r = self.client.post(self.url, json=body)
+            r.raise_for_status()
+            text = r.json()["choices"][0]["message"]["content"]
+            return json.loads(text)
+        except httpx.TimeoutException:
+            raise LLMError("timed out") from None
+        except httpx.HTTPError as exc:
+            raise LLMError(f"request failed: {exc}") from None
+        except (ValueError, KeyError, IndexError, TypeError) as exc:
+            raise LLMError(f"answer is not valid JSON: {exc}") from None
