@@ -17,7 +17,7 @@ from cbfocus.relations.geometric import GeometricRelations
 from services.common.openai_compat import ChatJSON
 from services.planner.llm import LLMCompletion, LLMDecomposer
 from services.relations.vlm import VLMRelations
-from tests.services.conftest import free_ports
+from tests.stack import free_ports
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,48 @@
+"""A real stack for the service tests: redis-server and every service as uvicorn processes
+on free loopback ports (services.launch.Stack, as `make up` runs it)."""
+
+import os
+import socket
+
+import httpx
+import pytest
+
+from services.common.settings import StackSettings
+from services.launch import Stack
+
+PORT_VARS = ("CBF_PLANNER_PORT", "CBF_PERCEPTION_PORT", "CBF_RELATIONS_PORT", "CBF_GRAPH_PORT",
+             "CBF_POLICY_PORT", "CBF_REDIS_PORT")
+
+
+def free_ports(n):
+    socks = [socket.socket() for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    saved = dict(os.environ)
+    log = open(tmp_path_factory.mktemp("stack") / "stack.log", "w")
+    os.environ.update(dict(zip(PORT_VARS, map(str, free_ports(len(PORT_VARS))))))
+    os.environ.update({"CBF_MAX_BODY_MB": "4", "CBF_POLICY_PRESET": "tiny", "CBF_POINTS_PER_NODE": "32",
+                       "CBF_TORCH_THREADS": "1", "HF_HUB_OFFLINE": "1"})
+    st = Stack(StackSettings(), log=log)
+    try:
+        st.start()
+        yield st
+    finally:
+        st.stop()
+        log.close()
+        os.environ.clear()
+        os.environ.update(saved)
+
+
+@pytest.fixture(scope="module")
+def planner(stack):
+    with httpx.Client(base_url=stack.s.url("planner"), timeout=60) as c:
+        yield c
