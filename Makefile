@@ -4,7 +4,7 @@ export OMP_NUM_THREADS ?= 2
 export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 
-.PHONY: venv demo test bench
+.PHONY: venv demo test bench up
 
 venv:
 	scripts/setup.sh $(VENV)
@@ -16,6 +16,10 @@ demo: venv
 ## install + tests
 test: venv
 	$(PY) -m pytest -q
+
+## the whole stack on loopback, in the foreground (Ctrl-C stops it)
+up: venv
+	$(PY) -m services.launch
 
 bench: venv
 	$(PY) bench/policy_latency.py

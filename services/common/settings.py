@@ -51,6 +51,7 @@ class StackSettings(BaseSettings):
 
     checkpoint: str | None = None          # policy checkpoint folder
     policy_backend: Literal["torch", "onnx"] = "onnx"
+    device: str = "cpu"                    # torch backend device ("cuda" in the GPU override)
     policy_preset: Literal["paper", "cpu", "tiny"] = "cpu"  # for a fresh, untrained policy
 
     decomposer: Literal["rule", "llm"] = "rule"

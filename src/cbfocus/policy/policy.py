@@ -85,7 +85,7 @@ class FocusPolicy:
 
     @classmethod
     def fresh(cls, preset_name: str = "cpu", backend: str = "torch", seed: int = 0, work_dir: str | None = None,
-              text_encoder: TextEncoder | None = None) -> "FocusPolicy":
+              text_encoder: TextEncoder | None = None, device: str = "cpu") -> "FocusPolicy":
         """An untrained policy with seeded weights: every process that asks for the same preset
         and seed gets the same weights (so separate graph and policy services agree)."""
         import tempfile
@@ -104,7 +104,7 @@ class FocusPolicy:
             d = export_onnx(net, cfg, work_dir or tempfile.mkdtemp(prefix="cbfocus-fresh-"))
             be = OnnxBackend(d)
         else:
-            be = TorchBackend(net)
+            be = TorchBackend(net, device)
         return cls(cfg, norm, be, text_encoder, cid)
 
     # ---- graph features (the graph service caches these per frame) ---------------------

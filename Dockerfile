@@ -1,0 +1,25 @@
+# One image for every service; the services differ only in their command.
+# The install is scripts/setup.sh, the same one `make demo` / `make test` run.
+FROM python:3.11-slim-bookworm
+
+ENV PYTHONUNBUFFERED=1 \
+    HF_HUB_OFFLINE=1 \
+    TRANSFORMERS_OFFLINE=1 \
+    MS_SKIP_ASSET_DOWNLOAD_PROMPT=1 \
+    VENV=/opt/venv \
+    PATH=/opt/venv/bin:$PATH
+
+RUN apt-get update && apt-get install -y --no-install-recommends build-essential libgl1 libglib2.0-0 \
+    && rm -rf /var/lib/apt/lists/*
+
+WORKDIR /app
+COPY pyproject.toml README.md LICENSE ./
+COPY scripts scripts
+COPY src src
+COPY services services
+COPY clients clients
+RUN PYTHON=python3 scripts/setup.sh /opt/venv
+
+EXPOSE 8000 8001 8002 8003 8004
+# Overridden per service in docker-compose.yml: python -m services.<name>
+CMD ["python", "-m", "services.planner"]

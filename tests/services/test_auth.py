@@ -1,0 +1,29 @@
+"""Optional bearer-token auth: on when CBF_AUTH_TOKEN is set, health endpoints stay open."""
+
+import httpx
+import numpy as np
+
+from cbfocus import wire
+from services.common.settings import StackSettings
+from services.launch import Stack
+from tests.stack import free_ports
+
+
+def test_bearer_token(tmp_path, monkeypatch):
+    monkeypatch.setenv("CBF_RELATIONS_PORT", str(free_ports(1)[0]))
+    monkeypatch.setenv("CBF_AUTH_TOKEN", "s3cret")
+    st = Stack(StackSettings(), with_redis=False, log=open(tmp_path / "log", "w"))
+    st.start_service("relations")
+    try:
+        url = st.s.url("relations")
+        body = wire.dumps_json({"objects": [{"name": "cube", "points": np.zeros((4, 3), np.float32)}]})
+        h = {"Content-Type": "application/json"}
+        r = httpx.post(url + "/relations", content=body, headers=h)
+        assert r.status_code == 401 and r.json()["field"] == "Authorization"
+        r = httpx.post(url + "/relations", content=body, headers={**h, "Authorization": "Bearer wrong"})
+        assert r.status_code == 401
+        r = httpx.post(url + "/relations", content=body, headers={**h, "Authorization": "Bearer s3cret"})
+        assert r.status_code == 200 and r.json()["backend"] == "geometric"
+        assert httpx.get(url + "/healthz").status_code == 200 and httpx.get(url + "/readyz").status_code == 200
+    finally:
+        st.stop()
