@@ -54,6 +54,7 @@ class StackSettings(BaseSettings):
     device: str = "cpu"                    # torch backend device ("cuda" in the GPU override)
     policy_preset: Literal["paper", "cpu", "tiny"] = "cpu"  # for a fresh, untrained policy
 
+    planner_mode: Literal["http", "embedded"] = "http"  # embedded: every stage in the planner process
     decomposer: Literal["rule", "llm"] = "rule"
     completion: Literal["geometric", "llm"] = "geometric"
     llm_base_url: str | None = None

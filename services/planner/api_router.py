@@ -35,6 +35,9 @@ def make_app(settings: StackSettings):
         redis_ok = await serving.redis.ping()
         deps = {}
         for s in ("perception", "relations", "graph", "policy"):
+            if serving.down.urls[s] == "embedded":
+                deps[s] = "ready"
+                continue
             try:
                 r = await serving.down.client.get(serving.down.urls[s] + "/readyz", timeout=1.0)
                 deps[s] = "ready" if r.status_code == 200 else f"status {r.status_code}"

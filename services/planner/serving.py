@@ -43,7 +43,11 @@ class PlannerServing:
         self.settings, self.metrics = settings, metrics
         self.redis = RedisStore(settings.redis())
         self.episodes = EpisodeStore(self.redis, settings.episode_ttl_s)
-        self.down = Downstream(settings)
+        if settings.planner_mode == "embedded":
+            from services.planner.embedded import EmbeddedDownstream
+            self.down = EmbeddedDownstream(settings, metrics)
+        else:
+            self.down = Downstream(settings)
         self.decomposer, self.detector = make_backends(settings)
         self.meta: dict | None = None
 

@@ -10,9 +10,9 @@ from services.policy.protocol import Metadata, PredictRequest, PredictResponse
 
 
 class PolicyServing:
-    def __init__(self, settings: StackSettings) -> None:
+    def __init__(self, settings: StackSettings, policy=None) -> None:
         self.settings = settings
-        self.policy, self.fresh = load_policy(settings)
+        self.policy, self.fresh = policy or load_policy(settings)
         self.policy.text_encoder  # load the text encoder now, not on the first request
 
     def metadata(self) -> Metadata:
