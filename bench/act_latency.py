@@ -1,0 +1,133 @@
+"""Latency of ``POST /act`` over loopback, on a real stack (redis-server + uvicorn processes).
+
+Rows, all from this one run:
+* the HTTP stack (five services) and the embedded planner (every stage in its process);
+* msgpack vs JSON bodies;
+* warm graph cache (the same frame again: its GAT feature is a cache hit) vs cold (the scene
+  moves a little each request);
+* 1, 4 and 16 concurrent episodes (threads, one client each).
+
+Defaults of the stack: oracle segmentation, geometric relations, ``cpu`` preset, ONNX
+Runtime. Per-stage medians come from the planner's ``timing_ms``. Writes
+``bench/results/act_latency.md``; the last line is
+``act_p50_ms: <p50> act_p99_ms: <p99>`` for 1 episode, warm cache, msgpack, embedded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from cbfocus import wire
+from cbfocus.scenes import bin_scene, default_cameras, observation
+from services.common.settings import StackSettings
+from services.launch import Stack
+
+INSTRUCTION = "put the blue cube into the bin so that only the blue cube remains inside"
+MP = {"Content-Type": "application/msgpack", "Accept": "application/msgpack"}
+JS = {"Content-Type": "application/json", "Accept": "application/json"}
+STAGES = ("perception", "relations", "graph", "completion", "policy", "state")
+
+
+def pct(xs, q):
+    return float(np.percentile(np.asarray(xs), q)) if xs else float("nan")
+
+
+def run_episode(url: str, n: int, fmt: str, warm: bool, size: int, out: list, stages: list) -> None:
+    c = httpx.Client(base_url=url, timeout=120)
+    eid = c.post("/episodes", json={"instruction": INSTRUCTION}).json()["episode_id"]
+    scene, cams = bin_scene(), default_cameras(size)
+    obs = observation(scene, cams, size)
+    enc, dec, hdr = (wire.packb, wire.unpackb, MP) if fmt == "msgpack" else (wire.dumps_json, wire.loads_json, JS)
+    for i in range(n + 2):
+        if not warm:
+            scene.move("blue cube", [0.0005, 0.0, 0.0])
+            obs = observation(scene, cams, size)
+        body = enc({"episode_id": eid, "step": i, "observation": obs, "seed": 0})
+        t = time.perf_counter()
+        r = c.post("/act", content=body, headers=hdr)
+        dt = (time.perf_counter() - t) * 1e3
+        if r.status_code != 200:
+            raise RuntimeError(r.text)
+        d = dec(r.content)
+        if i >= 2:  # the first two: cold caches, connection set-up
+            out.append(dt)
+            stages.append(d["timing_ms"])
+    c.close()
+
+
+def measure(url, episodes, n, fmt, warm, size):
+    out, stages, threads = [], [], []
+    for _ in range(episodes):
+        th = threading.Thread(target=run_episode, args=(url, n, fmt, warm, size, out, stages))
+        threads.append(th)
+        th.start()
+    for th in threads:
+        th.join()
+    per_stage = {s: statistics.median([t.get(s, 0.0) for t in stages]) for s in STAGES}
+    return pct(out, 50), pct(out, 99), per_stage
+
+
+def start(mode: str, log) -> Stack:
+    from tests.stack import PORT_VARS, free_ports  # noqa: F401 - ports helper shared with the tests
+    os.environ.update(dict(zip(PORT_VARS, map(str, free_ports(len(PORT_VARS))))))
+    os.environ["CBF_PLANNER_MODE"] = mode
+    st = Stack(StackSettings(), log=log)
+    if mode == "embedded":
+        st.start_redis()
+        st.start_service("planner")
+    else:
+        st.start()
+    return st
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--requests", type=int, default=40, help="requests per episode")
+    ap.add_argument("--size", type=int, default=128, help="camera image side (one RGB-D frame per camera)")
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "act_latency.md"))
+    args = ap.parse_args(argv)
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    log = open(Path(tempfile.mkdtemp()) / "stack.log", "w")
+    rows = []
+    for mode in ("http", "embedded"):
+        st = start(mode, log)
+        url = st.s.url("planner")
+        try:
+            configs = [("msgpack", True, 1), ("json", True, 1), ("msgpack", False, 1), ("msgpack", True, 4),
+                       ("msgpack", True, 16)]
+            for fmt, warm, eps in configs:
+                n = max(8, args.requests // max(1, eps // 4))
+                p50, p99, stages = measure(url, eps, n, fmt, warm, args.size)
+                rows.append((mode, fmt, "warm" if warm else "cold", eps, p50, p99, stages))
+                print(f"  {mode:8s} {fmt:7s} {'warm' if warm else 'cold'} x{eps:<2d} p50 {p50:7.1f} ms  p99 {p99:7.1f} ms",
+                      file=sys.stderr, flush=True)
+        finally:
+            st.stop()
+    ref = rows[0][4]
+    head = ["| planner | body | graph cache | episodes | p50 ms | p99 ms | p50 vs http/msgpack/warm/1 | "
+            + " | ".join(f"{s} ms" for s in STAGES) + " |", "|" + "---|" * (7 + len(STAGES))]
+    lines = [f"| {m} | {f} | {w} | {e} | {p50:.1f} | {p99:.1f} | {p50 / ref:.2f}x | "
+             + " | ".join(f"{st[s]:.1f}" for s in STAGES) + " |" for m, f, w, e, p50, p99, st in rows]
+    header = (f"`POST /act` over loopback, {args.size}x{args.size} RGB-D from 2 cameras, {os.cpu_count()} CPUs, "
+              f"{args.requests} requests per single episode; per-stage columns are medians of the planner's timings.\n\n")
+    table = header + "\n".join(head + lines) + "\n"
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(table)
+    print(table)
+    best = next(r for r in rows if r[:4] == ("embedded", "msgpack", "warm", 1))
+    print(f"act_p50_ms: {best[4]:.1f} act_p99_ms: {best[5]:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
