@@ -23,3 +23,4 @@ up: venv
 
 bench: venv
 	$(PY) bench/policy_latency.py
+	$(PY) bench/act_latency.py
