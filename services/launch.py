@@ -96,7 +96,11 @@ class Stack:
         print("\nCompose by Focus is up:")
         for name in ORDER:
             print(f"  {name:<11} {self.s.url(name)}   (docs: {self.s.url(name)}/docs)")
-        print(f"  {'redis':<11} {self.s.redis()}\nPress Ctrl-C to stop.\n", flush=True)
+        print(f"  {'redis':<11} {self.s.redis()}", flush=True)
+        if not self.s.checkpoint:
+            print("\n  !! No CBF_CHECKPOINT configured and no trained checkpoint ships yet: the graph and policy"
+                  f"\n  !! services run a freshly initialised, UNTRAINED {self.s.policy_preset!r} policy. Actions are meaningless.")
+        print("Press Ctrl-C to stop.\n", flush=True)
 
     def stop(self, name: str | None = None) -> None:
         names = [name] if name else list(reversed(list(self.procs)))

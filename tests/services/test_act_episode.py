@@ -75,3 +75,35 @@ def test_health_ready_metrics_and_docs(stack):
         assert m.status_code == 200 and f"cbf_{name}_requests_total" in m.text
         assert httpx.get(base + "/openapi.json").status_code == 200
         assert "X-Request-ID" in httpx.get(base + "/healthz", headers={"X-Request-ID": "abc"}).headers
+
+
+def test_inference_off_the_event_loop_and_bounded(stack):
+    """Health checks answer while chunks are denoised; beyond workers + queue: 503 busy."""
+    import threading
+    import time
+
+    meta = httpx.get(stack.s.url("policy") + "/metadata").json()
+    body = wire.packb({"features": np.zeros((2, meta["graph_feature_dim"]), np.float32),
+                       "states": np.zeros((2, meta["state_dim"]), np.float32), "text": "stack the cube",
+                       "sampler": "ddpm", "steps": 100})
+    codes, t_end = [], []
+
+    def slow():
+        r = httpx.post(stack.s.url("policy") + "/predict", content=body, headers=MP, timeout=120)
+        codes.append(r.status_code)
+        t_end.append(time.perf_counter())
+
+    threads = [threading.Thread(target=slow) for _ in range(24)]
+    for t in threads:
+        t.start()
+    time.sleep(0.05)
+    t0 = time.perf_counter()
+    h = httpx.get(stack.s.url("policy") + "/healthz", timeout=10)
+    t_health = time.perf_counter()
+    for t in threads:
+        t.join()
+    assert h.status_code == 200
+    assert t_health < max(t_end)             # answered while chunks were still being denoised
+    assert t_health - t0 < 0.5
+    assert 200 in codes and 503 in codes     # 1 worker + 8 queued; the rest are told to retry
+    assert set(codes) <= {200, 503}
