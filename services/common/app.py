@@ -18,7 +18,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from services.common.protocol import ServiceError
+from services.common.protocol import ServiceError, body_schema, encode, parse, read_body
 from services.common.settings import StackSettings
 
 log = logging.getLogger("cbfocus.services")
@@ -64,6 +64,22 @@ class InferenceExecutor:
             return await asyncio.get_running_loop().run_in_executor(self.pool, partial(fn, *args, **kwargs))
         finally:
             self.inflight -= 1
+
+
+def add_model_route(router: APIRouter, path: str, model, handler: Callable[[Any], Any], *, settings: StackSettings,
+                    metrics: Metrics, executor: InferenceExecutor, stage: str, tags: list[str]) -> None:
+    """POST ``path``: decode the body (JSON or msgpack), validate it as ``model``, run
+    ``handler`` in the bounded executor, time it as ``stage``, encode as the client accepts."""
+
+    @router.post(path, openapi_extra=body_schema(model), tags=tags, name=stage)
+    async def route(request: Request):
+        req = parse(model, await read_body(request, settings.max_body_bytes, settings.max_array_elements))
+        timings: dict[str, float] = {}
+        with metrics.time_stage(stage, timings):
+            resp = await executor.run(handler, req)
+        if hasattr(resp, "timing_ms"):
+            resp.timing_ms = {**resp.timing_ms, **timings}
+        return encode(resp, request)
 
 
 def _error(status: int, message: str, field: str | None, request: Request) -> JSONResponse:

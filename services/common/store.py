@@ -32,36 +32,26 @@ class RedisStore:
     def _ok(self) -> None:
         self.last_error = None
 
-    async def get(self, key: str) -> bytes | None:
-        if self._skip():
-            return None
+    async def _guard(self, op, default, skip: bool = True):
+        """Run a Redis call; on failure mark the store down and return ``default``."""
+        if skip and self._skip():
+            return default
         try:
-            v = await self.client.get(key)
+            v = await op()
             self._ok()
             return v
         except (RedisError, OSError) as exc:
             self._fail(exc)
-            return None
+            return default
+
+    async def get(self, key: str) -> bytes | None:
+        return await self._guard(lambda: self.client.get(key), None)
 
     async def set(self, key: str, value: bytes, ttl_s: int) -> bool:
-        if self._skip():
-            return False
-        try:
-            await self.client.set(key, value, ex=ttl_s)
-            self._ok()
-            return True
-        except (RedisError, OSError) as exc:
-            self._fail(exc)
-            return False
+        return bool(await self._guard(lambda: self.client.set(key, value, ex=ttl_s), False))
 
     async def ping(self) -> bool:
-        try:
-            await self.client.ping()
-            self._ok()
-            return True
-        except (RedisError, OSError) as exc:
-            self._fail(exc)
-            return False
+        return bool(await self._guard(self.client.ping, False, skip=False))
 
     async def close(self) -> None:
         try:

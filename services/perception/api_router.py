@@ -1,9 +1,8 @@
 from __future__ import annotations
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter
 
-from services.common.app import InferenceExecutor, Metrics, create_app
-from services.common.protocol import body_schema, encode, parse, read_body
+from services.common.app import InferenceExecutor, Metrics, add_model_route, create_app
 from services.common.settings import StackSettings
 from services.perception.protocol import SegmentRequest
 from services.perception.serving import PerceptionServing
@@ -15,14 +14,8 @@ def make_app(settings: StackSettings):
     executor = InferenceExecutor(settings.inference_workers, settings.inference_queue)
     router = APIRouter()
 
-    @router.post("/segment", openapi_extra=body_schema(SegmentRequest), tags=["perception"])
-    async def segment(request: Request):
-        req = parse(SegmentRequest, await read_body(request, settings.max_body_bytes, settings.max_array_elements))
-        timings: dict[str, float] = {}
-        with metrics.time_stage("segment", timings):
-            resp = await executor.run(serving.segment, req)
-        resp.timing_ms = timings
-        return encode(resp, request)
+    add_model_route(router, "/segment", SegmentRequest, serving.segment, settings=settings,
+                    metrics=metrics, executor=executor, stage="segment", tags=["perception"])
 
     async def ready():
         return True, {"segmenter": settings.segmenter}

@@ -1,9 +1,8 @@
 from __future__ import annotations
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter
 
-from services.common.app import InferenceExecutor, Metrics, create_app
-from services.common.protocol import body_schema, encode, parse, read_body
+from services.common.app import InferenceExecutor, Metrics, add_model_route, create_app
 from services.common.settings import StackSettings
 from services.policy.protocol import Metadata, PredictRequest
 from services.policy.serving import PolicyServing
@@ -15,12 +14,8 @@ def make_app(settings: StackSettings):
     executor = InferenceExecutor(settings.inference_workers, settings.inference_queue)
     router = APIRouter()
 
-    @router.post("/predict", openapi_extra=body_schema(PredictRequest), tags=["policy"])
-    async def predict(request: Request):
-        req = parse(PredictRequest, await read_body(request, settings.max_body_bytes, settings.max_array_elements))
-        with metrics.time_stage("predict"):
-            resp = await executor.run(serving.predict, req)
-        return encode(resp, request)
+    add_model_route(router, "/predict", PredictRequest, serving.predict, settings=settings, metrics=metrics,
+                    executor=executor, stage="predict", tags=["policy"])
 
     @router.get("/metadata", response_model=Metadata, tags=["policy"])
     async def metadata():
