@@ -146,16 +146,16 @@ def create_app(service: str, settings: StackSettings, router: APIRouter,
         return _error(exc.status_code, str(exc.detail), None, request)
 
     @app.get("/healthz", tags=["health"])
-    async def healthz():
-        return {"status": "alive", "service": service}
+    async def healthz(request: Request):
+        return encode({"status": "alive", "service": service}, request)
 
     @app.get("/readyz", tags=["health"])
-    async def readyz():
+    async def readyz(request: Request):
         ok, detail = await ready()
         degraded = bool(detail.get("degraded"))
         metrics.degraded.set(1 if degraded else 0)
         status = "degraded" if ok and degraded else ("ready" if ok else "not ready")
-        return JSONResponse({"status": status, "service": service, **detail}, status_code=200 if ok else 503)
+        return encode({"status": status, "service": service, **detail}, request, status=200 if ok else 503)
 
     @app.get("/metrics", tags=["health"])
     async def metrics_endpoint():

@@ -23,8 +23,8 @@ def make_app(settings: StackSettings):
         return encode(resp, request, status=201)
 
     @router.get("/episodes/{episode_id}", response_model=EpisodeStatus, tags=["planner"])
-    async def status(episode_id: str):
-        return await serving.status(episode_id)
+    async def status(episode_id: str, request: Request):
+        return encode(await serving.status(episode_id), request)
 
     @router.post("/act", openapi_extra=body_schema(ActRequest), tags=["planner"])
     async def act(request: Request):

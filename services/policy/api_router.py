@@ -1,8 +1,9 @@
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 
 from services.common.app import InferenceExecutor, Metrics, add_model_route, create_app
+from services.common.protocol import encode
 from services.common.settings import StackSettings
 from services.policy.protocol import Metadata, PredictRequest
 from services.policy.serving import PolicyServing
@@ -18,8 +19,8 @@ def make_app(settings: StackSettings):
                     executor=executor, stage="predict", tags=["policy"])
 
     @router.get("/metadata", response_model=Metadata, tags=["policy"])
-    async def metadata():
-        return serving.metadata()
+    async def metadata(request: Request):
+        return encode(serving.metadata(), request)
 
     async def ready():
         return True, {"checkpoint_id": serving.policy.checkpoint_id, "fresh": serving.fresh}
