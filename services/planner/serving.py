@@ -83,14 +83,16 @@ class PlannerServing:
                              state_backend="memory" if self.redis.degraded else "redis")
 
     # ---- act ----------------------------------------------------------------------------
-    async def _observe(self, st: EpisodeState, req: ActRequest, rid: str, timings: dict) -> tuple[SceneGraph, list]:
+    async def _observe(self, st: EpisodeState, req: ActRequest, rid: str, timings: dict,
+                       extra: list[str] = ()) -> SceneGraph:
+        """The graph of the sub-goal's objects (plus ``extra`` objects, as obstacles)."""
         sg = st.plan.sub_goals[st.index]
         obs = req.observation
         frames = [f.model_dump(exclude_none=True) for f in obs.frames]
+        objects = [o.model_dump(mode="json") for o in sg.objects] + [{"name": n, "role": "obstacle"} for n in extra]
         with self.metrics.time_stage("perception", timings):
             seg = await self.down.call("perception", "POST", "/segment", {
-                "frames": frames, "objects": [o.model_dump(mode="json") for o in sg.objects],
-                "gripper": obs.gripper.model_dump(exclude_none=True)}, rid)
+                "frames": frames, "objects": objects, "gripper": obs.gripper.model_dump(exclude_none=True)}, rid)
         pose = obs.gripper.tcp_pose
         pos = obs.gripper.position or (np.asarray(pose)[:3, 3].tolist() if pose is not None else None)
         objects = [{"name": n["name"], "points": n["points"]} for n in seg["nodes"] if n["role"] != "gripper"]
@@ -101,8 +103,20 @@ class PlannerServing:
                                                      "closing": obs.gripper.closing}}, rid)
         nodes = [Node(n["name"], n["role"], n["points"], n["mask_area"]) for n in seg["nodes"]]
         edges = [Edge(e["src"], e["dst"], e["relation"]) for e in rel["edges"]]
-        graph = SceneGraph(nodes, edges, FrameMeta(st.episode_id, req.step, sg.text), obs.robot_state)
-        return graph, frames
+        return SceneGraph(nodes, edges, FrameMeta(st.episode_id, req.step, sg.text), obs.robot_state)
+
+    async def _precondition_holds(self, st: EpisodeState, req: ActRequest, rid: str, timings: dict,
+                                  graph: SceneGraph) -> bool:
+        """Preconditions may name objects outside the focus ("no other cube on it"): look at them too."""
+        pre = st.plan.sub_goals[st.index].precondition
+        extra = sorted(pre.nodes() - set(graph.names))
+        if extra:
+            try:
+                graph = await self._observe(st, req, rid, timings, extra)
+            except ServiceError as exc:
+                if exc.status != 422:  # an object of the precondition is not in the scene: it cannot be on top
+                    raise
+        return pre.holds(graph, None)
 
     async def act(self, req: ActRequest, rid: str) -> ActResponse:
         t0 = time.perf_counter()
@@ -118,10 +132,10 @@ class PlannerServing:
         sub_goal_done, completion = False, None
         while not st.done:
             sg = st.plan.sub_goals[st.index]
-            graph, _ = await self._observe(st, req, rid, timings)
+            graph = await self._observe(st, req, rid, timings)
             if st.start_graph is None:
                 st.start_graph, st.start_step, st.history = graph.to_dict(), req.step, []
-                if sg.precondition is not None and not sg.precondition.holds(graph, None):
+                if sg.precondition is not None and not await self._precondition_holds(st, req, rid, timings, graph):
                     self._finish(st, req.step, False, "skipped: precondition does not hold")
                     sub_goal_done, completion = True, st.results[-1].reason
                     continue

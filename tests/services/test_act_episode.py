@@ -107,3 +107,27 @@ def test_inference_off_the_event_loop_and_bounded(stack):
     assert t_health - t0 < 0.5
     assert 200 in codes and 503 in codes     # 1 worker + 8 queued; the rest are told to retry
     assert set(codes) <= {200, 503}
+
+
+def test_precondition_looks_beyond_the_focus(planner):
+    """'stack the purple cube ... if there is no other cube on it': the green cube is not a
+    focused object of that sub-goal, yet lying on the red cube it makes the planner skip it."""
+    from cbfocus.scenes import BoxScene
+
+    text = ("move the red cube to the center while avoiding the green cube, and then stack the purple cube "
+            "on top of the red cube if there is no other cube on it")
+    for green_on_red, expect in ((True, [True, False]), (False, [True])):
+        s = BoxScene().add("red cube", [-0.02, -0.02, 0.0], [0.02, 0.02, 0.04], (220, 20, 20))
+        s.add("purple cube", [0.12, 0.1, 0.0], [0.16, 0.14, 0.04], (150, 40, 200))
+        if green_on_red:
+            s.add("green cube", [-0.02, -0.02, 0.041], [0.02, 0.02, 0.081], (30, 200, 30))
+        else:
+            s.add("green cube", [-0.15, 0.1, 0.0], [-0.11, 0.14, 0.04], (30, 200, 30))
+        eid = planner.post("/episodes", json={"instruction": text}).json()["episode_id"]
+        d = wire.unpackb(act(planner, eid, 0, observation(s, default_cameras(64), 64)).content)
+        results = planner.get(f"/episodes/{eid}").json()["results"]
+        assert [r["success"] for r in results] == expect, results
+        if green_on_red:
+            assert d["episode_done"] and "precondition" in results[1]["reason"]
+        else:
+            assert d["sub_goal_index"] == 1 and d["actions"].shape == (8, 8)
