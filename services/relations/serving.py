@@ -47,7 +47,7 @@ class RelationsServing:
             goals[k] = np.asarray(v, np.float32)
         rgb = None
         if req.rgb is not None:
-            rgb = check_array(req.rgb, "rgb", dtypes=("uint8",), ndim=3)
+            rgb = check_array(req.rgb, "rgb", dtypes=("uint8",), shape=(None, None, 3))
         res = infer_edges(self.backend, nodes, gripper, goals, rgb)
         return RelationsResponse(edges=[EdgeOut(src=e.src, dst=e.dst, relation=e.relation) for e in res.edges],
                                  backend=res.backend, fallback_reason=res.fallback_reason)

@@ -24,8 +24,17 @@ def farthest_point_sample(points: np.ndarray, n: int, seed: int = 0) -> np.ndarr
     rng = np.random.default_rng(seed)
     chosen = np.empty(n, dtype=np.int64)
     chosen[0] = rng.integers(m)
-    dist = np.sum((pts - pts[chosen[0]]) ** 2, axis=1)
+    # |p - q|^2 = |p|^2 - 2 p.q + |q|^2: one matrix-vector product per pick (float64 against cancellation)
+    p64 = pts.astype(np.float64)
+    sq = np.einsum("ij,ij->i", p64, p64)
+    dist = sq - 2.0 * (p64 @ p64[chosen[0]]) + sq[chosen[0]]
+    tmp = np.empty_like(dist)
     for i in range(1, n):
-        chosen[i] = int(np.argmax(dist))
-        np.minimum(dist, np.sum((pts - pts[chosen[i]]) ** 2, axis=1), out=dist)
+        c = int(np.argmax(dist))
+        chosen[i] = c
+        np.matmul(p64, p64[c], out=tmp)
+        tmp *= -2.0
+        tmp += sq
+        tmp += sq[c]
+        np.minimum(dist, tmp, out=dist)
     return pts[chosen]
