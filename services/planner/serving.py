@@ -168,6 +168,8 @@ class PlannerServing:
                 "features": np.stack([h["feature"] for h in hist]).astype(np.float32),
                 "states": np.stack([h["state"] for h in hist]).astype(np.float32),
                 "text": sg.text, "sampler": req.sampler, "steps": req.steps, "seed": req.seed}, rid)
+        if pred.get("checkpoint_id") != meta.get("checkpoint_id"):
+            self.meta = None  # the policy service was restarted with other weights: re-read its dims next time
         st.history = hist[-(meta["n_obs_steps"] - 1):] if meta["n_obs_steps"] > 1 else []
         st.last_step = req.step
         with self.metrics.time_stage("state", timings):
