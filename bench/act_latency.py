@@ -90,6 +90,32 @@ def start(mode: str, log) -> Stack:
     return st
 
 
+def plot(rows, path: Path) -> None:
+    """Stacked per-stage medians of the single-episode rows, with the p50 / p99 of each."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    single = [r for r in rows if r[3] == 1]
+    fig, ax = plt.subplots(figsize=(8, 3.8), dpi=120)
+    x = np.arange(len(single))
+    bottom = np.zeros(len(single))
+    for stage in STAGES:
+        v = np.array([r[6][stage] for r in single])
+        ax.bar(x, v, bottom=bottom, label=stage)
+        bottom += v
+    ax.plot(x, [r[4] for r in single], "k_", markersize=18, label="p50 total")
+    ax.plot(x, [r[5] for r in single], "r_", markersize=18, label="p99 total")
+    ax.set_xticks(x, [f"{m}\n{f} {w}" for m, f, w, *_ in single], fontsize=8)
+    ax.set_ylabel("ms")
+    ax.set_title("POST /act over loopback, one episode: stages (medians)")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--requests", type=int, default=40, help="requests per episode")
@@ -123,6 +149,7 @@ def main(argv=None) -> int:
     table = header + "\n".join(head + lines) + "\n"
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(table)
+    plot(rows, Path(args.out).with_suffix(".png"))
     print(table)
     best = next(r for r in rows if r[:4] == ("embedded", "msgpack", "warm", 1))
     print(f"act_p50_ms: {best[4]:.1f} act_p99_ms: {best[5]:.1f}")

@@ -153,3 +153,24 @@ def test_onnx_export_follows_the_checkpoint_weights(tmp_path, tiny, minilm, rng)
     pt = FocusPolicy.from_checkpoint(tmp_path / "ck", text_encoder=minilm)
     hist = graphs(cfg, rng)
     assert np.abs(ox.predict(hist, "go", seed=0).actions - pt.predict(hist, "go", seed=0).actions).max() < ONNX_TOL
+
+
+def test_feature_cache_encodes_each_frame_once(tiny, minilm, rng):
+    cfg, net, norm = tiny
+
+    class Counting(TorchBackend):
+        graphs = 0
+
+        def encode_graphs(self, points, *a):
+            Counting.graphs += len(points)
+            return super().encode_graphs(points, *a)
+
+    pol = FocusPolicy(cfg, norm, Counting(net), minilm)
+    g = graphs(cfg, rng, n=3)
+    first = pol.graph_features(g[:2])
+    again = pol.graph_features(g[1:3])          # closed loop: the previous frame comes back
+    assert Counting.graphs == 3
+    np.testing.assert_array_equal(again[0], first[1])
+    off = FocusPolicy(cfg, norm, Counting(net), minilm, feature_cache=0)
+    np.testing.assert_allclose(off.graph_features(g[1:3]), again, atol=1e-6)
+    assert Counting.graphs == 5

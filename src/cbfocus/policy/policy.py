@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import threading
+from collections import OrderedDict
 import time
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -45,14 +46,18 @@ def stack_graphs(graphs: Sequence[SceneGraph], cfg: PolicyConfig) -> dict[str, n
 
 class FocusPolicy:
     def __init__(self, cfg: PolicyConfig, normalizer: PolicyNormalizer, backend, text_encoder: TextEncoder | None = None,
-                 checkpoint_id: str = "untrained") -> None:
+                 checkpoint_id: str = "untrained", feature_cache: int = 64) -> None:
         """``text_encoder=None`` makes the configured one on first use (a graph-feature-only
-        user never loads it)."""
+        user never loads it). ``feature_cache``: GAT features kept by graph digest, so the
+        previous frame of the observation history is not encoded again (0: off)."""
         self.cfg, self.normalizer, self.backend = cfg, normalizer, backend
         self._text_encoder = text_encoder
         self.checkpoint_id = checkpoint_id
         self.schedulers = SchedulerCache(cfg.diffusion)
         self._te_lock = threading.Lock()
+        self.feature_cache = feature_cache
+        self._features: OrderedDict[str, np.ndarray] = OrderedDict()
+        self._feat_lock = threading.Lock()
 
     @property
     def text_encoder(self) -> TextEncoder:
@@ -115,6 +120,23 @@ class FocusPolicy:
         for g in graphs:
             if g.robot_state is None or g.robot_state.shape != (self.cfg.state_dim,):
                 raise PolicyInputError(f"graph robot_state must have shape ({self.cfg.state_dim},)")
+        if not self.feature_cache:
+            return self._encode(graphs)
+        keys = [g.digest() for g in graphs]
+        with self._feat_lock:
+            found = {k: self._features[k] for k in keys if k in self._features}
+        missing = list(dict.fromkeys(k for k in keys if k not in found))
+        if missing:
+            first = {k: i for i, k in reversed(list(enumerate(keys)))}
+            new = dict(zip(missing, self._encode([graphs[first[k]] for k in missing])))
+            with self._feat_lock:
+                self._features.update(new)
+                while len(self._features) > self.feature_cache:
+                    self._features.popitem(last=False)
+            found.update(new)
+        return np.stack([found[k] for k in keys])
+
+    def _encode(self, graphs: Sequence[SceneGraph]) -> np.ndarray:
         try:
             b = stack_graphs(graphs, self.cfg)
         except ValueError as exc:
