@@ -24,3 +24,4 @@ up: venv
 bench: venv
 	$(PY) bench/policy_latency.py
 	$(PY) bench/act_latency.py
+	$(PY) bench/experts.py

@@ -1,0 +1,104 @@
+"""Scripted experts of the benchmark: success rate and seconds per demonstration, per atomic
+skill, without and with cameras; pictures of each family's training and composition scenes
+with their scene-graph overlays.
+
+    python bench/experts.py [--seeds 50] [--camera-seeds 5]
+
+Writes ``bench/results/experts.md`` and ``bench/results/scenes/*.png``; the last line is
+``min_expert_success: <rate of the worst skill>``. Every row runs in this process; the ratio
+column compares with the first skill's time without cameras.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+
+import cbfocus.sim.tasks  # noqa: E402,F401
+from cbfocus.graph.render import overlay_png  # noqa: E402
+from cbfocus.perception.segment import OracleSegmenter  # noqa: E402
+from cbfocus.sim.convert import camera_frames, skill_graph  # noqa: E402
+from cbfocus.sim.experts import solve  # noqa: E402
+
+# skill -> (training env, slot bindings); composition env -> its sub-skills in order
+SKILLS = {
+    "take_out_of_bin": ("CBF-TakeOutOfBin-v1", {"obj": "red cube", "bin": "bin"}),
+    "put_into_bin": ("CBF-PutIntoBin-v1", {"obj": "blue cube", "bin": "bin"}),
+}
+COMPOSITIONS = {"CBF-CubeOutAndIn-v1": ["take_out_of_bin", "put_into_bin"]}
+
+
+def run_skill(env_id: str, skills: list[str], seeds: range, obs_mode: str) -> tuple[float, float]:
+    env = gym.make(env_id, obs_mode=obs_mode)
+    ok, times = 0, []
+    try:
+        for s in seeds:
+            t = time.perf_counter()
+            r = solve(env, skills, seed=s)
+            times.append(time.perf_counter() - t)
+            ok += all(r[k] for k in skills)
+    finally:
+        env.close()
+    return ok / len(seeds), statistics.median(times)
+
+
+def pictures(out: Path) -> list[str]:
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for skill, (env_id, names) in SKILLS.items():
+        for scene_id in (env_id, *[c for c, subs in COMPOSITIONS.items() if skill in subs]):
+            env = gym.make(scene_id, obs_mode="rgb+depth+segmentation")
+            obs, _ = env.reset(seed=0)
+            g = skill_graph(env, obs, skill, names)
+            f = camera_frames(env, obs)[0]
+            masks = OracleSegmenter().segment(f.rgb, f.depth, [n for n in g.names if n != "gripper"], f.extras)
+            path = out / f"{scene_id}_{skill}.png"
+            path.write_bytes(overlay_png(g, f.rgb, f.camera, masks))
+            written.append(str(path))
+            env.close()
+    return written
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=50)
+    ap.add_argument("--camera-seeds", type=int, default=5, help="seeds of the runs with cameras (slower)")
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "experts.md"))
+    args = ap.parse_args(argv)
+    rows = []
+    for skill, (env_id, _) in SKILLS.items():
+        rate, sec = run_skill(env_id, [skill], range(args.seeds), "state")
+        _, sec_cam = run_skill(env_id, [skill], range(args.camera_seeds), "rgb+depth+segmentation")
+        rows.append((skill, env_id, rate, sec, sec_cam))
+        print(f"  {skill:18s} success {rate:.2f}  {sec:.2f} s/demo  {sec_cam:.2f} s/demo with cameras",
+              file=sys.stderr, flush=True)
+    comp = []
+    for env_id, subs in COMPOSITIONS.items():
+        rate, sec = run_skill(env_id, subs, range(args.seeds), "state")
+        comp.append((env_id, "+".join(subs), rate, sec))
+    ref = rows[0][3]
+    lines = [f"Experts over {args.seeds} seeds (cameras: {args.camera_seeds} seeds, one 128x128 RGB-D + segmentation "
+             "camera); medians of seconds per demonstration.", "",
+             "| skill | training scene | success | s/demo | s/demo with cameras | time vs first skill |",
+             "|---|---|---|---|---|---|"]
+    lines += [f"| {s} | {e} | {r:.2f} | {t:.2f} | {tc:.2f} | {t / ref:.2f}x |" for s, e, r, t, tc in rows]
+    lines += ["", "| composition scene | experts in order | all sub-skills done | s/demo |", "|---|---|---|---|"]
+    lines += [f"| {e} | {s} | {r:.2f} | {t:.2f} |" for e, s, r, t in comp]
+    pics = pictures(Path(args.out).parent / "scenes")
+    lines += ["", "Pictures: " + ", ".join(Path(p).name for p in pics)]
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    print(f"min_expert_success: {min(r[2] for r in rows):.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
