@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import os
 import threading
-from collections import OrderedDict
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 from cbfocus.config import TextConfig
+from cbfocus.lru import LRU
 
 
 class TextEncoderError(RuntimeError):
@@ -35,28 +35,21 @@ class CachedTextEncoder:
     """Wraps an encoder with a thread-safe LRU cache keyed by the exact description."""
 
     def __init__(self, inner: TextEncoder, max_entries: int = 4096) -> None:
-        self.inner, self.max_entries = inner, max_entries
+        self.inner = inner
         self.name, self.dim = inner.name, inner.dim
-        self._cache: OrderedDict[str, np.ndarray] = OrderedDict()
-        self._lock = threading.Lock()
+        self._cache: LRU[np.ndarray] = LRU(max_entries)
         self._encode_lock = threading.Lock()  # tokenizers/models are not promised to be thread-safe
         self.hits = self.misses = 0
 
     def encode(self, texts: list[str]) -> np.ndarray:
-        with self._lock:
-            found = {t: self._cache[t] for t in texts if t in self._cache}
-            for t in found:
-                self._cache.move_to_end(t)
-            missing = [t for t in dict.fromkeys(texts) if t not in found]
-            self.hits += len(texts) - len(missing)
-            self.misses += len(missing)
+        found = self._cache.get_many(texts)
+        missing = [t for t in dict.fromkeys(texts) if t not in found]
+        self.hits += len(texts) - len(missing)
+        self.misses += len(missing)
         if missing:
             with self._encode_lock:
                 new = dict(zip(missing, np.asarray(self.inner.encode(missing), np.float32)))
-            with self._lock:
-                self._cache.update(new)
-                while len(self._cache) > self.max_entries:
-                    self._cache.popitem(last=False)
+            self._cache.put_many(new)
             found.update(new)
         return np.stack([found[t] for t in texts])
 

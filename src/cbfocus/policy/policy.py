@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import threading
-from collections import OrderedDict
 import time
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -15,6 +14,7 @@ import torch
 from cbfocus.config import PolicyConfig
 from cbfocus.graph.scene_graph import SceneGraph
 from cbfocus.graph.tensors import graph_arrays
+from cbfocus.lru import LRU
 from cbfocus.models.text import TextEncoder, make_text_encoder
 from cbfocus.policy.backends import OnnxBackend, TorchBackend, export_onnx
 from cbfocus.policy.checkpoint import build_net, load_checkpoint
@@ -56,8 +56,7 @@ class FocusPolicy:
         self.schedulers = SchedulerCache(cfg.diffusion)
         self._te_lock = threading.Lock()
         self.feature_cache = feature_cache
-        self._features: OrderedDict[str, np.ndarray] = OrderedDict()
-        self._feat_lock = threading.Lock()
+        self._features: LRU[np.ndarray] = LRU(feature_cache)
 
     @property
     def text_encoder(self) -> TextEncoder:
@@ -123,16 +122,12 @@ class FocusPolicy:
         if not self.feature_cache:
             return self._encode(graphs)
         keys = [g.digest() for g in graphs]
-        with self._feat_lock:
-            found = {k: self._features[k] for k in keys if k in self._features}
+        found = self._features.get_many(keys)
         missing = list(dict.fromkeys(k for k in keys if k not in found))
         if missing:
             first = {k: i for i, k in reversed(list(enumerate(keys)))}
             new = dict(zip(missing, self._encode([graphs[first[k]] for k in missing])))
-            with self._feat_lock:
-                self._features.update(new)
-                while len(self._features) > self.feature_cache:
-                    self._features.popitem(last=False)
+            self._features.put_many(new)
             found.update(new)
         return np.stack([found[k] for k in keys])
 
