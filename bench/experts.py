@@ -26,34 +26,31 @@ from cbfocus.graph.render import overlay_png  # noqa: E402
 from cbfocus.perception.segment import OracleSegmenter  # noqa: E402
 from cbfocus.sim.convert import camera_frames, skill_graph  # noqa: E402
 from cbfocus.sim.experts import solve  # noqa: E402
-
-# skill -> (training env, slot bindings); composition env -> its sub-skills in order
-SKILLS = {
-    "take_out_of_bin": ("CBF-TakeOutOfBin-v1", {"obj": "red cube", "bin": "bin"}),
-    "put_into_bin": ("CBF-PutIntoBin-v1", {"obj": "blue cube", "bin": "bin"}),
-}
-COMPOSITIONS = {"CBF-CubeOutAndIn-v1": ["take_out_of_bin", "put_into_bin"]}
+from cbfocus.sim.registry import COMPOSITIONS, TRAINING, bindings, env_class, missing_skills  # noqa: E402
 
 
-def run_skill(env_id: str, skills: list[str], seeds: range, obs_mode: str) -> tuple[float, float]:
+def run_skill(env_id: str, seeds: range, obs_mode: str) -> tuple[float, float, float]:
+    """(all sub-skills done, mean fraction of sub-skills done, median seconds) over ``seeds``."""
     env = gym.make(env_id, obs_mode=obs_mode)
-    ok, times = 0, []
+    ok, frac, times = 0, 0.0, []
     try:
         for s in seeds:
             t = time.perf_counter()
-            r = solve(env, skills, seed=s)
+            r = solve(env, seed=s)
             times.append(time.perf_counter() - t)
-            ok += all(r[k] for k in skills)
+            ok += all(r.values())
+            frac += sum(r.values()) / len(r)
     finally:
         env.close()
-    return ok / len(seeds), statistics.median(times)
+    return ok / len(seeds), frac / len(seeds), statistics.median(times)
 
 
 def pictures(out: Path) -> list[str]:
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    for skill, (env_id, names) in SKILLS.items():
-        for scene_id in (env_id, *[c for c, subs in COMPOSITIONS.items() if skill in subs]):
+    for skill, env_id in TRAINING.items():
+        names = bindings(skill)
+        for scene_id in (env_id, *[c for c in COMPOSITIONS if skill in env_class(c).skills]):
             env = gym.make(scene_id, obs_mode="rgb+depth+segmentation")
             obs, _ = env.reset(seed=0)
             g = skill_graph(env, obs, skill, names)
@@ -73,24 +70,28 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "experts.md"))
     args = ap.parse_args(argv)
     rows = []
-    for skill, (env_id, _) in SKILLS.items():
-        rate, sec = run_skill(env_id, [skill], range(args.seeds), "state")
-        _, sec_cam = run_skill(env_id, [skill], range(args.camera_seeds), "rgb+depth+segmentation")
+    for skill, env_id in TRAINING.items():
+        rate, _, sec = run_skill(env_id, range(args.seeds), "state")
+        _, _, sec_cam = run_skill(env_id, range(args.camera_seeds), "rgb+depth+segmentation")
         rows.append((skill, env_id, rate, sec, sec_cam))
-        print(f"  {skill:18s} success {rate:.2f}  {sec:.2f} s/demo  {sec_cam:.2f} s/demo with cameras",
+        print(f"  {skill:24s} success {rate:.2f}  {sec:.2f} s/demo  {sec_cam:.2f} s/demo with cameras",
               file=sys.stderr, flush=True)
     comp = []
-    for env_id, subs in COMPOSITIONS.items():
-        rate, sec = run_skill(env_id, subs, range(args.seeds), "state")
-        comp.append((env_id, "+".join(subs), rate, sec))
+    for env_id in COMPOSITIONS:
+        rate, frac, sec = run_skill(env_id, range(args.seeds), "state")
+        comp.append((env_id, "+".join(env_class(env_id).skills), rate, frac, sec))
     ref = rows[0][3]
     lines = [f"Experts over {args.seeds} seeds (cameras: {args.camera_seeds} seeds, one 128x128 RGB-D + segmentation "
              "camera); medians of seconds per demonstration.", "",
              "| skill | training scene | success | s/demo | s/demo with cameras | time vs first skill |",
              "|---|---|---|---|---|---|"]
     lines += [f"| {s} | {e} | {r:.2f} | {t:.2f} | {tc:.2f} | {t / ref:.2f}x |" for s, e, r, t, tc in rows]
-    lines += ["", "| composition scene | experts in order | all sub-skills done | s/demo |", "|---|---|---|---|"]
-    lines += [f"| {e} | {s} | {r:.2f} | {t:.2f} |" for e, s, r, t in comp]
+    lines += ["", "Composition scenes with their default variation (distractors, colours, light, camera "
+              "jitter); the score is the mean fraction of sub-skills done.", "",
+              "| composition scene | sub-skills | all sub-skills done | score | s/demo |", "|---|---|---|---|---|"]
+    lines += [f"| {e} | {s} | {r:.2f} | {f:.2f} | {t:.2f} |" for e, s, r, f, t in comp]
+    if missing_skills():
+        lines += ["", "Skills without a scene yet: " + ", ".join(missing_skills())]
     pics = pictures(Path(args.out).parent / "scenes")
     lines += ["", "Pictures: " + ", ".join(Path(p).name for p in pics)]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

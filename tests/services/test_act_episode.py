@@ -86,12 +86,11 @@ def test_inference_off_the_event_loop_and_bounded(stack):
     body = wire.packb({"features": np.zeros((2, meta["graph_feature_dim"]), np.float32),
                        "states": np.zeros((2, meta["state_dim"]), np.float32), "text": "stack the cube",
                        "sampler": "ddpm", "steps": 100})
-    codes, t_end = [], []
+    ends = []  # (status, time the answer came)
 
     def slow():
         r = httpx.post(stack.s.url("policy") + "/predict", content=body, headers=MP, timeout=120)
-        codes.append(r.status_code)
-        t_end.append(time.perf_counter())
+        ends.append((r.status_code, time.perf_counter()))
 
     threads = [threading.Thread(target=slow) for _ in range(24)]
     for t in threads:
@@ -102,9 +101,11 @@ def test_inference_off_the_event_loop_and_bounded(stack):
     t_health = time.perf_counter()
     for t in threads:
         t.join()
+    codes = [c for c, _ in ends]
     assert h.status_code == 200
-    assert t_health < max(t_end)             # answered while chunks were still being denoised
-    assert t_health - t0 < 0.5
+    # answered while chunks were still queued and being denoised (not after the backlog drained);
+    # no wall-clock bound: on a loaded 2-core box the absolute time says nothing
+    assert sum(t > t_health for c, t in ends if c == 200) >= 2, (t_health - t0, ends)
     assert 200 in codes and 503 in codes     # 1 worker + 8 queued; the rest are told to retry
     assert set(codes) <= {200, 503}
 

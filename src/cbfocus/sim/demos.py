@@ -17,7 +17,7 @@ import multiprocessing as mp
 import time
 from pathlib import Path
 
-SKILL_ENVS = {"take_out_of_bin": "CBF-TakeOutOfBin-v1", "put_into_bin": "CBF-PutIntoBin-v1"}
+from cbfocus.sim.registry import TRAINING as SKILL_ENVS
 
 
 def recorded_seeds(out: Path, skill: str) -> set[int]:

@@ -6,6 +6,8 @@ skill and returns whether its success predicate holds at the end.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import numpy as np
 import sapien
 
@@ -13,6 +15,8 @@ from mani_skill.examples.motionplanning.base_motionplanner.utils import compute_
 from mani_skill.examples.motionplanning.panda.motionplanner import PandaArmMotionPlanningSolver
 
 from cbfocus.sim.tasks.cube_bin import BIN_WALL, CUBE_HALF
+from cbfocus.sim.tasks.sort_color import REST_Z, SORT
+from cbfocus.sim.tasks.stacking import CENTER
 
 FINGER_DEPTH = 0.025
 LIFT = 0.12
@@ -25,6 +29,7 @@ def planner_for(env) -> PandaArmMotionPlanningSolver:
 
 
 def grasp_pose(env, actor) -> sapien.Pose:
+    """A top-down grasp at the actor's centre, closing across its oriented bounding box."""
     u = env.unwrapped
     approaching = np.array([0, 0, -1])
     closing = u.agent.tcp.pose.to_transformation_matrix()[0, :3, 1].cpu().numpy()
@@ -33,22 +38,46 @@ def grasp_pose(env, actor) -> sapien.Pose:
     return u.agent.build_grasp_pose(approaching, info["closing"], actor.pose.sp.p)
 
 
+def banana_grasp_pose(env, actor) -> sapien.Pose:
+    """Across the middle of the banana's arc (its frame's origin), fingers along its local y."""
+    u = env.unwrapped
+    m = actor.pose.sp.to_transformation_matrix()
+    return u.agent.build_grasp_pose(np.array([0, 0, -1.0]), near_tcp_closing(env, m[:3, 1]), m[:3, 3])
+
+
+def near_tcp_closing(env, closing) -> np.ndarray:
+    """``closing`` or its opposite, whichever needs the smaller wrist turn from the current hand."""
+    tcp_y = env.unwrapped.agent.tcp.pose.to_transformation_matrix()[0, :3, 1].cpu().numpy()
+    closing = np.asarray(closing, float)
+    return closing if np.dot(closing, tcp_y) >= 0 else -closing
+
+
 def _ok(res) -> bool:
     return res != -1
 
 
-def pick_and_place(env, planner, actor, place_xy, place_z: float) -> bool:
-    g = grasp_pose(env, actor)
+def move(planner, pose: sapien.Pose, hover: float = 0.1) -> bool:
+    """A straight (screw) motion; when none exists (a large wrist turn, say), a sampled motion
+    to ``hover`` above the pose, where nothing on the table is in the way (the planner does not
+    know the objects), then straight down."""
+    if _ok(planner.move_to_pose_with_screw(pose)):
+        return True
+    high = sapien.Pose(np.asarray(pose.p) + [0, 0, hover], pose.q)
+    return _ok(planner.move_to_pose_with_RRTConnect(high)) and _ok(planner.move_to_pose_with_screw(pose))
+
+
+def pick_and_place(env, planner, actor, place_xy, place_z: float, grasp: sapien.Pose | None = None) -> bool:
+    g = grasp if grasp is not None else grasp_pose(env, actor)
     up = lambda p, dz: sapien.Pose(np.asarray(p) + [0, 0, dz], g.q)  # noqa: E731
     steps = [up(g.p, 0.05), g]
     for pose in steps:
-        if not _ok(planner.move_to_pose_with_screw(pose)):
+        if not move(planner, pose):
             return False
     planner.close_gripper()
     carry_z = g.p[2] + LIFT
     for pose in (up(g.p, LIFT), sapien.Pose([place_xy[0], place_xy[1], carry_z], g.q),
                  sapien.Pose([place_xy[0], place_xy[1], place_z], g.q)):
-        if not _ok(planner.move_to_pose_with_screw(pose)):
+        if not move(planner, pose):
             return False
     planner.open_gripper()
     planner.move_to_pose_with_screw(sapien.Pose([place_xy[0], place_xy[1], carry_z], g.q))
@@ -67,25 +96,89 @@ def put_into_bin(env, planner) -> bool:
     return pick_and_place(env, planner, u.blue, (b[0], b[1]), b[2] + 2 * BIN_WALL + CUBE_HALF + 0.005)
 
 
-SKILL_EXPERTS = {"take_out_of_bin": take_out_of_bin, "put_into_bin": put_into_bin}
-COMPOSITION_ORDER = {"CBF-CubeOutAndIn-v1": ["take_out_of_bin", "put_into_bin"]}
+def _sort(skill: str):
+    obj, ell = SORT[skill]
+
+    def place(env, planner) -> bool:
+        u = env.unwrapped
+        actor, target = u.objects[obj], u.objects[ell].pose.sp.p
+        g = banana_grasp_pose(env, actor) if obj == "banana" else None
+        return pick_and_place(env, planner, actor, target[:2], REST_Z[obj] + 0.008, grasp=g)
+
+    return place
+
+
+@contextmanager
+def slowly(planner, factor: float):
+    """Scale the planner's joint velocity and acceleration limits (for pushes that must not
+    jolt what they push)."""
+    p = planner.planner
+    vel, acc = p.joint_vel_limits, p.joint_acc_limits
+    p.joint_vel_limits, p.joint_acc_limits = vel * factor, acc * factor
+    try:
+        yield
+    finally:
+        p.joint_vel_limits, p.joint_acc_limits = vel, acc
+
+
+PUSH_Z = 0.035   # tcp height of a stack push: the fingers cover both cubes
+PUSH_SLOW = 0.3  # joint speed factor of the push
+
+
+def push_stack_to_center(env, planner) -> bool:
+    """Closed fingers behind the stack (as seen from the centre), low enough to touch both
+    cubes, then one straight push that leaves the bottom cube on the centre."""
+    u = env.unwrapped
+    red = u.objects["red cube"].pose.sp.p
+    d = np.asarray(CENTER) - red[:2]
+    d = d / (np.linalg.norm(d) + 1e-9)
+    closing = near_tcp_closing(env, [-d[1], d[0], 0.0])   # fingers side by side across the push
+    q = u.agent.build_grasp_pose(np.array([0, 0, -1.0]), closing, red).q
+    at = lambda xy, z: sapien.Pose([xy[0], xy[1], z], q)  # noqa: E731
+    start = red[:2] - d * (CUBE_HALF + 0.03)
+    end = np.asarray(CENTER) - d * CUBE_HALF
+    planner.close_gripper()
+    for pose in (at(start, 0.12), at(start, PUSH_Z)):
+        if not move(planner, pose):
+            return False
+    with slowly(planner, PUSH_SLOW):
+        if not move(planner, at(end, PUSH_Z)):
+            return False
+        back = end - d * 0.05
+        return move(planner, at(back, PUSH_Z)) and move(planner, at(back, 0.12))
+
+
+def lift_cube_to_center(env, planner) -> bool:
+    return pick_and_place(env, planner, env.unwrapped.objects["red cube"], CENTER, CUBE_HALF + 0.005)
+
+
+def stack_cube(env, planner) -> bool:
+    u = env.unwrapped
+    red = u.objects["red cube"].pose.sp.p
+    return pick_and_place(env, planner, u.objects["purple cube"], red[:2], red[2] + 2 * CUBE_HALF + 0.005)
+
+
+SKILL_EXPERTS = {"take_out_of_bin": take_out_of_bin, "put_into_bin": put_into_bin,
+                 **{s: _sort(s) for s in SORT}, "push_stack_to_center": push_stack_to_center,
+                 "lift_cube_to_center": lift_cube_to_center, "stack_cube": stack_cube}
 
 
 def settle(env, planner, steps: int = 10) -> None:
     planner.open_gripper(t=steps)
 
 
-def solve(env, skills: list[str], seed: int | None = None, reset: bool = True) -> dict[str, bool]:
-    """Run the experts of ``skills`` in order; returns each sub-skill's predicate at the end."""
+def solve(env, skills: list[str] | None = None, seed: int | None = None, reset: bool = True) -> dict[str, bool]:
+    """Run the experts of ``skills`` in order (default: the episode's sub-skills); returns each
+    sub-skill's predicate at the end."""
     if reset:
         env.reset(seed=seed)
     planner = planner_for(env)
     try:
-        for skill in skills:
+        for skill in skills or env.unwrapped.episode_skills():
             if not SKILL_EXPERTS[skill](env, planner):
                 break
         settle(env, planner)
     finally:
         planner.close()
     subs = env.unwrapped.sub_skill_success()
-    return {k: bool(v[0]) for k, v in subs.items()}
+    return {k: bool(subs[k][0]) for k in skills or env.unwrapped.episode_skills()}

@@ -10,11 +10,16 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[3]
 
 
+def cache_dir() -> Path:
+    """The project's cache folder (``CBF_CACHE``, default ``.cache`` in the checkout)."""
+    return Path(os.environ.get("CBF_CACHE", ROOT / ".cache"))
+
+
 def prepare() -> None:
     os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
     if os.environ.get("VK_ICD_FILENAMES"):
         return
-    cache = Path(os.environ.get("CBF_CACHE", ROOT / ".cache")) / "vulkan" / "lvp_icd.json"
+    cache = cache_dir() / "vulkan" / "lvp_icd.json"
     script = ROOT / "scripts" / "setup_vulkan.sh"
     err = ""
     if not cache.is_file() and script.is_file():

@@ -1,0 +1,292 @@
+"""What every task of the benchmark shares: the table scene, the camera, the robot, seeded
+scene variation, sub-skill success, the fraction-of-sub-skills score and the step limits.
+
+A task declares its atomic skills in order (``skills``) with the object names bound to each
+skill's slots (``bindings``), builds its objects in ``_load_objects`` and places them in
+``_place_objects``; it implements ``sub_skill_success``. Training scenes hold one skill and
+only its objects; composition scenes hold several skills, all objects and, by default, the
+variations of :class:`SceneVariation`.
+
+Step limits: every sub-skill has the step budget of its :class:`~cbfocus.planner.skills.AtomicSkill`;
+the episode limit (``max_episode_steps`` at registration) is their sum. The env tracks the
+first sub-skill not yet completed; when it has run past its budget, ``info["fail"]`` is true and
+the episode terminates.
+"""
+
+from __future__ import annotations
+
+import colorsys
+from pathlib import Path
+
+import numpy as np
+import sapien
+import torch
+
+from mani_skill.envs.sapien_env import BaseEnv
+from mani_skill.sensors.camera import CameraConfig
+from mani_skill.utils import sapien_utils
+from mani_skill.utils.building import actors
+from mani_skill.utils.scene_builder.table import TableSceneBuilder
+from mani_skill.utils.structs import Pose
+
+from cbfocus.config import _Cfg
+from cbfocus.planner.skills import SKILLS
+
+CUBE_HALF = 0.02
+CAMERA_EYE, CAMERA_TARGET = (0.35, 0.0, 0.45), (-0.05, 0.0, 0.0)
+# the region where objects may be placed (world frame; the robot base is at x = -0.615)
+TABLE_REGION = ((-0.22, 0.22), (-0.3, 0.3))
+
+
+def rgba(r: int, g: int, b: int) -> np.ndarray:
+    return np.array([r, g, b, 255]) / 255
+
+
+RED, GREEN, BLUE = rgba(220, 30, 30), rgba(30, 170, 60), rgba(30, 60, 220)
+YELLOW, PURPLE, BROWN = rgba(235, 200, 30), rgba(140, 50, 200), rgba(140, 90, 40)
+
+
+class SceneVariation(_Cfg):
+    """Seeded variation of a scene; each part switches on and off on its own.
+
+    Drawn from the episode seed at every reset (the env reconfigures when any part is on)."""
+
+    distractors: tuple[int, int] = (0, 0)   # how many random primitives, min and max
+    table_color: bool = False               # random table colour
+    background_color: bool = False          # random floor colour
+    lighting: bool = False                  # random ambient level, light direction and intensity
+    camera_jitter: float = 0.0              # metres of uniform jitter of the camera eye and target
+
+    @property
+    def active(self) -> bool:
+        return self.distractors[1] > 0 or self.table_color or self.background_color or self.lighting \
+            or self.camera_jitter > 0
+
+    @classmethod
+    def composition(cls) -> "SceneVariation":
+        return cls(distractors=(1, 3), table_color=True, background_color=True, lighting=True, camera_jitter=0.02)
+
+
+def _paint(actor, color) -> None:
+    """Set the base colour of every render part of ``actor`` (drops its texture)."""
+    for obj in actor._objs:
+        for comp in obj.components:
+            if isinstance(comp, sapien.render.RenderBodyComponent):
+                for shape in comp.render_shapes:
+                    for part in shape.parts:
+                        part.material.base_color_texture = None
+                        part.material.set_base_color(list(color))
+
+
+def disc_mesh() -> str:
+    """A unit cylinder (radius 1, height 1, axis z) as an OBJ, scaled into ellipses."""
+    from cbfocus.sim.setup import cache_dir
+
+    path = Path(cache_dir()) / "meshes" / "unit_disc.obj"
+    if not path.is_file():
+        import trimesh
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.obj")
+        trimesh.creation.cylinder(radius=1.0, height=1.0, sections=48).export(tmp)
+        tmp.replace(path)
+    return str(path)
+
+
+def build_flat_ellipse(scene, name: str, color, a: float, b: float, thickness: float = 0.002):
+    """A flat, visual-only ellipse on the table (semi-axes ``a`` along x, ``b`` along y)."""
+    bld = scene.create_actor_builder()
+    bld.add_visual_from_file(disc_mesh(), sapien.Pose([0, 0, thickness / 2]), scale=(a, b, thickness),
+                             material=sapien.render.RenderMaterial(base_color=list(color)))
+    bld.initial_pose = sapien.Pose([0, 0, 0])
+    return bld.build_kinematic(name=name)
+
+
+def set_xy(actor, xy: torch.Tensor, z: float, yaw: torch.Tensor | None = None) -> None:
+    p = torch.zeros((xy.shape[0], 3))
+    p[:, :2], p[:, 2] = xy, z
+    if yaw is None:
+        q = torch.tensor([[1.0, 0, 0, 0]]).expand(xy.shape[0], 4)
+    else:
+        q = torch.stack([torch.cos(yaw / 2), torch.zeros_like(yaw), torch.zeros_like(yaw), torch.sin(yaw / 2)], 1)
+    actor.set_pose(Pose.create_from_pq(p=p, q=q))
+
+
+class FocusTableEnv(BaseEnv):
+    SUPPORTED_ROBOTS = ["panda"]
+    family: str = ""
+    skills: tuple[str, ...] = ()                 # sub-skills in order
+    bindings: dict[str, dict[str, str]] = {}     # skill -> slot -> object name
+    instruction: str = ""
+    default_variation = SceneVariation()
+
+    def __init__(self, *args, robot_uids="panda", robot_init_qpos_noise=0.02, variation=None, **kwargs):
+        self.robot_init_qpos_noise = robot_init_qpos_noise
+        v = self.default_variation if variation is None else variation
+        self.variation = v if isinstance(v, SceneVariation) else SceneVariation(**v)
+        self._camera_offset = np.zeros(2 * 3)
+        self._distractors: list = []
+        kwargs.setdefault("control_mode", "pd_joint_pos")
+        if self.variation.active:
+            kwargs.setdefault("reconfiguration_freq", 1)   # new distractors, colours and light each reset
+        super().__init__(*args, robot_uids=robot_uids, **kwargs)
+
+    # ---- what a task provides ----------------------------------------------------------------
+    def _load_objects(self) -> dict:
+        """Build the task's actors; returns object name -> actor (names as in ``bindings``)."""
+        raise NotImplementedError
+
+    def _place_objects(self, n: int) -> None:
+        raise NotImplementedError
+
+    def sub_skill_success(self) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+    def episode_skills(self) -> list[str]:
+        """The sub-skills of this episode, in order (a task may choose them per episode)."""
+        return list(self.skills)
+
+    # ---- scene -------------------------------------------------------------------------------
+    @property
+    def _default_sensor_configs(self):
+        eye = np.asarray(CAMERA_EYE) + self._camera_offset[:3]
+        target = np.asarray(CAMERA_TARGET) + self._camera_offset[3:]
+        pose = sapien_utils.look_at(eye=eye.tolist(), target=target.tolist())
+        return [CameraConfig("base_camera", pose=pose, width=128, height=128, fov=np.pi / 2.5, near=0.01, far=10)]
+
+    @property
+    def _default_human_render_camera_configs(self):
+        pose = sapien_utils.look_at([0.6, -0.4, 0.5], [0.0, 0.0, 0.05])
+        return CameraConfig("render_camera", pose=pose, width=512, height=512, fov=1, near=0.01, far=100)
+
+    def _load_agent(self, options: dict):
+        super()._load_agent(options, sapien.Pose(p=[-0.615, 0, 0]))
+
+    def _rng(self) -> np.random.RandomState:
+        return self._batched_episode_rng[0]
+
+    def _load_scene(self, options: dict):
+        self.table_scene = TableSceneBuilder(env=self, robot_init_qpos_noise=self.robot_init_qpos_noise)
+        self.table_scene.build()
+        self.objects = self._load_objects()
+        v, rng = self.variation, self._rng()
+        self._camera_offset = rng.uniform(-v.camera_jitter, v.camera_jitter, 6) if v.camera_jitter > 0 else np.zeros(6)
+        if v.table_color:
+            _paint(self.table_scene.table, [*colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(0, 0.4), rng.uniform(0.4, 0.95)), 1])
+        if v.background_color:
+            _paint(self.table_scene.ground, [*colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(0, 0.6), rng.uniform(0.2, 0.9)), 1])
+        self._distractors = [self._build_distractor(i, rng) for i in range(rng.randint(v.distractors[0], v.distractors[1] + 1))] \
+            if v.distractors[1] > 0 else []
+
+    def _build_distractor(self, i: int, rng: np.random.RandomState):
+        color = [*colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(0.3, 1.0), rng.uniform(0.3, 1.0)), 1]
+        kind, s = rng.choice(["box", "sphere", "cylinder"]), rng.uniform(0.012, 0.025)
+        b = self.scene.create_actor_builder()
+        mat = sapien.render.RenderMaterial(base_color=color)
+        if kind == "box":
+            half = [s, rng.uniform(0.6, 1.4) * s, rng.uniform(0.6, 1.4) * s]
+            b.add_box_collision(half_size=half)
+            b.add_box_visual(half_size=half, material=mat)
+            z = half[2]
+        elif kind == "sphere":
+            b.add_sphere_collision(radius=s)
+            b.add_sphere_visual(radius=s, material=mat)
+            z = s
+        else:   # a capsule lying on the table
+            b.add_capsule_collision(radius=s * 0.7, half_length=s)
+            b.add_capsule_visual(radius=s * 0.7, half_length=s, material=mat)
+            z = s * 0.7
+        b.initial_pose = sapien.Pose([0, 0, z + 1.0 + 0.1 * i])
+        actor = b.build(name=f"distractor_{i}")
+        actor._cbf_rest_z = z
+        return actor
+
+    def _load_lighting(self, options: dict):
+        if not self.variation.lighting:
+            return super()._load_lighting(options)
+        rng = self._rng()
+        self.scene.set_ambient_light([rng.uniform(0.15, 0.45)] * 3)
+        d = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), -1.0])
+        self.scene.add_directional_light(d.tolist(), [rng.uniform(0.6, 1.4)] * 3, shadow=self.enable_shadow,
+                                         shadow_scale=5, shadow_map_size=2048)
+        self.scene.add_directional_light([0, 0, -1], [rng.uniform(0.4, 1.0)] * 3)
+
+    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        with torch.device(self.device):
+            n = len(env_idx)
+            self.table_scene.initialize(env_idx)
+            self._place_objects(n)
+            self._place_distractors(n)
+        self._sub_index = 0
+        self._sub_start = 0
+
+    def keepout(self, name: str) -> float:
+        """Radius around a task object that distractors keep clear of (its reach plus the hand)."""
+        return 0.08
+
+    def _place_distractors(self, n: int, clearance: float = 0.05) -> None:
+        """Rejection-sample free table spots, clear of the task's objects and of each other."""
+        taken = [(a.pose.p[0, :2].clone(), self.keepout(k)) for k, a in self.objects.items()]
+        (x0, x1), (y0, y1) = TABLE_REGION
+        for d in self._distractors:
+            for _ in range(100):
+                xy = torch.tensor([x0, y0]) + torch.rand(2) * torch.tensor([x1 - x0, y1 - y0])
+                if all(float(torch.linalg.norm(xy - t)) > r + clearance for t, r in taken):
+                    break
+            taken.append((xy, 0.03))
+            set_xy(d, xy[None].expand(n, 2), d._cbf_rest_z, torch.rand(n) * np.pi)
+
+    # ---- predicates, score, step limits --------------------------------------------------------
+    def released(self, actor) -> torch.Tensor:
+        return ~self.agent.is_grasping(actor) & actor.is_static(lin_thresh=1e-2, ang_thresh=0.5)
+
+    def sub_skill_budgets(self) -> dict[str, int]:
+        return {s: SKILLS[s].step_budget for s in self.episode_skills()}
+
+    def evaluate(self):
+        subs = self.sub_skill_success()
+        order = self.episode_skills()
+        done = torch.stack([subs[s] for s in order], dim=1)
+        steps = int(self.elapsed_steps[0]) if hasattr(self, "elapsed_steps") else 0
+        while getattr(self, "_sub_index", 0) < len(order) and bool(done[0, self._sub_index]):
+            self._sub_index += 1
+            self._sub_start = steps
+        idx = getattr(self, "_sub_index", 0)
+        over = idx < len(order) and steps - getattr(self, "_sub_start", 0) >= SKILLS[order[idx]].step_budget
+        fail = torch.full((done.shape[0],), bool(over), dtype=torch.bool, device=done.device)
+        return {**subs, "score": done.float().mean(dim=1), "success": done.all(dim=1), "fail": fail & ~done.all(dim=1),
+                "sub_skill_index": torch.full_like(fail, idx, dtype=torch.int32)}
+
+    def _get_obs_extra(self, info: dict):
+        return dict(tcp_pose=self.agent.tcp.pose.raw_pose)
+
+    def compute_dense_reward(self, obs, action, info):
+        return info["score"].float()
+
+    def compute_normalized_dense_reward(self, obs, action, info):
+        return self.compute_dense_reward(obs, action, info)
+
+
+def spread(k: int, min_dist: float, region=((-0.15, 0.15), (-0.25, 0.25)), fixed=()) -> torch.Tensor:
+    """``k`` random xy spots in ``region``, pairwise at least ``min_dist`` apart and from the
+    spots in ``fixed`` (rejection sampling on the seeded torch RNG; one env)."""
+    (x0, x1), (y0, y1) = region
+    lo, span = torch.tensor([x0, y0]), torch.tensor([x1 - x0, y1 - y0])
+    out = [torch.as_tensor(f, dtype=torch.float32) for f in fixed]
+    start = len(out)
+    for _ in range(k):
+        for _ in range(200):
+            xy = lo + torch.rand(2) * span
+            if all(float(torch.linalg.norm(xy - o)) >= min_dist for o in out):
+                break
+        out.append(xy)
+    return torch.stack(out[start:])
+
+
+def episode_limit(skills) -> int:
+    """The episode step limit of a task: the sum of its sub-skills' budgets."""
+    return sum(SKILLS[s].step_budget for s in skills)
+
+
+def cube(scene, name: str, color, half: float = CUBE_HALF):
+    return actors.build_cube(scene, half, color=color, name=name, initial_pose=sapien.Pose(p=[0, 0, half + 1.0]))

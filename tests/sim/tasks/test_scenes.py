@@ -1,0 +1,95 @@
+"""Every scene of the benchmark builds, resets and renders offline, through ``gymnasium.make``;
+composition scenes vary (distractors, colours, light, camera) under the seed and can be made
+plain; step limits end an episode whose sub-skill runs past its budget."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import cbfocus.sim.tasks  # noqa: F401  (registers the envs, prepares Vulkan)
+from cbfocus.planner.skills import SKILLS
+from cbfocus.sim.registry import COMPOSITIONS, TRAINING, env_class, scenes
+
+
+def _visible(env, obs) -> set[str]:
+    seg = obs["sensor_data"]["base_camera"]["segmentation"].cpu().numpy()
+    ids = set(np.unique(seg).tolist())
+    return {v.name for k, v in env.unwrapped.segmentation_id_map.items() if k in ids}
+
+
+@pytest.mark.parametrize("env_id", [e for e, _, _ in scenes()])
+def test_scene_builds_resets_and_renders(env_id):
+    env = gym.make(env_id, obs_mode="rgb+depth+segmentation")
+    try:
+        obs, _ = env.reset(seed=0)
+        cam = obs["sensor_data"]["base_camera"]
+        assert cam["rgb"].shape == (1, 128, 128, 3) and cam["depth"].shape == (1, 128, 128, 1)
+        assert float(cam["rgb"].float().std()) > 5              # a real rendering, not a blank frame
+        assert {"intrinsic_cv", "extrinsic_cv"} <= set(obs["sensor_param"]["base_camera"])
+        assert obs["agent"]["qpos"].shape == (1, 9)
+        u = env.unwrapped
+        want = {a.name for a in u.objects.values()}
+        assert want <= _visible(env, obs)                     # every task object is in view
+        ev = u.evaluate()
+        assert float(ev["score"][0]) == 0.0 and not bool(ev["success"][0])
+        for skill in u.episode_skills():
+            assert set(u.bindings[skill].values()) <= set(u.objects)
+            assert skill in ev
+        obs, *_ = env.step(env.action_space.sample() * 0)      # joint-position control steps
+    finally:
+        env.close()
+
+
+def test_training_scenes_are_plain_and_compositions_varied():
+    assert set(TRAINING) <= set(SKILLS) and len(SKILLS) == 13
+    for skill, env_id in TRAINING.items():
+        cls = env_class(env_id)
+        assert cls.skills == (skill,) and not cls.default_variation.active
+        assert cls.family == SKILLS[skill].family
+    for env_id, family in COMPOSITIONS.items():
+        cls = env_class(env_id)
+        assert cls.default_variation.active and cls.family == family and len(cls.skills) >= 2
+
+
+def test_composition_variation_is_seeded_and_switchable():
+    env_id = "CBF-SortByColor-v1"
+    env = gym.make(env_id, obs_mode="rgb+depth+segmentation")
+    plain = gym.make(env_id, obs_mode="rgb+depth+segmentation", variation={})
+    try:
+        a, _ = env.reset(seed=3)
+        names_a = {d.name for d in env.unwrapped._distractors}
+        b, _ = env.reset(seed=4)
+        a2, _ = env.reset(seed=3)
+        rgb = lambda o: o["sensor_data"]["base_camera"]["rgb"][0].numpy().astype(int)  # noqa: E731
+        assert np.abs(rgb(a) - rgb(a2)).mean() < 1.0            # same seed, same scene
+        assert np.abs(rgb(a) - rgb(b)).mean() > 5.0             # another seed, another look
+        assert {d.name for d in env.unwrapped._distractors} == names_a and names_a
+        p, _ = plain.reset(seed=3)
+        assert plain.unwrapped._distractors == [] and not plain.unwrapped.variation.active
+        assert not any(n.startswith("distractor") for n in _visible(plain, p))
+    finally:
+        env.close()
+        plain.close()
+
+
+def test_sub_skill_step_limit_fails_the_episode():
+    """The first sub-skill idles past its budget: the episode ends there, long before its own limit."""
+    env = gym.make("CBF-CubeOutAndIn-v1", obs_mode="state", variation={})
+    try:
+        env.reset(seed=0)
+        budgets = env.unwrapped.sub_skill_budgets()
+        assert budgets == {s: SKILLS[s].step_budget for s in ("take_out_of_bin", "put_into_bin")}
+        from mani_skill.utils.registration import REGISTERED_ENVS
+
+        limit = REGISTERED_ENVS["CBF-CubeOutAndIn-v1"].max_episode_steps
+        assert limit == sum(budgets.values())
+        hold = env.unwrapped.agent.robot.get_qpos()[0, :8].clone()
+        hold[-1] = 0.04
+        for t in range(1, limit + 1):
+            _, _, terminated, truncated, info = env.step(hold.numpy())
+            if terminated or truncated:
+                break
+        assert t == budgets["take_out_of_bin"] and bool(terminated) and bool(info["fail"][0])
+        assert float(info["score"][0]) == 0.0
+    finally:
+        env.close()
