@@ -30,13 +30,15 @@ class AtomicSkill:
     description: str                       # template; {slots} filled with object names
     roles: tuple[tuple[str, Role], ...]    # (slot, role) in node order after the gripper
     predicate: Callable[..., Predicate]     # slot values -> completion predicate
-    step_budget: int = 200
+    # control steps (pd_joint_pos, 20 Hz) a sub-skill may take: about twice what the scripted
+    # expert needs (150-190 steps for pick-and-place skills, 190-280 for pushes and tools)
+    step_budget: int = 350
 
     def text(self, **names: str) -> str:
         return self.description.format(**names)
 
 
-def _s(name, family, description, roles, predicate, budget=200):
+def _s(name, family, description, roles, predicate, budget=350):
     return AtomicSkill(name, family, description, tuple(roles), predicate, budget)
 
 
@@ -66,20 +68,20 @@ SKILLS: dict[str, AtomicSkill] = {s.name: s for s in [
     # 4. tools usage
     _s("pull_cube_with_tool", "tools", "pull back the {obj} with the {tool}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL)],
-       lambda obj, tool: DisplacedPredicate(node=obj, direction=TOWARDS_ROBOT, distance=0.1), 300),
+       lambda obj, tool: DisplacedPredicate(node=obj, direction=TOWARDS_ROBOT, distance=0.1), 500),
     _s("push_cube_with_stick", "tools", "push away the {obj} with the {tool}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL)],
-       lambda obj, tool: DisplacedPredicate(node=obj, direction=AWAY_FROM_ROBOT, distance=0.1), 300),
+       lambda obj, tool: DisplacedPredicate(node=obj, direction=AWAY_FROM_ROBOT, distance=0.1), 500),
     # 5. obstacle avoidance
     _s("pull_around_obstacle_left", "obstacles", "pull back the {obj} with the {tool} around the left of the {obstacle}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)],
-       lambda obj, tool, obstacle: DisplacedPredicate(node=obj, direction=TOWARDS_ROBOT, distance=0.1), 300),
+       lambda obj, tool, obstacle: DisplacedPredicate(node=obj, direction=TOWARDS_ROBOT, distance=0.1), 500),
     _s("pull_around_obstacle_right", "obstacles", "pull back the {obj} with the {tool} around the right of the {obstacle}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)],
-       lambda obj, tool, obstacle: DisplacedPredicate(node=obj, direction=TOWARDS_ROBOT, distance=0.1), 300),
+       lambda obj, tool, obstacle: DisplacedPredicate(node=obj, direction=TOWARDS_ROBOT, distance=0.1), 500),
     _s("push_past_obstacle", "obstacles", "push away the {obj} with the {tool} avoiding the {obstacle}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)],
-       lambda obj, tool, obstacle: DisplacedPredicate(node=obj, direction=AWAY_FROM_ROBOT, distance=0.1), 300),
+       lambda obj, tool, obstacle: DisplacedPredicate(node=obj, direction=AWAY_FROM_ROBOT, distance=0.1), 500),
 ]}
 
 FAMILIES = ("cube_in_out", "sort_by_color", "stacking", "tools", "obstacles")

@@ -17,6 +17,7 @@ from mani_skill.examples.motionplanning.panda.motionplanner import PandaArmMotio
 from cbfocus.sim.tasks.cube_bin import BIN_WALL, CUBE_HALF
 from cbfocus.sim.tasks.sort_color import REST_Z, SORT
 from cbfocus.sim.tasks.stacking import CENTER
+from cbfocus.sim.tasks.tools import GRIP_AT, HOOK_LEN, TOOL_HALF_H, TOOL_HALF_W, TOOL_LEN
 
 FINGER_DEPTH = 0.025
 LIFT = 0.12
@@ -158,9 +159,72 @@ def stack_cube(env, planner) -> bool:
     return pick_and_place(env, planner, u.objects["purple cube"], red[:2], red[2] + 2 * CUBE_HALF + 0.005)
 
 
+TOOL_CARRY_Z = 0.09    # tcp height while a tool is carried over the cubes
+TOOL_STROKE = 0.15     # how far a tool pulls or pushes
+
+
+def _take_tool(env, planner, tool) -> tuple[sapien.Pose, np.ndarray]:
+    """Grasp ``tool`` across its handle, ``GRIP_AT`` from its back end, and lift it; returns the
+    grasp pose and the tool's x axis (the tool keeps its world yaw while held)."""
+    u = env.unwrapped
+    m = tool.pose.sp.to_transformation_matrix()
+    grip = m[:3, 3] + m[:3, 0] * GRIP_AT
+    grip[2] = TOOL_HALF_H
+    g = u.agent.build_grasp_pose(np.array([0, 0, -1.0]), near_tcp_closing(env, m[:3, 1]), grip)
+    for pose in (sapien.Pose(grip + [0, 0, 0.06], g.q), g):
+        if not move(planner, pose):
+            return None, None
+    planner.close_gripper()
+    if not move(planner, sapien.Pose([grip[0], grip[1], TOOL_CARRY_Z], g.q)):
+        return None, None
+    return g, m[:3, 0]
+
+
+def _stroke(env, planner, q, start_xy, direction) -> bool:
+    """Lower the held tool to the table at ``start_xy`` (tcp), slide it ``TOOL_STROKE`` along
+    ``direction``, let go and rise."""
+    z = TOOL_HALF_H + 0.003
+    end = np.asarray(start_xy) + np.asarray(direction) * TOOL_STROKE
+    for pose in (sapien.Pose([*start_xy, TOOL_CARRY_Z], q), sapien.Pose([*start_xy, z], q)):
+        if not move(planner, pose):
+            return False
+    with slowly(planner, PUSH_SLOW):
+        if not move(planner, sapien.Pose([*end, z], q)):
+            return False
+    planner.open_gripper()
+    return move(planner, sapien.Pose([*end, TOOL_CARRY_Z], q))
+
+
+def pull_cube_with_tool(env, planner) -> bool:
+    """Hold the L tool, lower its hook just beyond the cube (the cube centred on the hook), pull back."""
+    u = env.unwrapped
+    b = u.episode_bindings()["pull_cube_with_tool"]
+    g, ax = _take_tool(env, planner, u.objects[b["tool"]])
+    if g is None:
+        return False
+    c = u.objects[b["obj"]].pose.sp.p
+    ay = np.array([-ax[1], ax[0], 0.0])
+    # the hook's inner face (tool x = TOOL_LEN - 2 half widths) 1.5 cm beyond the cube's far face
+    origin = c[:2] + ax[:2] * (CUBE_HALF + 0.015 - (TOOL_LEN - 2 * TOOL_HALF_W)) - ay[:2] * (TOOL_HALF_W + HOOK_LEN / 2)
+    return _stroke(env, planner, g.q, origin + ax[:2] * GRIP_AT, -ax[:2])
+
+
+def push_cube_with_stick(env, planner) -> bool:
+    """Hold the stick, lower its front end 2 cm short of the cube (in line with it), push away."""
+    u = env.unwrapped
+    b = u.episode_bindings()["push_cube_with_stick"]
+    g, ax = _take_tool(env, planner, u.objects[b["tool"]])
+    if g is None:
+        return False
+    c = u.objects[b["obj"]].pose.sp.p
+    origin = c[:2] - ax[:2] * (CUBE_HALF + 0.02 + TOOL_LEN)
+    return _stroke(env, planner, g.q, origin + ax[:2] * GRIP_AT, ax[:2])
+
+
 SKILL_EXPERTS = {"take_out_of_bin": take_out_of_bin, "put_into_bin": put_into_bin,
                  **{s: _sort(s) for s in SORT}, "push_stack_to_center": push_stack_to_center,
-                 "lift_cube_to_center": lift_cube_to_center, "stack_cube": stack_cube}
+                 "lift_cube_to_center": lift_cube_to_center, "stack_cube": stack_cube,
+                 "pull_cube_with_tool": pull_cube_with_tool, "push_cube_with_stick": push_cube_with_stick}
 
 
 def settle(env, planner, steps: int = 10) -> None:

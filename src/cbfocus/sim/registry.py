@@ -19,11 +19,14 @@ TRAINING: dict[str, str] = {
     "push_stack_to_center": "CBF-PushStackToCenter-v1",
     "lift_cube_to_center": "CBF-LiftCubeToCenter-v1",
     "stack_cube": "CBF-StackCube-v1",
+    "pull_cube_with_tool": "CBF-PullCubeWithTool-v1",
+    "push_cube_with_stick": "CBF-PushCubeWithStick-v1",
 }
 COMPOSITIONS: dict[str, str] = {
     "CBF-CubeOutAndIn-v1": "cube_in_out",
     "CBF-SortByColor-v1": "sort_by_color",
     "CBF-StackingGame-v1": "stacking",
+    "CBF-ToolsUsage-v1": "tools",
 }
 
 

@@ -146,6 +146,10 @@ class FocusTableEnv(BaseEnv):
         """The sub-skills of this episode, in order (a task may choose them per episode)."""
         return list(self.skills)
 
+    def episode_bindings(self) -> dict[str, dict[str, str]]:
+        """Slot -> object name of every sub-skill of this episode (a task may vary them)."""
+        return {s: dict(self.bindings[s]) for s in self.episode_skills()}
+
     # ---- scene -------------------------------------------------------------------------------
     @property
     def _default_sensor_configs(self):

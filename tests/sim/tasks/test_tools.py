@@ -1,0 +1,64 @@
+"""Family 4 ("tools usage"): displacement predicates on constructed states; the composition's
+seed picks which cube is pulled and which pushed, and its bindings and instruction follow."""
+
+import gymnasium as gym
+import pytest
+
+import cbfocus.sim.tasks  # noqa: F401
+from cbfocus.sim.convert import skill_graph
+from cbfocus.sim.tasks.base import CUBE_HALF
+from cbfocus.sim.tasks.tools import DISPLACEMENT
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = gym.make("CBF-ToolsUsage-v1", obs_mode="rgb+depth+segmentation", variation={})
+    yield e
+    e.close()
+
+
+def _shift(actor, dx, dz=0.0):
+    from mani_skill.utils.structs import Pose
+    p = actor.pose.p.clone()
+    p[:, 0] += dx
+    p[:, 2] += dz
+    actor.set_pose(Pose.create_from_pq(p=p, q=actor.pose.q))
+
+
+def test_displacement_predicates_on_constructed_states(env):
+    env.reset(seed=0)
+    u = env.unwrapped
+    b = u.episode_bindings()
+    pulled, pushed = u.objects[b["pull_cube_with_tool"]["obj"]], u.objects[b["push_cube_with_stick"]["obj"]]
+    s = u.sub_skill_success()
+    assert not bool(s["pull_cube_with_tool"][0]) and not bool(s["push_cube_with_stick"][0])
+    _shift(pulled, -(DISPLACEMENT - 0.02))                           # not far enough
+    _shift(pushed, -DISPLACEMENT)                                    # the wrong way
+    s = u.sub_skill_success()
+    assert not bool(s["pull_cube_with_tool"][0]) and not bool(s["push_cube_with_stick"][0])
+    _shift(pulled, -0.03)
+    _shift(pushed, 2 * DISPLACEMENT + 0.01)
+    s = u.sub_skill_success()
+    assert bool(s["pull_cube_with_tool"][0]) and bool(s["push_cube_with_stick"][0])
+    _shift(pulled, 0.0, dz=0.1)                                      # lifted off the table: not a pull
+    assert not bool(u.sub_skill_success()["pull_cube_with_tool"][0])
+    assert float(pulled.pose.p[0, 2]) > CUBE_HALF
+
+
+def test_reverse_case_swaps_the_cubes(env):
+    seen = {}
+    for seed in range(8):
+        obs, _ = env.reset(seed=seed)
+        u = env.unwrapped
+        b = u.episode_bindings()
+        pulled = b["pull_cube_with_tool"]["obj"]
+        assert {pulled, b["push_cube_with_stick"]["obj"]} == {"blue cube", "green cube"}
+        assert u.instruction.startswith(f"pull back the {pulled}")
+        # the pulled cube starts far from the robot, the pushed one near it
+        assert float(u.objects[pulled].pose.p[0, 0]) > float(u.objects[b["push_cube_with_stick"]["obj"]].pose.p[0, 0])
+        seen[pulled] = seed
+    assert set(seen) == {"blue cube", "green cube"}
+    env.reset(seed=seen["green cube"])
+    obs, _ = env.reset(seed=seen["green cube"])
+    g = skill_graph(env, obs, "pull_cube_with_tool", env.unwrapped.episode_bindings()["pull_cube_with_tool"])
+    assert g.names == ["gripper", "green cube", "red tool"]            # the other cube and tool out of focus
