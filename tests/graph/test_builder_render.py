@@ -81,3 +81,32 @@ def test_gripper_points_from_hand_link_segmentation():
     gp = res.graph.node("gripper").points
     assert np.all(gp[:, 2] > 0.149) and np.all(np.abs(gp[:, 0]) < 0.031)
     assert res.masks[0]["gripper"].any()
+
+
+def test_node_memory_carries_a_hidden_object():
+    """The red cube vanishes from every camera (under the hand): without memory the build fails;
+    with it the node keeps its last points, moved with the hand while grasped, until max_age."""
+    from cbfocus.graph.builder import NodeMemory
+
+    b = GraphBuilder(OracleSegmenter(), GeometricRelations(), points_per_node=32)
+    objs = [FocusObject("red cube", Role.OBJECT), FocusObject("green pad", Role.TARGET)]
+    tcp = np.eye(4)
+    tcp[:3, 3] = [0.0, 0.0, 0.02]                      # fingers around the cube, closing on it
+    grip = GripperState([0, 0, 0.02], 0.04, True)
+    mem = NodeMemory(max_age=2)
+    g0 = b.build(frames(), objs, gripper=grip, tcp_pose=tcp, robot_state=np.zeros(9), memory=mem).graph
+    assert g0.has("gripper", "grasping", "red cube")
+    hidden = [CameraFrame(f.depth, f.camera, f.rgb, {"segmentation": np.where(f.extras["segmentation"] == 3, 1,
+                                                                             f.extras["segmentation"]),
+                                                       "id_to_name": ID_MAP}) for f in frames()]
+    with pytest.raises(FocusError, match="red cube"):
+        b.build(hidden, objs, gripper=grip, tcp_pose=tcp, robot_state=np.zeros(9))
+    up = tcp.copy()
+    up[:3, 3] += [0.05, 0.0, 0.1]                      # the hand lifted and moved the cube
+    g1 = b.build(hidden, objs, gripper=grip, tcp_pose=up, robot_state=np.zeros(9), memory=mem).graph
+    n1 = g1.node("red cube")
+    assert n1.mask_area == 0 and g1.node("green pad").mask_area > 0
+    assert np.allclose(n1.centroid - g0.node("red cube").centroid, [0.05, 0.0, 0.1], atol=1e-5)
+    b.build(hidden, objs, gripper=grip, tcp_pose=up, robot_state=np.zeros(9), memory=mem)
+    with pytest.raises(FocusError, match="red cube"):           # unseen for max_age frames: given up
+        b.build(hidden, objs, gripper=grip, tcp_pose=up, robot_state=np.zeros(9), memory=mem)

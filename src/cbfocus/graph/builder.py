@@ -57,6 +57,43 @@ class BuildResult:
     relation_fallback: str | None = None
 
 
+class NodeMemory:
+    """Object permanence over the frames of one episode.
+
+    An object that no camera sees in a frame (under the hand, behind a wall) keeps the points
+    it had when last seen; while the gripper grasped it in that last graph, the points follow
+    the hand's motion rigidly (TCP pose then -> now). Such a node has ``mask_area == 0``.
+    After ``max_age`` frames unseen the memory gives up and the builder raises
+    :class:`FocusError` as it does without memory. One memory per episode (or session).
+    """
+
+    def __init__(self, max_age: int = 60) -> None:
+        self.max_age = max_age
+        self._last: dict[str, tuple[np.ndarray, np.ndarray | None, bool, int]] = {}
+
+    def remember(self, graph: SceneGraph, tcp_pose: np.ndarray | None) -> None:
+        for n in graph.nodes:
+            if n.role == Role.GRIPPER:
+                continue
+            age = 0 if n.mask_area > 0 else self._last.get(n.name, (None, None, False, 0))[3] + 1
+            self._last[n.name] = (n.points, None if tcp_pose is None else np.asarray(tcp_pose, np.float64),
+                                  graph.has(GRIPPER, "grasping", n.name), age)
+
+    def recall(self, name: str, tcp_pose: np.ndarray | None) -> np.ndarray | None:
+        if name not in self._last:
+            return None
+        pts, tcp0, grasped, age = self._last[name]
+        if age >= self.max_age:
+            return None
+        if grasped and tcp0 is not None and tcp_pose is not None:
+            T = np.asarray(tcp_pose, np.float64) @ np.linalg.inv(tcp0)
+            pts = (pts.astype(np.float64) @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+        return pts
+
+    def clear(self) -> None:
+        self._last.clear()
+
+
 class GraphBuilder:
     def __init__(self, segmenter: Segmenter, relations: RelationBackend, points_per_node: int = 100,
                  seed: int = 0, gripper_links: tuple[str, ...] = ("panda_hand", "panda_leftfinger", "panda_rightfinger"),
@@ -96,7 +133,8 @@ class GraphBuilder:
         return np.isin(seg, ids)
 
     def perceive(self, frames: list[CameraFrame], objects: list[FocusObject], *,
-                 tcp_pose: np.ndarray | None = None, gripper_width: float = 0.08) -> Perception:
+                 tcp_pose: np.ndarray | None = None, gripper_width: float = 0.08,
+                 memory: NodeMemory | None = None) -> Perception:
         """Segment, lift, fuse and sample: the nodes (gripper first) and the masks."""
         if not frames:
             raise FocusError("at least one camera frame is needed")
@@ -121,6 +159,11 @@ class GraphBuilder:
             nodes.append(Node(GRIPPER, Role.GRIPPER, farthest_point_sample(gp, self.points_per_node, self.seed)))
         for o in objects:
             cloud = np.concatenate(clouds[o.name])
+            if len(cloud) == 0 and memory is not None:
+                recalled = memory.recall(o.name, tcp_pose)
+                if recalled is not None:
+                    nodes.append(Node(o.name, o.role, recalled, mask_area=0))
+                    continue
             if len(cloud) == 0:
                 raise FocusError(f"object {o.name!r} is not visible in any camera (no valid depth in its mask)")
             sampled = farthest_point_sample(cloud, self.points_per_node, self.seed)
@@ -130,11 +173,13 @@ class GraphBuilder:
     def build(self, frames: list[CameraFrame], objects: list[FocusObject], *,
               gripper: GripperState | None = None, tcp_pose: np.ndarray | None = None,
               robot_state: np.ndarray | None = None, meta: FrameMeta | None = None,
-              goals: dict[str, np.ndarray] | None = None) -> BuildResult:
+              goals: dict[str, np.ndarray] | None = None, memory: NodeMemory | None = None) -> BuildResult:
         width = gripper.width if gripper is not None else 0.08
-        p = self.perceive(frames, objects, tcp_pose=tcp_pose, gripper_width=width)
+        p = self.perceive(frames, objects, tcp_pose=tcp_pose, gripper_width=width, memory=memory)
         res = infer_edges(self.relations, p.nodes, gripper if self.include_gripper else None, goals, frames[0].rgb)
         graph = SceneGraph(nodes=p.nodes, edges=res.edges, meta=meta or FrameMeta(), robot_state=robot_state)
+        if memory is not None:
+            memory.remember(graph, tcp_pose)
         return BuildResult(graph, p.masks, res.backend, res.fallback_reason)
 
 
@@ -150,5 +195,5 @@ def infer_edges(backend: RelationBackend, nodes: list[Node], gripper: GripperSta
     return res
 
 
-__all__ = ["BuildResult", "CameraFrame", "FocusError", "FocusObject", "GraphBuilder", "GRIPPER", "Perception",
+__all__ = ["BuildResult", "CameraFrame", "FocusError", "FocusObject", "GraphBuilder", "GRIPPER", "NodeMemory", "Perception",
            "SegmentationError", "infer_edges"]

@@ -3,10 +3,13 @@ demonstrations become scene graphs through the one focus path (:class:`GraphBuil
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 
-from cbfocus.graph.builder import CameraFrame, FocusObject, GraphBuilder
-from cbfocus.graph.scene_graph import FrameMeta, SceneGraph
+from cbfocus.graph.builder import CameraFrame, FocusObject, GraphBuilder, NodeMemory
+from cbfocus.graph.scene_graph import FrameMeta, Role, SceneGraph
 from cbfocus.perception.camera import Camera
 from cbfocus.perception.segment import OracleSegmenter
 from cbfocus.planner.skills import SKILLS
@@ -56,11 +59,98 @@ def default_builder(points_per_node: int = 100) -> GraphBuilder:
 
 
 def skill_graph(env, obs: dict, skill: str, names: dict[str, str], builder: GraphBuilder | None = None,
-                frame: int = 0) -> SceneGraph:
+                frame: int = 0, memory: NodeMemory | None = None) -> SceneGraph:
     """The focused graph of ``skill`` (its slots bound by ``names``) for one observation."""
     s = SKILLS[skill]
     objects = [FocusObject(names[slot], role) for slot, role in s.roles]
     gripper, tcp = gripper_state(env)
     b = builder or default_builder()
     return b.build(camera_frames(env, obs), objects, gripper=gripper, tcp_pose=tcp, robot_state=robot_state(env),
-                   meta=FrameMeta("", frame, s.text(**names))).graph
+                   meta=FrameMeta("", frame, s.text(**names)), memory=memory).graph
+
+
+# ---- demonstrations -> scene-graph episodes -------------------------------------------------
+
+def load_trajectories(h5_path: str | Path) -> tuple[dict, list[dict]]:
+    """The json of a ManiSkill trajectory file: its env info and its episodes."""
+    doc = json.loads(Path(h5_path).with_suffix(".json").read_text())
+    return doc["env_info"], doc["episodes"]
+
+
+def replay_episode(h5_path: str | Path, episode: dict, skill: str | None = None,
+                   builder: GraphBuilder | None = None, on_step=None, render: bool = False):
+    """Replay one recorded episode with the camera on and build ``skill``'s focused graph at
+    every step (default skill: the env's first sub-skill, its objects bound as in that
+    episode). Hidden objects are carried by a :class:`NodeMemory`. ``on_step(env, obs, graph)``
+    sees every step. Returns ``(graphs, actions, success)``, success being the skill's
+    predicate after the last action (a replay can diverge from the recording)."""
+    import gymnasium as gym
+    import h5py
+
+    import cbfocus.sim.tasks  # noqa: F401
+
+    env_info, _ = load_trajectories(h5_path)
+    kwargs = dict(env_info.get("env_kwargs", {}))
+    kwargs["obs_mode"] = "rgb+depth+segmentation"
+    if render:
+        kwargs["render_mode"] = "rgb_array"
+    env = gym.make(env_info["env_id"], **kwargs)
+    b = builder or default_builder()
+    memory = NodeMemory()
+    graphs: list[SceneGraph] = []
+    try:
+        with h5py.File(h5_path, "r") as f:
+            actions = np.asarray(f[f"traj_{episode['episode_id']}"]["actions"], np.float32)
+        obs, _ = env.reset(**episode.get("reset_kwargs", {"seed": episode["episode_seed"]}))
+        u = env.unwrapped
+        skill = skill or u.episode_skills()[0]
+        names = u.episode_bindings()[skill]
+        for t, a in enumerate(actions):
+            g = skill_graph(env, obs, skill, names, b, frame=t, memory=memory)
+            graphs.append(g)
+            if on_step is not None:
+                on_step(env, obs, g)
+            obs, *_ = env.step(a)
+        if on_step is not None:
+            on_step(env, obs, None)
+        success = bool(u.sub_skill_success()[skill][0])
+    finally:
+        env.close()
+    return graphs, actions, success
+
+
+def convert_demos(demo_dir: str | Path, store_path: str | Path, skill: str, points_per_node: int = 100,
+                  max_nodes: int = 4, limit: int | None = None, progress: bool = True) -> dict:
+    """Replay the successful demonstrations of ``skill`` in ``demo_dir`` into an
+    :class:`~cbfocus.training.dataset.EpisodeStore` of focused scene-graph frames.
+
+    Resumable: episodes whose (file, episode id) the store already holds are skipped. A replay
+    that no longer ends in success (the simulator diverged) is left out and counted.
+    """
+    from tqdm.auto import tqdm
+
+    from cbfocus.training.dataset import EpisodeInfo, EpisodeStore, Frame
+
+    store = EpisodeStore(store_path, "a", max_nodes=max_nodes, points_per_node=points_per_node, state_dim=9, action_dim=8)
+    have = {(e.get("source"), e.get("episode_id")) for e in store.episodes}
+    todo = []
+    for h5 in sorted(Path(demo_dir).glob(f"*.{skill}.w*.h5")):
+        _, episodes = load_trajectories(h5)
+        todo += [(h5, ep) for ep in episodes if ep.get("success", True) and (h5.name, ep["episode_id"]) not in have]
+    if limit is not None:
+        todo = todo[:max(0, limit - len(have))]
+    stats = {"converted": 0, "diverged": 0, "frames": 0, "carried_nodes": 0}
+    b = default_builder(points_per_node)
+    for h5, ep in tqdm(todo, desc=f"{skill} -> graphs", disable=not progress):
+        graphs, actions, ok = replay_episode(h5, ep, skill, b)
+        if not ok:
+            stats["diverged"] += 1
+            continue
+        frames = [Frame(g, a, g.meta.sub_goal) for g, a in zip(graphs, actions)]
+        stats["carried_nodes"] += sum(1 for g in graphs for n in g.nodes if n.role != Role.GRIPPER and n.mask_area == 0)
+        store.add_episode(frames, EpisodeInfo(skill, int(ep["episode_seed"]),
+                                              {"source": h5.name, "episode_id": int(ep["episode_id"])}))
+        stats["converted"] += 1
+        stats["frames"] += len(frames)
+    stats["episodes_in_store"] = store.n_episodes
+    return stats

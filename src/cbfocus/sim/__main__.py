@@ -1,0 +1,92 @@
+"""The benchmark's command line.
+
+    python -m cbfocus.sim list                                  families, skills, scenes
+    python -m cbfocus.sim render CBF-SortByColor-v1 [--skill S] [--seed 0] [--plain] [--out x.png]
+    python -m cbfocus.sim demos --skill put_into_bin -n 100 --workers 2 --out demos/
+    python -m cbfocus.sim convert demos/ --skill put_into_bin --out data/put_into_bin.zarr
+    python -m cbfocus.sim replay demos/CBF-PutIntoBin-v1.put_into_bin.w0.<run>.h5 [--episode 0] [--out x.mp4]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _list(args) -> int:
+    from cbfocus.planner.skills import FAMILIES, SKILLS
+    from cbfocus.sim.registry import COMPOSITIONS, TRAINING, env_class
+
+    for fam in FAMILIES:
+        print(f"{fam}:")
+        for name, s in SKILLS.items():
+            if s.family == fam:
+                env = TRAINING.get(name, "(no scene yet)")
+                print(f"  skill {name:28s} {env:30s} budget {s.step_budget:3d}  \"{s.description}\"")
+        for env_id, f in COMPOSITIONS.items():
+            if f == fam:
+                cls = env_class(env_id)
+                print(f"  composition {env_id:30s} sub-skills {', '.join(cls.skills)}")
+    return 0
+
+
+def _render(args) -> int:
+    from cbfocus.sim.pictures import scene_picture
+
+    out = Path(args.out or f"{args.env_id}_{args.skill or 'first'}_{args.seed}.png")
+    out.write_bytes(scene_picture(args.env_id, args.skill, args.seed, {} if args.plain else None))
+    print(out)
+    return 0
+
+
+def _convert(args) -> int:
+    from cbfocus.sim.convert import convert_demos
+
+    stats = convert_demos(args.demo_dir, args.out, args.skill, args.points, limit=args.limit)
+    print(json.dumps(stats))
+    return 0 if stats["episodes_in_store"] > 0 else 1
+
+
+def _replay(args) -> int:
+    from cbfocus.sim.pictures import replay_video
+
+    out = args.out or str(Path(args.h5).with_suffix("")) + f".ep{args.episode}.mp4"
+    print(json.dumps(replay_video(args.h5, out, args.episode)))
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m cbfocus.sim", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="verb", required=True)
+    sub.add_parser("list", help="families, atomic skills and scenes")
+    r = sub.add_parser("render", help="a scene picture with a skill's scene-graph overlay")
+    r.add_argument("env_id")
+    r.add_argument("--skill")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--plain", action="store_true", help="no distractors or other variation")
+    r.add_argument("--out")
+    sub.add_parser("demos", help="generate expert demonstrations (see its --help)", add_help=False)
+    c = sub.add_parser("convert", help="demonstrations -> scene-graph episode store (zarr)")
+    c.add_argument("demo_dir")
+    c.add_argument("--skill", required=True)
+    c.add_argument("--out", required=True)
+    c.add_argument("--points", type=int, default=100, help="points per node")
+    c.add_argument("--limit", type=int, help="at most this many episodes in the store")
+    p = sub.add_parser("replay", help="replay a demonstration to mp4")
+    p.add_argument("h5")
+    p.add_argument("--episode", type=int, default=0)
+    p.add_argument("--out")
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["demos"]:
+        from cbfocus.sim.demos import main as demos_main
+
+        return demos_main(argv[1:])
+    args = ap.parse_args(argv)
+    return {"list": _list, "render": _render, "convert": _convert, "replay": _replay}[args.verb](args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
