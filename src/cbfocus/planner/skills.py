@@ -30,8 +30,8 @@ class AtomicSkill:
     description: str                       # template; {slots} filled with object names
     roles: tuple[tuple[str, Role], ...]    # (slot, role) in node order after the gripper
     predicate: Callable[..., Predicate]     # slot values -> completion predicate
-    # control steps (pd_joint_pos, 20 Hz) a sub-skill may take: about twice what the scripted
-    # expert needs (150-190 steps for pick-and-place skills, 190-280 for pushes and tools)
+    # control steps (pd_joint_pos, 20 Hz) a sub-skill may take: 1.4-2x what the scripted expert
+    # needs (150-215 steps for pick-and-place skills and the stack push, 240-390 with a tool)
     step_budget: int = 350
 
     def text(self, **names: str) -> str:

@@ -109,6 +109,16 @@ def _sort(skill: str):
     return place
 
 
+def slide(planner, start: sapien.Pose, end: sapien.Pose, pieces: int = 4) -> bool:
+    """A straight motion along the table (a push or a pull must not leave it): one screw motion,
+    or, where none is found for the whole way, the same line in ``pieces`` shorter ones."""
+    if _ok(planner.move_to_pose_with_screw(end)):
+        return True
+    a, b = np.asarray(start.p), np.asarray(end.p)
+    return all(_ok(planner.move_to_pose_with_screw(sapien.Pose(a + (b - a) * (k / pieces), end.q)))
+               for k in range(1, pieces + 1))
+
+
 @contextmanager
 def slowly(planner, factor: float):
     """Scale the planner's joint velocity and acceleration limits (for pushes that must not
@@ -143,7 +153,7 @@ def push_stack_to_center(env, planner) -> bool:
         if not move(planner, pose):
             return False
     with slowly(planner, PUSH_SLOW):
-        if not move(planner, at(end, PUSH_Z)):
+        if not slide(planner, at(start, PUSH_Z), at(end, PUSH_Z)):
             return False
         back = end - d * 0.05
         return move(planner, at(back, PUSH_Z)) and move(planner, at(back, 0.12))
@@ -163,9 +173,10 @@ TOOL_CARRY_Z = 0.09    # tcp height while a tool is carried over the cubes
 TOOL_STROKE = 0.15     # how far a tool pulls or pushes
 
 
-def _take_tool(env, planner, tool) -> tuple[sapien.Pose, np.ndarray]:
-    """Grasp ``tool`` across its handle, ``GRIP_AT`` from its back end, and lift it; returns the
-    grasp pose and the tool's x axis (the tool keeps its world yaw while held)."""
+def _take_tool(env, planner, tool, turn: float = 0.0) -> tuple[sapien.Pose, sapien.Pose, np.ndarray]:
+    """Grasp ``tool`` across its handle, ``GRIP_AT`` from its back end, lift it and turn it by
+    ``turn`` rad about the vertical; returns the grasp pose, the hand's pose after the turn and
+    the tool's x axis after the turn."""
     u = env.unwrapped
     m = tool.pose.sp.to_transformation_matrix()
     grip = m[:3, 3] + m[:3, 0] * GRIP_AT
@@ -173,58 +184,92 @@ def _take_tool(env, planner, tool) -> tuple[sapien.Pose, np.ndarray]:
     g = u.agent.build_grasp_pose(np.array([0, 0, -1.0]), near_tcp_closing(env, m[:3, 1]), grip)
     for pose in (sapien.Pose(grip + [0, 0, 0.06], g.q), g):
         if not move(planner, pose):
-            return None, None
+            return None, None, None
     planner.close_gripper()
     if not move(planner, sapien.Pose([grip[0], grip[1], TOOL_CARRY_Z], g.q)):
-        return None, None
-    return g, m[:3, 0]
+        return None, None, None
+    if not turn:
+        return g, g, m[:3, 0]
+    rz = sapien.Pose(q=[np.cos(turn / 2), 0, 0, np.sin(turn / 2)])
+    held = sapien.Pose(g.p, (rz * sapien.Pose(q=g.q)).q)
+    c, s_ = np.cos(turn), np.sin(turn)
+    ax = np.array([c * m[0, 0] - s_ * m[1, 0], s_ * m[0, 0] + c * m[1, 0], 0.0])
+    if not move(planner, sapien.Pose([grip[0], grip[1], TOOL_CARRY_Z], held.q)):
+        return None, None, None
+    return g, held, ax
 
 
-def _stroke(env, planner, q, start_xy, direction) -> bool:
-    """Lower the held tool to the table at ``start_xy`` (tcp), slide it ``TOOL_STROKE`` along
-    ``direction``, let go and rise."""
+def _stroke(env, planner, grasp: sapien.Pose, q, start_xy, direction, length: float = TOOL_STROKE) -> bool:
+    """Lower the held tool to the table at ``start_xy`` (tcp), slide it ``length`` along
+    ``direction``, lift it and put it back where it was taken (out of the next skill's way)."""
     z = TOOL_HALF_H + 0.003
-    end = np.asarray(start_xy) + np.asarray(direction) * TOOL_STROKE
+    end = np.asarray(start_xy) + np.asarray(direction) * length
     for pose in (sapien.Pose([*start_xy, TOOL_CARRY_Z], q), sapien.Pose([*start_xy, z], q)):
         if not move(planner, pose):
             return False
     with slowly(planner, PUSH_SLOW):
-        if not move(planner, sapien.Pose([*end, z], q)):
+        if not slide(planner, sapien.Pose([*start_xy, z], q), sapien.Pose([*end, z], q)):
+            return False
+    home = grasp.p
+    for pose in (sapien.Pose([*end, TOOL_CARRY_Z], q), sapien.Pose([home[0], home[1], TOOL_CARRY_Z], grasp.q),
+                 sapien.Pose([home[0], home[1], home[2] + 0.005], grasp.q)):
+        if not move(planner, pose):
             return False
     planner.open_gripper()
-    return move(planner, sapien.Pose([*end, TOOL_CARRY_Z], q))
+    return move(planner, sapien.Pose([home[0], home[1], TOOL_CARRY_Z], grasp.q))
 
 
-def pull_cube_with_tool(env, planner) -> bool:
-    """Hold the L tool, lower its hook just beyond the cube (the cube centred on the hook), pull back."""
-    u = env.unwrapped
-    b = u.episode_bindings()["pull_cube_with_tool"]
-    g, ax = _take_tool(env, planner, u.objects[b["tool"]])
-    if g is None:
-        return False
-    c = u.objects[b["obj"]].pose.sp.p
-    ay = np.array([-ax[1], ax[0], 0.0])
-    # the hook's inner face (tool x = TOOL_LEN - 2 half widths) 1.5 cm beyond the cube's far face
-    origin = c[:2] + ax[:2] * (CUBE_HALF + 0.015 - (TOOL_LEN - 2 * TOOL_HALF_W)) - ay[:2] * (TOOL_HALF_W + HOOK_LEN / 2)
-    return _stroke(env, planner, g.q, origin + ax[:2] * GRIP_AT, -ax[:2])
+DIAGONAL = np.radians(30)   # how far family 5's strokes turn off the straight line
 
 
-def push_cube_with_stick(env, planner) -> bool:
-    """Hold the stick, lower its front end 2 cm short of the cube (in line with it), push away."""
-    u = env.unwrapped
-    b = u.episode_bindings()["push_cube_with_stick"]
-    g, ax = _take_tool(env, planner, u.objects[b["tool"]])
-    if g is None:
-        return False
-    c = u.objects[b["obj"]].pose.sp.p
-    origin = c[:2] - ax[:2] * (CUBE_HALF + 0.02 + TOOL_LEN)
-    return _stroke(env, planner, g.q, origin + ax[:2] * GRIP_AT, ax[:2])
+def _pull(skill: str, turn: float, length: float = TOOL_STROKE):
+    def pull(env, planner) -> bool:
+        """Hold the L tool (turned by ``turn``), lower its hook just beyond the cube, the cube
+        centred on the hook, and pull along the tool's axis: straight back, or diagonally."""
+        u = env.unwrapped
+        b = u.episode_bindings()[skill]
+        g, held, ax = _take_tool(env, planner, u.objects[b["tool"]], turn)
+        if g is None:
+            return False
+        c = u.objects[b["obj"]].pose.sp.p
+        ay = np.array([-ax[1], ax[0], 0.0])
+        # the hook's inner face (tool x = TOOL_LEN - 2 half widths) 1.5 cm beyond the cube's far face
+        origin = c[:2] + ax[:2] * (CUBE_HALF + 0.015 - (TOOL_LEN - 2 * TOOL_HALF_W)) - ay[:2] * (TOOL_HALF_W + HOOK_LEN / 2)
+        return _stroke(env, planner, g, held.q, origin + ax[:2] * GRIP_AT, -ax[:2], length)
+
+    return pull
+
+
+def _push(skill: str, turn: float, length: float = TOOL_STROKE):
+    def push(env, planner) -> bool:
+        """Hold the stick (turned by ``turn``), lower its front end 2 cm short of the cube, in
+        line with it, and push along the stick's axis."""
+        u = env.unwrapped
+        b = u.episode_bindings()[skill]
+        g, held, ax = _take_tool(env, planner, u.objects[b["tool"]], turn)
+        if g is None:
+            return False
+        c = u.objects[b["obj"]].pose.sp.p
+        origin = c[:2] - ax[:2] * (CUBE_HALF + 0.02 + TOOL_LEN)
+        return _stroke(env, planner, g, held.q, origin + ax[:2] * GRIP_AT, ax[:2], length)
+
+    return push
+
+
+pull_cube_with_tool = _pull("pull_cube_with_tool", 0.0)
+push_cube_with_stick = _push("push_cube_with_stick", 0.0)
+# diagonal strokes are longer: 0.17 m at 30 degrees moves the cube 0.13 m along x
+pull_around_obstacle_left = _pull("pull_around_obstacle_left", -DIAGONAL, 0.17)
+pull_around_obstacle_right = _pull("pull_around_obstacle_right", DIAGONAL, 0.17)
+push_past_obstacle = _push("push_past_obstacle", DIAGONAL, 0.17)
 
 
 SKILL_EXPERTS = {"take_out_of_bin": take_out_of_bin, "put_into_bin": put_into_bin,
                  **{s: _sort(s) for s in SORT}, "push_stack_to_center": push_stack_to_center,
                  "lift_cube_to_center": lift_cube_to_center, "stack_cube": stack_cube,
-                 "pull_cube_with_tool": pull_cube_with_tool, "push_cube_with_stick": push_cube_with_stick}
+                 "pull_cube_with_tool": pull_cube_with_tool, "push_cube_with_stick": push_cube_with_stick,
+                 "pull_around_obstacle_left": pull_around_obstacle_left,
+                 "pull_around_obstacle_right": pull_around_obstacle_right, "push_past_obstacle": push_past_obstacle}
 
 
 def settle(env, planner, steps: int = 10) -> None:

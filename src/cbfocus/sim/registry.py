@@ -21,12 +21,17 @@ TRAINING: dict[str, str] = {
     "stack_cube": "CBF-StackCube-v1",
     "pull_cube_with_tool": "CBF-PullCubeWithTool-v1",
     "push_cube_with_stick": "CBF-PushCubeWithStick-v1",
+    "pull_around_obstacle_left": "CBF-PullAroundObstacleLeft-v1",
+    "pull_around_obstacle_right": "CBF-PullAroundObstacleRight-v1",
+    "push_past_obstacle": "CBF-PushPastObstacle-v1",
 }
 COMPOSITIONS: dict[str, str] = {
     "CBF-CubeOutAndIn-v1": "cube_in_out",
     "CBF-SortByColor-v1": "sort_by_color",
     "CBF-StackingGame-v1": "stacking",
     "CBF-ToolsUsage-v1": "tools",
+    "CBF-ObstacleAvoidance-v1": "obstacles",
+    "CBF-ObstacleAvoidanceBricks-v1": "obstacles",   # held out: an obstacle shape no training scene has
 }
 
 

@@ -1,5 +1,7 @@
-"""Family 4 ("tools usage"): displacement predicates on constructed states; the composition's
-seed picks which cube is pulled and which pushed, and its bindings and instruction follow."""
+"""Families 4 ("tools usage") and 5 ("obstacle avoidance"): displacement predicates on
+constructed states; the composition's seed picks which cube is pulled and which pushed (and, in
+family 5, the side of the pull), and its bindings and instruction follow; the obstacles really
+block the straight strokes; the held-out scene has another obstacle shape."""
 
 import gymnasium as gym
 import pytest
@@ -62,3 +64,48 @@ def test_reverse_case_swaps_the_cubes(env):
     obs, _ = env.reset(seed=seen["green cube"])
     g = skill_graph(env, obs, "pull_cube_with_tool", env.unwrapped.episode_bindings()["pull_cube_with_tool"])
     assert g.names == ["gripper", "green cube", "red tool"]            # the other cube and tool out of focus
+
+
+@pytest.mark.parametrize("env_id,skill", [("CBF-PullAroundObstacleLeft-v1", "pull_around_obstacle_left"),
+                                          ("CBF-PullAroundObstacleRight-v1", "pull_around_obstacle_right"),
+                                          ("CBF-PushPastObstacle-v1", "push_past_obstacle")])
+def test_a_straight_stroke_hits_the_obstacle(env_id, skill):
+    """The obstacle matters: the family-4 stroke (straight, same length) moves the cube far
+    enough but knocks the obstacle, so the skill fails; the diagonal expert succeeds."""
+    from cbfocus.sim import experts as E
+
+    env = gym.make(env_id, obs_mode="state")
+    try:
+        env.reset(seed=0)
+        straight = (E._pull if "pull" in skill else E._push)(skill, 0.0, 0.17)
+        pl = E.planner_for(env)
+        straight(env, pl)
+        E.settle(env, pl)
+        pl.close()
+        u = env.unwrapped
+        b = u.episode_bindings()[skill]
+        assert bool(u.displaced(b["obj"], -1.0 if "pull" in skill else 1.0)[0])
+        assert not bool(u.still(b["obstacle"])[0]) and not bool(u.sub_skill_success()[skill][0])
+        assert E.solve(env, seed=0) == {skill: True}
+    finally:
+        env.close()
+
+
+def test_obstacle_composition_side_and_held_out_shape():
+    sides = set()
+    for env_id in ("CBF-ObstacleAvoidance-v1", "CBF-ObstacleAvoidanceBricks-v1"):
+        env = gym.make(env_id, obs_mode="state", variation={})
+        try:
+            for seed in range(6):
+                env.reset(seed=seed)
+                u = env.unwrapped
+                skills = u.episode_skills()
+                assert skills[1] == "push_past_obstacle" and skills[0].startswith("pull_around_obstacle_")
+                assert set(u.episode_bindings()) == set(skills) and set(u.sub_skill_success()) == set(skills)
+                sides.add(skills[0])
+            parts = [len(c.collision_shapes) for c in u.objects["pull obstacle"]._objs[0].components
+                     if hasattr(c, "collision_shapes")]
+            assert parts == ([3] if u.bricks else [1]), (env_id, parts)   # bricks: a shape no training scene has
+        finally:
+            env.close()
+    assert sides == {"pull_around_obstacle_left", "pull_around_obstacle_right"}

@@ -1,4 +1,5 @@
-"""Family 4, "tools usage": a red L-shaped tool, a yellow stick, a blue and a green cube.
+"""Families 4 ("tools usage") and 5 ("obstacle avoidance"): a red L-shaped tool, a yellow
+stick, a blue and a green cube and, in family 5, obstacles.
 
 Tool frames: both tools lie along their local +x with their origin at the back end (the end
 the robot holds); the L tool's hook sticks out to its local +y at the front end.
@@ -16,6 +17,25 @@ pushes) from where it started, and rests on the table.
 Composition scene ``CBF-ToolsUsage-v1``: both tools and both cubes; "pull back the blue cube
 with red tool and push away the green cube with yellow tool", or, drawn from the seed, the
 reverse (the green cube pulled, the blue one pushed). Varied by default.
+
+Family 5 puts a loose block (the "pull obstacle", "push obstacle") where a straight stroke
+would hit it, so the cube has to go diagonally, about 30 degrees off the straight line:
+
+* ``CBF-PullAroundObstacleLeft-v1`` — ``pull_around_obstacle_left``: the block lies about
+  22 cm behind the blue cube, right of its line, where the L tool's handle and the hand pass in
+  a straight pull; pull back and to the left (+y) past it.
+* ``CBF-PullAroundObstacleRight-v1`` — ``pull_around_obstacle_right``: the block lies across
+  that line; pull back and to the right (-y) past it. (The hook sticks out to the left of the
+  handle, so the handle always trails on the cube's right: the block is placed where the
+  handle, not only the cube, would hit it.)
+* ``CBF-PushPastObstacle-v1`` — ``push_past_obstacle``: the block lies 9 cm in front of the
+  green cube, slightly right of its line; push away and to the left past it.
+
+Success as in family 4, and the block moved less than 2 cm. Composition scenes
+``CBF-ObstacleAvoidance-v1`` (the pull side drawn from the seed; "pull one cube back with red
+tool and push another cube away with yellow tool, while avoiding the obstacles") and the held-out
+``CBF-ObstacleAvoidanceBricks-v1``, whose blocks are rows of three small bricks, a shape no
+training scene shows.
 """
 
 from __future__ import annotations
@@ -32,15 +52,43 @@ TOOL_LEN, TOOL_HALF_W, TOOL_HALF_H = 0.2, 0.0125, 0.0125     # handle (and stick
 HOOK_LEN = 0.07                                              # how far the hook sticks out sideways
 GRIP_AT = 0.08                                               # where the hand holds a tool, from its back end
 DISPLACEMENT = 0.1
-PULL_SKILLS = ("pull_cube_with_tool",)
-PUSH_SKILLS = ("push_cube_with_stick",)
+PULL_SKILLS = ("pull_cube_with_tool", "pull_around_obstacle_left", "pull_around_obstacle_right")
+PUSH_SKILLS = ("push_cube_with_stick", "push_past_obstacle")
+OBSTACLE_SKILLS = ("pull_around_obstacle_left", "pull_around_obstacle_right", "push_past_obstacle")
+OBSTACLE_HALF = (0.015, 0.04, 0.02)      # a block lying across the path
+BRICK_HALF = 0.012                       # the held-out shape: three bricks in a row
+PULL_OBSTACLE_BEHIND = 0.22              # how far behind the pulled cube the block lies
+PUSH_OBSTACLE_AHEAD = 0.09               # how far in front of the pushed cube
+GREY_BROWN = (0.47, 0.39, 0.35, 1.0)
 
 
 def tool_bindings(skills, reverse: bool = False) -> dict[str, dict[str, str]]:
     """Slot bindings of the tool skills; ``reverse`` swaps which cube is pulled and which pushed."""
     pull_cube, push_cube = ("green cube", "blue cube") if reverse else ("blue cube", "green cube")
-    return {s: {"obj": pull_cube, "tool": "red tool"} if s in PULL_SKILLS else {"obj": push_cube, "tool": "yellow tool"}
-            for s in skills}
+    out = {}
+    for s in skills:
+        pull = s in PULL_SKILLS
+        b = {"obj": pull_cube, "tool": "red tool"} if pull else {"obj": push_cube, "tool": "yellow tool"}
+        if s in OBSTACLE_SKILLS:
+            b["obstacle"] = "pull obstacle" if pull else "push obstacle"
+        out[s] = b
+    return out
+
+
+def build_obstacle(scene, name: str, bricks: bool):
+    """A loose block (it moves when hit, which the predicates check), or three bricks in a row."""
+    b = scene.create_actor_builder()
+    mat = sapien.render.RenderMaterial(base_color=list(GREY_BROWN))
+    if bricks:
+        h = BRICK_HALF
+        parts = [(sapien.Pose([0, y, h]), [h, h, h]) for y in (-OBSTACLE_HALF[1] + h, 0.0, OBSTACLE_HALF[1] - h)]
+    else:
+        parts = [(sapien.Pose([0, 0, OBSTACLE_HALF[2]]), list(OBSTACLE_HALF))]
+    for pose, half in parts:
+        b.add_box_collision(pose, half, density=2000)
+        b.add_box_visual(pose, half, material=mat)
+    b.initial_pose = sapien.Pose([0, 0, 1.0])
+    return b.build(name=name)
 
 
 def build_l_tool(scene, name: str, color):
@@ -72,6 +120,8 @@ class ToolsEnv(FocusTableEnv):
     family = "tools"
     skills = ("pull_cube_with_tool", "push_cube_with_stick")
     case = "fixed"          # "fixed" or "random" (the composition may swap the cubes' roles per episode)
+    pull_side = "left"      # family 5: the side a pull passes its block on; "random" draws it per episode
+    bricks = False          # family 5 held out: the blocks are rows of bricks
     bindings = tool_bindings(skills)
     instruction = "pull back the blue cube with red tool and push away the green cube with yellow tool"
 
@@ -85,6 +135,10 @@ class ToolsEnv(FocusTableEnv):
         if pushes or self.case == "random":
             o["green cube"] = cube(self.scene, "green_cube", GREEN)
             o["yellow tool"] = build_stick(self.scene, "yellow_tool", YELLOW)
+        if any(s in OBSTACLE_SKILLS and s in PULL_SKILLS for s in self.skills):
+            o["pull obstacle"] = build_obstacle(self.scene, "pull_obstacle", self.bricks)
+        if "push_past_obstacle" in self.skills:
+            o["push obstacle"] = build_obstacle(self.scene, "push_obstacle", self.bricks)
         return o
 
     def __init_subclass__(cls, **kw):
@@ -92,7 +146,7 @@ class ToolsEnv(FocusTableEnv):
         cls.bindings = tool_bindings(cls.skills)
 
     def episode_bindings(self) -> dict[str, dict[str, str]]:
-        return tool_bindings(self.skills, getattr(self, "_reverse", False))
+        return tool_bindings(self.episode_skills(), getattr(self, "_reverse", False))
 
     def keepout(self, name: str) -> float:
         return 0.22 if "tool" in name else 0.1
@@ -106,20 +160,39 @@ class ToolsEnv(FocusTableEnv):
         if "yellow tool" in o:
             set_xy(o["yellow tool"], torch.stack([_u(n, -0.3, -0.24), _u(n, 0.24, 0.3)], 1), TOOL_HALF_H)
         both = "red tool" in o and "yellow tool" in o
+        side = self.pull_side if self.pull_side != "random" else ("left" if bool(torch.rand(1) < 0.5) else "right")
+        self._pull_side = side
+        obstacles = "pull obstacle" in o or "push obstacle" in o
         if pull_cube in o:
-            y = _u(n, -0.12, -0.04) if both else _u(n, -0.08, 0.08)
+            # with obstacles, a pull to the left needs room on its left, one to the right on its right
+            y = ((_u(n, -0.14, -0.06) if side == "left" else _u(n, -0.08, -0.02)) if obstacles else _u(n, -0.12, -0.04)) \
+                if both else _u(n, -0.08, 0.08)
             set_xy(o[pull_cube], torch.stack([_u(n, 0.14, 0.2), y], 1), CUBE_HALF, _u(n, -0.3, 0.3))
         if push_cube in o:
-            y = _u(n, 0.06, 0.14) if both else _u(n, -0.08, 0.08)
+            y = (_u(n, 0.1, 0.16) if obstacles else _u(n, 0.06, 0.14)) if both else _u(n, -0.08, 0.08)
             set_xy(o[push_cube], torch.stack([_u(n, -0.06, 0.02), y], 1), CUBE_HALF, _u(n, -0.3, 0.3))
+        if "pull obstacle" in o:   # where the handle (left) or the cube and handle (right) would hit it
+            c = o[pull_cube].pose.p[:, :2]
+            dy = -0.05 if side == "left" else 0.0
+            set_xy(o["pull obstacle"], torch.stack([c[:, 0] - PULL_OBSTACLE_BEHIND, c[:, 1] + dy], 1), 0.0)
+        if "push obstacle" in o:
+            c = o[push_cube].pose.p[:, :2]
+            set_xy(o["push obstacle"], torch.stack([c[:, 0] + PUSH_OBSTACLE_AHEAD, c[:, 1] - 0.025], 1), 0.0)
         self._start = {k: a.pose.p.clone() for k, a in o.items()}
 
     def displaced(self, name: str, direction: float) -> torch.Tensor:
         p = self.objects[name].pose.p
         return (direction * (p[:, 0] - self._start[name][:, 0]) >= DISPLACEMENT) & (p[:, 2] < CUBE_HALF + 0.01)
 
+    def still(self, name: str) -> torch.Tensor:
+        return torch.linalg.norm(self.objects[name].pose.p[:, :2] - self._start[name][:, :2], dim=1) < 0.02
+
     def sub_skill_success(self) -> dict[str, torch.Tensor]:
-        return {s: self.displaced(b["obj"], -1.0 if s in PULL_SKILLS else 1.0) for s, b in self.episode_bindings().items()}
+        out = {}
+        for s, b in self.episode_bindings().items():
+            ok = self.displaced(b["obj"], -1.0 if s in PULL_SKILLS else 1.0)
+            out[s] = ok & self.still(b["obstacle"]) if "obstacle" in b else ok
+        return out
 
 
 @register_env("CBF-PullCubeWithTool-v1", max_episode_steps=episode_limit(["pull_cube_with_tool"]))
@@ -143,3 +216,47 @@ class ToolsUsageEnv(ToolsEnv):
     def instruction(self) -> str:  # the reverse case names the cubes the other way round
         a, b = ("green", "blue") if getattr(self, "_reverse", False) else ("blue", "green")
         return f"pull back the {a} cube with red tool and push away the {b} cube with yellow tool"
+
+
+class ObstacleEnv(ToolsEnv):
+    family = "obstacles"
+
+    def episode_skills(self) -> list[str]:
+        if len(self.skills) == 1:
+            return list(self.skills)
+        return [f"pull_around_obstacle_{self._pull_side}", "push_past_obstacle"]
+
+
+@register_env("CBF-PullAroundObstacleLeft-v1", max_episode_steps=episode_limit(["pull_around_obstacle_left"]))
+class PullLeftEnv(ObstacleEnv):
+    skills, pull_side = ("pull_around_obstacle_left",), "left"
+    instruction = "pull back the blue cube with the red tool around the left of the pull obstacle"
+
+
+@register_env("CBF-PullAroundObstacleRight-v1", max_episode_steps=episode_limit(["pull_around_obstacle_right"]))
+class PullRightEnv(ObstacleEnv):
+    skills, pull_side = ("pull_around_obstacle_right",), "right"
+    instruction = "pull back the blue cube with the red tool around the right of the pull obstacle"
+
+
+@register_env("CBF-PushPastObstacle-v1", max_episode_steps=episode_limit(["push_past_obstacle"]))
+class PushPastEnv(ObstacleEnv):
+    skills = ("push_past_obstacle",)
+    instruction = "push away the green cube with the yellow tool avoiding the push obstacle"
+
+
+_AVOID = ("pull_around_obstacle_left", "pull_around_obstacle_right", "push_past_obstacle")
+
+
+@register_env("CBF-ObstacleAvoidance-v1", max_episode_steps=episode_limit(["pull_around_obstacle_left", "push_past_obstacle"]))
+class ObstacleAvoidanceEnv(ObstacleEnv):
+    skills, case, pull_side = _AVOID, "random", "random"
+    instruction = ("pull one cube back with red tool and push another cube away with yellow tool, "
+                   "while avoiding the obstacles")
+    default_variation = SceneVariation.composition()
+
+
+@register_env("CBF-ObstacleAvoidanceBricks-v1",
+              max_episode_steps=episode_limit(["pull_around_obstacle_left", "push_past_obstacle"]))
+class ObstacleAvoidanceBricksEnv(ObstacleAvoidanceEnv):
+    bricks = True
