@@ -13,13 +13,13 @@ from cbfocus.training.dataset import EpisodeStore
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
     out = tmp_path_factory.mktemp("demos")
-    assert generate("put_into_bin", out, 1, workers=1, progress=False) == 1
+    assert generate("put_into_bin", out, 2, workers=1, progress=False) == 2
     return out
 
 
 def test_demo_converts_to_focused_frames(demos, tmp_path):
     store_path = tmp_path / "put_into_bin.zarr"
-    stats = convert_demos(demos, store_path, "put_into_bin", points_per_node=32, progress=False)
+    stats = convert_demos(demos, store_path, "put_into_bin", points_per_node=32, limit=1, progress=False)
     assert stats["converted"] == 1 and stats["diverged"] == 0 and stats["episodes_in_store"] == 1
     h5 = next(demos.glob("*.h5"))
     _, episodes = load_trajectories(h5)
@@ -34,8 +34,11 @@ def test_demo_converts_to_focused_frames(demos, tmp_path):
     with h5py.File(h5) as f:
         recorded = np.asarray(f["traj_0"]["actions"])
     assert np.allclose(np.asarray(store.root["action"][:]), recorded)
-    again = convert_demos(demos, store_path, "put_into_bin", points_per_node=32, progress=False)
+    again = convert_demos(demos, store_path, "put_into_bin", points_per_node=32, limit=1, progress=False)
     assert again["converted"] == 0 and again["episodes_in_store"] == 1   # resumed: nothing twice
+    more = convert_demos(demos, store_path, "put_into_bin", points_per_node=32, workers=2, progress=False)
+    assert more["converted"] == 1 and more["episodes_in_store"] == 2     # the other one, in a worker process
+    assert len({(e["source"], e["episode_id"]) for e in EpisodeStore(store_path).episodes}) == 2
 
 
 def test_replay_to_mp4(demos, tmp_path):

@@ -3,7 +3,7 @@
     python -m cbfocus.sim list                                  families, skills, scenes
     python -m cbfocus.sim render CBF-SortByColor-v1 [--skill S] [--seed 0] [--plain] [--out x.png]
     python -m cbfocus.sim demos --skill put_into_bin -n 100 --workers 2 --out demos/
-    python -m cbfocus.sim convert demos/ --skill put_into_bin --out data/put_into_bin.zarr
+    python -m cbfocus.sim convert demos/ --skill put_into_bin --out data/put_into_bin.zarr [--workers 2]
     python -m cbfocus.sim replay demos/CBF-PutIntoBin-v1.put_into_bin.w0.<run>.h5 [--episode 0] [--out x.mp4]
 """
 
@@ -44,7 +44,7 @@ def _render(args) -> int:
 def _convert(args) -> int:
     from cbfocus.sim.convert import convert_demos
 
-    stats = convert_demos(args.demo_dir, args.out, args.skill, args.points, limit=args.limit)
+    stats = convert_demos(args.demo_dir, args.out, args.skill, args.points, limit=args.limit, workers=args.workers)
     print(json.dumps(stats))
     return 0 if stats["episodes_in_store"] > 0 else 1
 
@@ -75,6 +75,7 @@ def main(argv=None) -> int:
     c.add_argument("--out", required=True)
     c.add_argument("--points", type=int, default=100, help="points per node")
     c.add_argument("--limit", type=int, help="at most this many episodes in the store")
+    c.add_argument("--workers", type=int, default=2, help="replay processes")
     p = sub.add_parser("replay", help="replay a demonstration to mp4")
     p.add_argument("h5")
     p.add_argument("--episode", type=int, default=0)

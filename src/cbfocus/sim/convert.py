@@ -119,14 +119,24 @@ def replay_episode(h5_path: str | Path, episode: dict, skill: str | None = None,
     return graphs, actions, success
 
 
+def _replay_job(job) -> tuple:
+    """One demonstration, replayed in a worker process; graphs travel as msgpack bytes."""
+    h5, ep, skill, points = job
+    graphs, actions, ok = replay_episode(h5, ep, skill, default_builder(points))
+    return str(h5), ep, ok, [g.to_msgpack() for g in graphs], actions
+
+
 def convert_demos(demo_dir: str | Path, store_path: str | Path, skill: str, points_per_node: int = 100,
-                  max_nodes: int = 4, limit: int | None = None, progress: bool = True) -> dict:
+                  max_nodes: int = 4, limit: int | None = None, workers: int = 1, progress: bool = True) -> dict:
     """Replay the successful demonstrations of ``skill`` in ``demo_dir`` into an
     :class:`~cbfocus.training.dataset.EpisodeStore` of focused scene-graph frames.
 
-    Resumable: episodes whose (file, episode id) the store already holds are skipped. A replay
-    that no longer ends in success (the simulator diverged) is left out and counted.
+    ``workers`` processes replay in parallel (one SAPIEN scene each); this process alone writes
+    the store. Resumable: episodes whose (file, episode id) the store already holds are skipped.
+    A replay that no longer ends in success (the simulator diverged) is left out and counted.
     """
+    import multiprocessing as mp
+
     from tqdm.auto import tqdm
 
     from cbfocus.training.dataset import EpisodeInfo, EpisodeStore, Frame
@@ -140,17 +150,25 @@ def convert_demos(demo_dir: str | Path, store_path: str | Path, skill: str, poin
     if limit is not None:
         todo = todo[:max(0, limit - len(have))]
     stats = {"converted": 0, "diverged": 0, "frames": 0, "carried_nodes": 0}
-    b = default_builder(points_per_node)
-    for h5, ep in tqdm(todo, desc=f"{skill} -> graphs", disable=not progress):
-        graphs, actions, ok = replay_episode(h5, ep, skill, b)
-        if not ok:
-            stats["diverged"] += 1
-            continue
-        frames = [Frame(g, a, g.meta.sub_goal) for g, a in zip(graphs, actions)]
-        stats["carried_nodes"] += sum(1 for g in graphs for n in g.nodes if n.role != Role.GRIPPER and n.mask_area == 0)
-        store.add_episode(frames, EpisodeInfo(skill, int(ep["episode_seed"]),
-                                              {"source": h5.name, "episode_id": int(ep["episode_id"])}))
-        stats["converted"] += 1
-        stats["frames"] += len(frames)
+    jobs = [(str(h5), ep, skill, points_per_node) for h5, ep in todo]
+    pool = mp.get_context("spawn").Pool(workers) if workers > 1 and len(jobs) > 1 else None
+    try:
+        results = pool.imap_unordered(_replay_job, jobs) if pool else map(_replay_job, jobs)
+        for h5, ep, ok, packed, actions in tqdm(results, total=len(jobs), desc=f"{skill} -> graphs",
+                                                disable=not progress):
+            if not ok:
+                stats["diverged"] += 1
+                continue
+            graphs = [SceneGraph.from_msgpack(b) for b in packed]
+            frames = [Frame(g, a, g.meta.sub_goal) for g, a in zip(graphs, actions)]
+            stats["carried_nodes"] += sum(1 for g in graphs for n in g.nodes if n.role != Role.GRIPPER and n.mask_area == 0)
+            store.add_episode(frames, EpisodeInfo(skill, int(ep["episode_seed"]),
+                                                  {"source": Path(h5).name, "episode_id": int(ep["episode_id"])}))
+            stats["converted"] += 1
+            stats["frames"] += len(frames)
+    finally:
+        if pool:
+            pool.close()
+            pool.join()
     stats["episodes_in_store"] = store.n_episodes
     return stats

@@ -109,3 +109,21 @@ def test_obstacle_composition_side_and_held_out_shape():
         finally:
             env.close()
     assert sides == {"pull_around_obstacle_left", "pull_around_obstacle_right"}
+
+
+def test_obstacle_predicate_on_constructed_states():
+    env = gym.make("CBF-PushPastObstacle-v1", obs_mode="state")
+    try:
+        env.reset(seed=0)
+        u = env.unwrapped
+        cube, block = u.objects["green cube"], u.objects["push obstacle"]
+        _shift(cube, DISPLACEMENT + 0.01, dz=0.0)
+        from mani_skill.utils.structs import Pose
+        p = cube.pose.p.clone()
+        p[:, 1] += 0.08                                          # beside the block, well past it
+        cube.set_pose(Pose.create_from_pq(p=p, q=cube.pose.q))
+        assert bool(u.sub_skill_success()["push_past_obstacle"][0])
+        _shift(block, 0.03)                                      # the block knocked 3 cm
+        assert not bool(u.sub_skill_success()["push_past_obstacle"][0])
+    finally:
+        env.close()
