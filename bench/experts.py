@@ -4,7 +4,7 @@ with their scene-graph overlays.
 
     python bench/experts.py [--seeds 50] [--camera-seeds 5]
 
-Writes ``bench/results/experts.md`` and ``bench/results/scenes/*.png``; the last line is
+Writes ``bench/results/experts.md``, ``experts.png`` and ``bench/results/scenes/*.png``; the last line is
 ``min_expert_success: <rate of the worst skill>``. Every row runs in this process; the ratio
 column compares with the first skill's time without cameras.
 """
@@ -63,6 +63,33 @@ def pictures(out: Path) -> list[str]:
     return written
 
 
+def plot(rows, comp, path: Path) -> None:
+    """Success per atomic skill and per composition (bars), seconds per demo (dots)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [r[0] for r in rows] + [c[0].removeprefix("CBF-").removesuffix("-v1") for c in comp]
+    rates = [r[2] for r in rows] + [c[2] for c in comp]
+    secs = [r[3] for r in rows] + [c[4] for c in comp]
+    fig, ax = plt.subplots(figsize=(11, 4.2))
+    colors = ["tab:blue"] * len(rows) + ["tab:orange"] * len(comp)
+    ax.bar(range(len(names)), rates, color=colors)
+    ax.axhline(0.9, color="grey", ls="--", lw=1, label="target 0.9")
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("expert success (blue: atomic skills, orange: compositions)")
+    ax.set_xticks(range(len(names)), names, rotation=60, ha="right", fontsize=8)
+    ax2 = ax.twinx()
+    ax2.plot(range(len(names)), secs, "k.", label="s / demo (no cameras)")
+    ax2.set_ylabel("seconds per demo")
+    ax.legend(loc="lower left")
+    ax2.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=50)
@@ -92,6 +119,7 @@ def main(argv=None) -> int:
     lines += [f"| {e} | {s} | {r:.2f} | {f:.2f} | {t:.2f} |" for e, s, r, f, t in comp]
     if missing_skills():
         lines += ["", "Skills without a scene yet: " + ", ".join(missing_skills())]
+    plot(rows, comp, Path(args.out).with_suffix(".png"))
     pics = pictures(Path(args.out).parent / "scenes")
     lines += ["", "Pictures: " + ", ".join(Path(p).name for p in pics)]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
