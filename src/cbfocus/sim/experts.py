@@ -1,7 +1,13 @@
-"""Scripted experts (mplib motion planning, ManiSkill's Panda solver) for the atomic skills.
+"""Scripted experts (mplib motion planning, ManiSkill's Panda solver), one per atomic skill.
 
-``solve(env, skill, seed)`` resets the env with ``seed`` (unless ``reset=False``), runs the
-skill and returns whether its success predicate holds at the end.
+``solve(env, skills=None, seed=s)`` resets the env with ``s`` (unless ``reset=False``), runs
+the experts of ``skills`` in order (default: the episode's sub-skills, with the episode's
+object bindings) and returns each sub-skill's success predicate at the end.
+
+Motions are straight (screw) where possible; when no straight motion to a pose exists, a
+sampled motion goes to a point above it, where nothing on the table is in the way (the
+planner does not know the objects), then straight down. Pushes and tool strokes stay on the
+table: a stroke with no single straight plan is split into shorter straight pieces.
 """
 
 from __future__ import annotations
