@@ -22,11 +22,9 @@ import gymnasium as gym
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 import cbfocus.sim.tasks  # noqa: E402,F401
-from cbfocus.graph.render import overlay_png  # noqa: E402
-from cbfocus.perception.segment import OracleSegmenter  # noqa: E402
-from cbfocus.sim.convert import camera_frames, skill_graph  # noqa: E402
+from cbfocus.sim.pictures import scene_picture  # noqa: E402
 from cbfocus.sim.experts import solve  # noqa: E402
-from cbfocus.sim.registry import COMPOSITIONS, TRAINING, bindings, env_class, missing_skills  # noqa: E402
+from cbfocus.sim.registry import COMPOSITIONS, TRAINING, env_class  # noqa: E402
 
 
 def run_skill(env_id: str, seeds: range, obs_mode: str) -> tuple[float, float, float]:
@@ -46,20 +44,15 @@ def run_skill(env_id: str, seeds: range, obs_mode: str) -> tuple[float, float, f
 
 
 def pictures(out: Path) -> list[str]:
+    """Each skill in its training scene and in every composition scene that holds it (the
+    first seed from 0 whose episode has the skill), with the skill's graph drawn over the view."""
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for skill, env_id in TRAINING.items():
-        names = bindings(skill)
         for scene_id in (env_id, *[c for c in COMPOSITIONS if skill in env_class(c).skills]):
-            env = gym.make(scene_id, obs_mode="rgb+depth+segmentation")
-            obs, _ = env.reset(seed=0)
-            g = skill_graph(env, obs, skill, names)
-            f = camera_frames(env, obs)[0]
-            masks = OracleSegmenter().segment(f.rgb, f.depth, [n for n in g.names if n != "gripper"], f.extras)
             path = out / f"{scene_id}_{skill}.png"
-            path.write_bytes(overlay_png(g, f.rgb, f.camera, masks))
+            path.write_bytes(scene_picture(scene_id, skill, seed=0))
             written.append(str(path))
-            env.close()
     return written
 
 
@@ -95,7 +88,11 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=50)
     ap.add_argument("--camera-seeds", type=int, default=5, help="seeds of the runs with cameras (slower)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "experts.md"))
+    ap.add_argument("--pictures-only", action="store_true", help="only redraw the scene pictures")
     args = ap.parse_args(argv)
+    if args.pictures_only:
+        print("\n".join(pictures(Path(args.out).parent / "scenes")))
+        return 0
     rows = []
     for skill, env_id in TRAINING.items():
         rate, _, sec = run_skill(env_id, range(args.seeds), "state")
@@ -117,8 +114,6 @@ def main(argv=None) -> int:
               "jitter); the score is the mean fraction of sub-skills done.", "",
               "| composition scene | sub-skills | all sub-skills done | score | s/demo |", "|---|---|---|---|---|"]
     lines += [f"| {e} | {s} | {r:.2f} | {f:.2f} | {t:.2f} |" for e, s, r, f, t in comp]
-    if missing_skills():
-        lines += ["", "Skills without a scene yet: " + ", ".join(missing_skills())]
     plot(rows, comp, Path(args.out).with_suffix(".png"))
     pics = pictures(Path(args.out).parent / "scenes")
     lines += ["", "Pictures: " + ", ".join(Path(p).name for p in pics)]

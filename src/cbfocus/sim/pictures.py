@@ -21,9 +21,12 @@ def graph_overlay(env, obs, graph, scale: int = 4) -> np.ndarray:
     return overlay_image(graph, f.rgb, f.camera, masks, scale)
 
 
-def scene_picture(env_id: str, skill: str | None = None, seed: int = 0, variation: dict | None = None) -> bytes:
+def scene_picture(env_id: str, skill: str | None = None, seed: int = 0, variation: dict | None = None,
+                  tries: int = 20) -> bytes:
     """PNG of ``env_id`` after ``reset(seed)``: the camera view, ``skill``'s focused objects
-    tinted and its graph's nodes and edges drawn (default: the episode's first sub-skill)."""
+    tinted and its graph's nodes and edges drawn (default: the episode's first sub-skill).
+    Where the seed's episode does not hold ``skill`` (compositions draw their case), the next
+    seeds are tried, up to ``tries``, so the picture shows the objects bound in a real episode."""
     import gymnasium as gym
 
     import cbfocus.sim.tasks  # noqa: F401
@@ -31,10 +34,15 @@ def scene_picture(env_id: str, skill: str | None = None, seed: int = 0, variatio
     kw = {} if variation is None else {"variation": variation}
     env = gym.make(env_id, obs_mode="rgb+depth+segmentation", **kw)
     try:
-        obs, _ = env.reset(seed=seed)
-        u = env.unwrapped
-        skill = skill or u.episode_skills()[0]
-        names = u.episode_bindings().get(skill) or u.bindings[skill]
+        for s in range(seed, seed + tries):
+            obs, _ = env.reset(seed=s)
+            u = env.unwrapped
+            skill = skill or u.episode_skills()[0]
+            if skill in u.episode_skills():
+                break
+        else:
+            raise ValueError(f"{env_id}: no episode with {skill!r} in seeds {seed}..{seed + tries - 1}")
+        names = u.episode_bindings()[skill]
         return _png(graph_overlay(env, obs, skill_graph(env, obs, skill, names)))
     finally:
         env.close()

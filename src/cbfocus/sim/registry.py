@@ -8,7 +8,7 @@ classes (:class:`~cbfocus.sim.tasks.base.FocusTableEnv`).
 
 from __future__ import annotations
 
-from cbfocus.planner.skills import FAMILIES, SKILLS
+from cbfocus.planner.skills import SKILLS
 
 TRAINING: dict[str, str] = {
     "take_out_of_bin": "CBF-TakeOutOfBin-v1",
@@ -45,11 +45,6 @@ def env_class(env_id: str):
 def bindings(skill: str) -> dict[str, str]:
     """Slot -> object name of ``skill`` in its scenes."""
     return dict(env_class(TRAINING[skill]).bindings[skill])
-
-
-def missing_skills() -> list[str]:
-    """Atomic skills of the registry of 13 that have no scene yet, in family order."""
-    return [s for f in FAMILIES for s, k in SKILLS.items() if k.family == f and s not in TRAINING]
 
 
 def scenes(family: str | None = None) -> list[tuple[str, str, str]]:
