@@ -36,7 +36,12 @@ def _render(args) -> int:
     from cbfocus.sim.pictures import scene_picture
 
     out = Path(args.out or f"{args.env_id}_{args.skill or 'first'}_{args.seed}.png")
-    out.write_bytes(scene_picture(args.env_id, args.skill, args.seed, {} if args.plain else None))
+    try:
+        png = scene_picture(args.env_id, args.skill, args.seed, {} if args.plain else None)
+    except ValueError as exc:   # the scene holds no such skill
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out.write_bytes(png)
     print(out)
     return 0
 
@@ -58,20 +63,23 @@ def _replay(args) -> int:
 
 
 def main(argv=None) -> int:
+    from cbfocus.planner.skills import SKILLS
+    from cbfocus.sim.registry import TRAINING, scenes
+
     ap = argparse.ArgumentParser(prog="python -m cbfocus.sim", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="verb", required=True)
     sub.add_parser("list", help="families, atomic skills and scenes")
     r = sub.add_parser("render", help="a scene picture with a skill's scene-graph overlay")
-    r.add_argument("env_id")
-    r.add_argument("--skill")
+    r.add_argument("env_id", choices=[e for e, _, _ in scenes()], metavar="ENV_ID")
+    r.add_argument("--skill", choices=sorted(SKILLS))
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--plain", action="store_true", help="no distractors or other variation")
     r.add_argument("--out")
     sub.add_parser("demos", help="generate expert demonstrations (see its --help)", add_help=False)
     c = sub.add_parser("convert", help="demonstrations -> scene-graph episode store (zarr)")
     c.add_argument("demo_dir")
-    c.add_argument("--skill", required=True)
+    c.add_argument("--skill", required=True, choices=sorted(TRAINING))
     c.add_argument("--out", required=True)
     c.add_argument("--points", type=int, default=100, help="points per node")
     c.add_argument("--limit", type=int, help="at most this many episodes in the store")

@@ -78,18 +78,20 @@ def load_trajectories(h5_path: str | Path) -> tuple[dict, list[dict]]:
 
 
 def replay_episode(h5_path: str | Path, episode: dict, skill: str | None = None,
-                   builder: GraphBuilder | None = None, on_step=None, render: bool = False):
+                   builder: GraphBuilder | None = None, on_step=None, render: bool = False,
+                   env_info: dict | None = None):
     """Replay one recorded episode with the camera on and build ``skill``'s focused graph at
     every step (default skill: the env's first sub-skill, its objects bound as in that
     episode). Hidden objects are carried by a :class:`NodeMemory`. ``on_step(env, obs, graph)``
     sees every step. Returns ``(graphs, actions, success)``, success being the skill's
-    predicate after the last action (a replay can diverge from the recording)."""
+    predicate after the last action (a replay can diverge from the recording). ``env_info``:
+    the file's, when the caller has read it already."""
     import gymnasium as gym
     import h5py
 
     import cbfocus.sim.tasks  # noqa: F401
 
-    env_info, _ = load_trajectories(h5_path)
+    env_info = env_info if env_info is not None else load_trajectories(h5_path)[0]
     kwargs = dict(env_info.get("env_kwargs", {}))
     kwargs["obs_mode"] = "rgb+depth+segmentation"
     if render:
@@ -121,8 +123,8 @@ def replay_episode(h5_path: str | Path, episode: dict, skill: str | None = None,
 
 def _replay_job(job) -> tuple:
     """One demonstration, replayed in a worker process; graphs travel as msgpack bytes."""
-    h5, ep, skill, points = job
-    graphs, actions, ok = replay_episode(h5, ep, skill, default_builder(points))
+    h5, ep, skill, points, env_info = job
+    graphs, actions, ok = replay_episode(h5, ep, skill, default_builder(points), env_info=env_info)
     return str(h5), ep, ok, [g.to_msgpack() for g in graphs], actions
 
 
@@ -145,12 +147,13 @@ def convert_demos(demo_dir: str | Path, store_path: str | Path, skill: str, poin
     have = {(e.get("source"), e.get("episode_id")) for e in store.episodes}
     todo = []
     for h5 in sorted(Path(demo_dir).glob(f"*.{skill}.w*.h5")):
-        _, episodes = load_trajectories(h5)
-        todo += [(h5, ep) for ep in episodes if ep.get("success", True) and (h5.name, ep["episode_id"]) not in have]
+        env_info, episodes = load_trajectories(h5)
+        todo += [(h5, ep, env_info) for ep in episodes
+                 if ep.get("success", True) and (h5.name, ep["episode_id"]) not in have]
     if limit is not None:
         todo = todo[:max(0, limit - len(have))]
     stats = {"converted": 0, "diverged": 0, "frames": 0, "carried_nodes": 0}
-    jobs = [(str(h5), ep, skill, points_per_node) for h5, ep in todo]
+    jobs = [(str(h5), ep, skill, points_per_node, env_info) for h5, ep, env_info in todo]
     pool = mp.get_context("spawn").Pool(workers) if workers > 1 and len(jobs) > 1 else None
     try:
         results = pool.imap_unordered(_replay_job, jobs) if pool else map(_replay_job, jobs)

@@ -228,38 +228,41 @@ def _stroke(env, planner, grasp: sapien.Pose, q, start_xy, direction, length: fl
 DIAGONAL = np.radians(30)   # how far family 5's strokes turn off the straight line
 
 
-def _pull(skill: str, turn: float, length: float = TOOL_STROKE):
-    def pull(env, planner) -> bool:
-        """Hold the L tool (turned by ``turn``), lower its hook just beyond the cube, the cube
-        centred on the hook, and pull along the tool's axis: straight back, or diagonally."""
+def _tool_skill(skill: str, turn: float, length: float, lower_at):
+    """The expert of a tool skill: take the skill's tool (turned by ``turn``), then
+    ``lower_at(cube_xy, tool_x_axis) -> (tool origin xy, stroke direction)`` says where the tool
+    goes down and which way it slides."""
+    def run(env, planner) -> bool:
         u = env.unwrapped
         b = u.episode_bindings()[skill]
         g, held, ax = _take_tool(env, planner, u.objects[b["tool"]], turn)
         if g is None:
             return False
-        c = u.objects[b["obj"]].pose.sp.p
-        ay = np.array([-ax[1], ax[0], 0.0])
-        # the hook's inner face (tool x = TOOL_LEN - 2 half widths) 1.5 cm beyond the cube's far face
-        origin = c[:2] + ax[:2] * (CUBE_HALF + 0.015 - (TOOL_LEN - 2 * TOOL_HALF_W)) - ay[:2] * (TOOL_HALF_W + HOOK_LEN / 2)
-        return _stroke(env, planner, g, held.q, origin + ax[:2] * GRIP_AT, -ax[:2], length)
+        origin, direction = lower_at(u.objects[b["obj"]].pose.sp.p[:2], ax[:2])
+        return _stroke(env, planner, g, held.q, origin + ax[:2] * GRIP_AT, direction, length)
 
-    return pull
+    return run
+
+
+def _hook_beyond(c, ax):
+    """The L tool's hook just beyond the cube, the cube centred on it (the hook's inner face,
+    tool x = TOOL_LEN - 2 half widths, 1.5 cm past the cube's far face); pull along the tool's
+    axis: straight back, or diagonally when the tool is turned."""
+    ay = np.array([-ax[1], ax[0]])
+    return c + ax * (CUBE_HALF + 0.015 - (TOOL_LEN - 2 * TOOL_HALF_W)) - ay * (TOOL_HALF_W + HOOK_LEN / 2), -ax
+
+
+def _stick_behind(c, ax):
+    """The stick's front end 2 cm short of the cube, in line with it; push along the stick's axis."""
+    return c - ax * (CUBE_HALF + 0.02 + TOOL_LEN), ax
+
+
+def _pull(skill: str, turn: float, length: float = TOOL_STROKE):
+    return _tool_skill(skill, turn, length, _hook_beyond)
 
 
 def _push(skill: str, turn: float, length: float = TOOL_STROKE):
-    def push(env, planner) -> bool:
-        """Hold the stick (turned by ``turn``), lower its front end 2 cm short of the cube, in
-        line with it, and push along the stick's axis."""
-        u = env.unwrapped
-        b = u.episode_bindings()[skill]
-        g, held, ax = _take_tool(env, planner, u.objects[b["tool"]], turn)
-        if g is None:
-            return False
-        c = u.objects[b["obj"]].pose.sp.p
-        origin = c[:2] - ax[:2] * (CUBE_HALF + 0.02 + TOOL_LEN)
-        return _stroke(env, planner, g, held.q, origin + ax[:2] * GRIP_AT, ax[:2], length)
-
-    return push
+    return _tool_skill(skill, turn, length, _stick_behind)
 
 
 pull_cube_with_tool = _pull("pull_cube_with_tool", 0.0)
@@ -287,13 +290,14 @@ def solve(env, skills: list[str] | None = None, seed: int | None = None, reset: 
     sub-skill's predicate at the end."""
     if reset:
         env.reset(seed=seed)
+    order = skills or env.unwrapped.episode_skills()
     planner = planner_for(env)
     try:
-        for skill in skills or env.unwrapped.episode_skills():
+        for skill in order:
             if not SKILL_EXPERTS[skill](env, planner):
                 break
         settle(env, planner)
     finally:
         planner.close()
     subs = env.unwrapped.sub_skill_success()
-    return {k: bool(subs[k][0]) for k in skills or env.unwrapped.episode_skills()}
+    return {k: bool(subs[k][0]) for k in order}

@@ -53,7 +53,7 @@ def replay_video(h5_path: str | Path, out: str | Path, episode: int = 0, fps: in
     the left, the robot camera with the skill's focused graph on the right."""
     import imageio.v2 as imageio
 
-    _, episodes = load_trajectories(h5_path)
+    env_info, episodes = load_trajectories(h5_path)
     ep = next((e for e in episodes if int(e["episode_id"]) == episode), None)
     if ep is None:
         raise ValueError(f"{h5_path}: no episode {episode} (has {[e['episode_id'] for e in episodes]})")
@@ -70,7 +70,7 @@ def replay_video(h5_path: str | Path, out: str | Path, episode: int = 0, fps: in
         over = cv2.resize(over, (view.shape[1], view.shape[0]), interpolation=cv2.INTER_AREA)
         frames.append(np.concatenate([view[..., :3].astype(np.uint8), over], axis=1))
 
-    _, actions, ok = replay_episode(h5_path, ep, on_step=on_step, render=True)
+    _, _, ok = replay_episode(h5_path, ep, on_step=on_step, render=True, env_info=env_info)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with imageio.get_writer(out, fps=fps, quality=6, macro_block_size=16) as w:

@@ -5,11 +5,11 @@ skill's objects, the other cube out of focus."""
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch
 
 import cbfocus.sim.tasks  # noqa: F401  (registers the envs, prepares Vulkan)
 from cbfocus.sim.convert import skill_graph
 from cbfocus.sim.tasks.cube_bin import BIN_WALL, CUBE_HALF
+from tests.helpers import put
 
 @pytest.fixture(scope="module")
 def env():
@@ -18,25 +18,20 @@ def env():
     e.close()
 
 
-def _place(actor, xyz):
-    from mani_skill.utils.structs import Pose
-    actor.set_pose(Pose.create_from_pq(p=torch.tensor([xyz], dtype=torch.float32), q=[1, 0, 0, 0]))
-
-
 def test_predicates_on_constructed_states(env):
     env.reset(seed=1)
     u = env.unwrapped
     b = u.bin.pose.p[0].tolist()
-    _place(u.red, [b[0] - 0.2, b[1], CUBE_HALF])                        # out, on the table
-    _place(u.blue, [b[0], b[1], 2 * BIN_WALL + CUBE_HALF])              # in the bin
+    put(u.red, [b[0] - 0.2, b[1], CUBE_HALF])                        # out, on the table
+    put(u.blue, [b[0], b[1], 2 * BIN_WALL + CUBE_HALF])              # in the bin
     s = u.sub_skill_success()
     assert bool(s["take_out_of_bin"][0]) and bool(s["put_into_bin"][0])
     assert float(u.evaluate()["score"][0]) == 1.0
-    _place(u.blue, [b[0], b[1], 0.3])                                  # above the bin: not inside
-    _place(u.red, [b[0] + 0.01, b[1], 2 * BIN_WALL + CUBE_HALF])        # back inside
+    put(u.blue, [b[0], b[1], 0.3])                                  # above the bin: not inside
+    put(u.red, [b[0] + 0.01, b[1], 2 * BIN_WALL + CUBE_HALF])        # back inside
     s = u.sub_skill_success()
     assert not bool(s["take_out_of_bin"][0]) and not bool(s["put_into_bin"][0])
-    _place(u.red, [b[0] - 0.2, b[1], 0.2])                             # out but in the air: not done
+    put(u.red, [b[0] - 0.2, b[1], 0.2])                             # out but in the air: not done
     assert not bool(u.sub_skill_success()["take_out_of_bin"][0])
 
 

@@ -4,12 +4,12 @@ lifted, any yaw), and the sorting scene's graph of one skill holds that object a
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch
 
 import cbfocus.sim.tasks  # noqa: F401
 from cbfocus.sim.convert import skill_graph
 from cbfocus.sim.registry import bindings
 from cbfocus.sim.tasks.sort_color import ELLIPSE_A, ELLIPSE_B, REST_Z, SORT
+from tests.helpers import put
 
 
 @pytest.fixture(scope="module")
@@ -19,28 +19,22 @@ def env():
     e.close()
 
 
-def _put(actor, xyz, yaw=0.0):
-    from mani_skill.utils.structs import Pose
-    q = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
-    actor.set_pose(Pose.create_from_pq(p=torch.tensor([xyz], dtype=torch.float32), q=q))
-
-
 def test_ellipse_predicates_on_constructed_states(env):
     env.reset(seed=0)
     u = env.unwrapped
     for skill, (obj, ell) in SORT.items():
         e = u.objects[ell]
-        _put(e, [0.0, 0.0, 0.0], yaw=np.pi / 2)                   # long axis along world y
+        put(e, [0.0, 0.0, 0.0], yaw=np.pi / 2)                   # long axis along world y
         z = REST_Z[obj]
-        _put(u.objects[obj], [0.0, ELLIPSE_A * 0.8, z])           # inside along the long axis
+        put(u.objects[obj], [0.0, ELLIPSE_A * 0.8, z])           # inside along the long axis
         assert bool(u.sub_skill_success()[skill][0]), skill
-        _put(u.objects[obj], [ELLIPSE_A * 0.8, 0.0, z])           # same distance along the short axis: outside
+        put(u.objects[obj], [ELLIPSE_A * 0.8, 0.0, z])           # same distance along the short axis: outside
         assert not bool(u.sub_skill_success()[skill][0]), skill
-        _put(u.objects[obj], [0.0, 0.0, z + 0.05])                # above the ellipse, not on it
+        put(u.objects[obj], [0.0, 0.0, z + 0.05])                # above the ellipse, not on it
         assert not bool(u.sub_skill_success()[skill][0]), skill
-        _put(u.objects[obj], [ELLIPSE_B * 0.5, 0.0, z])
+        put(u.objects[obj], [ELLIPSE_B * 0.5, 0.0, z])
         assert bool(u.sub_skill_success()[skill][0]), skill
-        _put(e, [0.3, 0.3, 0.0])                                   # out of the way of the next one
+        put(e, [0.3, 0.3, 0.0])                                   # out of the way of the next one
 
 
 def test_graph_of_one_sorting_skill(env):

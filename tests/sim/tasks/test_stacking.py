@@ -7,6 +7,7 @@ import torch
 
 import cbfocus.sim.tasks  # noqa: F401
 from cbfocus.sim.tasks.base import CUBE_HALF
+from tests.helpers import put
 
 
 @pytest.fixture(scope="module")
@@ -16,26 +17,21 @@ def env():
     e.close()
 
 
-def _put(actor, xyz):
-    from mani_skill.utils.structs import Pose
-    actor.set_pose(Pose.create_from_pq(p=torch.tensor([xyz], dtype=torch.float32), q=[1, 0, 0, 0]))
-
-
 def test_stacking_predicates_on_constructed_states(env):
     env.reset(seed=0)
     u = env.unwrapped
     o = u.objects
-    _put(o["red cube"], [0.01, 0.0, CUBE_HALF])
-    _put(o["green cube"], [0.015, 0.0, 3 * CUBE_HALF])
-    _put(o["purple cube"], [-0.1, 0.2, CUBE_HALF])
+    put(o["red cube"], [0.01, 0.0, CUBE_HALF])
+    put(o["green cube"], [0.015, 0.0, 3 * CUBE_HALF])
+    put(o["purple cube"], [-0.1, 0.2, CUBE_HALF])
     s = u.sub_skill_success()
     assert bool(s["push_stack_to_center"][0]) and not bool(s["stack_cube"][0])
-    _put(o["green cube"], [0.1, 0.15, CUBE_HALF])                 # green off the red cube
-    _put(o["purple cube"], [0.01, 0.01, 3 * CUBE_HALF])          # purple on it instead
+    put(o["green cube"], [0.1, 0.15, CUBE_HALF])                 # green off the red cube
+    put(o["purple cube"], [0.01, 0.01, 3 * CUBE_HALF])          # purple on it instead
     s = u.sub_skill_success()
     assert not bool(s["push_stack_to_center"][0]) and bool(s["stack_cube"][0])
-    _put(o["red cube"], [0.08, 0.0, CUBE_HALF])                   # outside the centre area
-    _put(o["purple cube"], [-0.1, 0.2, CUBE_HALF])
+    put(o["red cube"], [0.08, 0.0, CUBE_HALF])                   # outside the centre area
+    put(o["purple cube"], [-0.1, 0.2, CUBE_HALF])
     s = u.sub_skill_success()
     assert not bool(s["lift_cube_to_center"][0]) and not bool(s["stack_cube"][0])
 

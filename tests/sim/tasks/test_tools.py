@@ -10,6 +10,7 @@ import cbfocus.sim.tasks  # noqa: F401
 from cbfocus.sim.convert import skill_graph
 from cbfocus.sim.tasks.base import CUBE_HALF
 from cbfocus.sim.tasks.tools import DISPLACEMENT
+from tests.helpers import shift
 
 
 @pytest.fixture(scope="module")
@@ -19,14 +20,6 @@ def env():
     e.close()
 
 
-def _shift(actor, dx, dz=0.0):
-    from mani_skill.utils.structs import Pose
-    p = actor.pose.p.clone()
-    p[:, 0] += dx
-    p[:, 2] += dz
-    actor.set_pose(Pose.create_from_pq(p=p, q=actor.pose.q))
-
-
 def test_displacement_predicates_on_constructed_states(env):
     env.reset(seed=0)
     u = env.unwrapped
@@ -34,15 +27,15 @@ def test_displacement_predicates_on_constructed_states(env):
     pulled, pushed = u.objects[b["pull_cube_with_tool"]["obj"]], u.objects[b["push_cube_with_stick"]["obj"]]
     s = u.sub_skill_success()
     assert not bool(s["pull_cube_with_tool"][0]) and not bool(s["push_cube_with_stick"][0])
-    _shift(pulled, -(DISPLACEMENT - 0.02))                           # not far enough
-    _shift(pushed, -DISPLACEMENT)                                    # the wrong way
+    shift(pulled, -(DISPLACEMENT - 0.02))                           # not far enough
+    shift(pushed, -DISPLACEMENT)                                    # the wrong way
     s = u.sub_skill_success()
     assert not bool(s["pull_cube_with_tool"][0]) and not bool(s["push_cube_with_stick"][0])
-    _shift(pulled, -0.03)
-    _shift(pushed, 2 * DISPLACEMENT + 0.01)
+    shift(pulled, -0.03)
+    shift(pushed, 2 * DISPLACEMENT + 0.01)
     s = u.sub_skill_success()
     assert bool(s["pull_cube_with_tool"][0]) and bool(s["push_cube_with_stick"][0])
-    _shift(pulled, 0.0, dz=0.1)                                      # lifted off the table: not a pull
+    shift(pulled, 0.0, dz=0.1)                                      # lifted off the table: not a pull
     assert not bool(u.sub_skill_success()["pull_cube_with_tool"][0])
     assert float(pulled.pose.p[0, 2]) > CUBE_HALF
 
@@ -117,13 +110,9 @@ def test_obstacle_predicate_on_constructed_states():
         env.reset(seed=0)
         u = env.unwrapped
         cube, block = u.objects["green cube"], u.objects["push obstacle"]
-        _shift(cube, DISPLACEMENT + 0.01, dz=0.0)
-        from mani_skill.utils.structs import Pose
-        p = cube.pose.p.clone()
-        p[:, 1] += 0.08                                          # beside the block, well past it
-        cube.set_pose(Pose.create_from_pq(p=p, q=cube.pose.q))
+        shift(cube, DISPLACEMENT + 0.01, 0.08)                  # forward, and beside the block, well past it
         assert bool(u.sub_skill_success()["push_past_obstacle"][0])
-        _shift(block, 0.03)                                      # the block knocked 3 cm
+        shift(block, 0.03)                                      # the block knocked 3 cm
         assert not bool(u.sub_skill_success()["push_past_obstacle"][0])
     finally:
         env.close()

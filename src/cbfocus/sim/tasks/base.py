@@ -102,6 +102,21 @@ def build_flat_ellipse(scene, name: str, color, a: float, b: float, thickness: f
     return bld.build_kinematic(name=name)
 
 
+def build_boxes(scene, name: str, parts, color, initial_z: float = 1.0, kinematic: bool = False,
+                density: float | None = None):
+    """An actor of boxes ``(pose, half sizes)``, each with the same collision and visual shape."""
+    b = scene.create_actor_builder()
+    mat = sapien.render.RenderMaterial(base_color=list(color))
+    for pose, half in parts:
+        if density is None:
+            b.add_box_collision(pose, half)
+        else:
+            b.add_box_collision(pose, half, density=density)
+        b.add_box_visual(pose, half, material=mat)
+    b.initial_pose = sapien.Pose([0, 0, initial_z])
+    return b.build_kinematic(name=name) if kinematic else b.build(name=name)
+
+
 def set_xy(actor, xy: torch.Tensor, z: float, yaw: torch.Tensor | None = None) -> None:
     p = torch.zeros((xy.shape[0], 3))
     p[:, :2], p[:, 2] = xy, z
@@ -126,6 +141,7 @@ class FocusTableEnv(BaseEnv):
         self.variation = v if isinstance(v, SceneVariation) else SceneVariation(**v)
         self._camera_offset = np.zeros(2 * 3)
         self._distractors: list = []
+        self._sub_index = self._sub_start = 0   # the sub-skill in progress, and the step it began
         kwargs.setdefault("control_mode", "pd_joint_pos")
         if self.variation.active:
             kwargs.setdefault("reconfiguration_freq", 1)   # new distractors, colours and light each reset
@@ -252,11 +268,11 @@ class FocusTableEnv(BaseEnv):
         order = self.episode_skills()
         done = torch.stack([subs[s] for s in order], dim=1)
         steps = int(self.elapsed_steps[0]) if hasattr(self, "elapsed_steps") else 0
-        while getattr(self, "_sub_index", 0) < len(order) and bool(done[0, self._sub_index]):
+        while self._sub_index < len(order) and bool(done[0, self._sub_index]):
             self._sub_index += 1
             self._sub_start = steps
-        idx = getattr(self, "_sub_index", 0)
-        over = idx < len(order) and steps - getattr(self, "_sub_start", 0) >= SKILLS[order[idx]].step_budget
+        idx = self._sub_index
+        over = idx < len(order) and steps - self._sub_start >= SKILLS[order[idx]].step_budget
         fail = torch.full((done.shape[0],), bool(over), dtype=torch.bool, device=done.device)
         return {**subs, "score": done.float().mean(dim=1), "success": done.all(dim=1), "fail": fail & ~done.all(dim=1),
                 "sub_skill_index": torch.full_like(fail, idx, dtype=torch.int32)}

@@ -24,8 +24,8 @@ import torch
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Pose
 
-from cbfocus.sim.tasks.base import (BLUE, BROWN, CUBE_HALF, RED, FocusTableEnv, SceneVariation, cube, episode_limit,
-                                    set_xy)
+from cbfocus.sim.tasks.base import (BLUE, BROWN, CUBE_HALF, RED, FocusTableEnv, SceneVariation, build_boxes, cube,
+                                    episode_limit, set_xy)
 
 BIN_INNER_HALF = 0.08   # inner half side of the square bin (room for the open fingers)
 BIN_WALL = 0.005        # wall half thickness
@@ -41,17 +41,11 @@ class CubeBinEnv(FocusTableEnv):
     instruction = "put the blue cube into the bin so that only the blue cube remains inside"
 
     def _build_bin(self):
-        b = self.scene.create_actor_builder()
         h, w, z = BIN_INNER_HALF + BIN_WALL, BIN_WALL, BIN_HEIGHT / 2
         parts = [(sapien.Pose([0, 0, BIN_WALL / 2]), [h, h, BIN_WALL / 2]),
                  (sapien.Pose([h, 0, z]), [w, h, z]), (sapien.Pose([-h, 0, z]), [w, h, z]),
                  (sapien.Pose([0, h, z]), [h, w, z]), (sapien.Pose([0, -h, z]), [h, w, z])]
-        mat = sapien.render.RenderMaterial(base_color=list(BROWN))
-        for pose, half in parts:
-            b.add_box_collision(pose, half)
-            b.add_box_visual(pose, half, material=mat)
-        b.initial_pose = sapien.Pose(p=[0.05, 0, 0])
-        return b.build_kinematic(name="bin")
+        return build_boxes(self.scene, "bin", parts, BROWN, initial_z=0.0, kinematic=True)
 
     def _load_objects(self) -> dict:
         self.bin = self._build_bin()

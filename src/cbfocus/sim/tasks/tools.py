@@ -45,8 +45,8 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
-from cbfocus.sim.tasks.base import (BLUE, CUBE_HALF, GREEN, RED, YELLOW, FocusTableEnv, SceneVariation, cube,
-                                    episode_limit, set_xy)
+from cbfocus.sim.tasks.base import (BLUE, CUBE_HALF, GREEN, RED, YELLOW, FocusTableEnv, SceneVariation, build_boxes,
+                                    cube, episode_limit, set_xy)
 
 TOOL_LEN, TOOL_HALF_W, TOOL_HALF_H = 0.2, 0.0125, 0.0125     # handle (and stick) length, half width, half height
 HOOK_LEN = 0.07                                              # how far the hook sticks out sideways
@@ -77,39 +77,24 @@ def tool_bindings(skills, reverse: bool = False) -> dict[str, dict[str, str]]:
 
 def build_obstacle(scene, name: str, bricks: bool):
     """A loose block (it moves when hit, which the predicates check), or three bricks in a row."""
-    b = scene.create_actor_builder()
-    mat = sapien.render.RenderMaterial(base_color=list(GREY_BROWN))
     if bricks:
         h = BRICK_HALF
         parts = [(sapien.Pose([0, y, h]), [h, h, h]) for y in (-OBSTACLE_HALF[1] + h, 0.0, OBSTACLE_HALF[1] - h)]
     else:
         parts = [(sapien.Pose([0, 0, OBSTACLE_HALF[2]]), list(OBSTACLE_HALF))]
-    for pose, half in parts:
-        b.add_box_collision(pose, half, density=2000)
-        b.add_box_visual(pose, half, material=mat)
-    b.initial_pose = sapien.Pose([0, 0, 1.0])
-    return b.build(name=name)
+    return build_boxes(scene, name, parts, GREY_BROWN, density=2000)
+
+
+HANDLE = (sapien.Pose([TOOL_LEN / 2, 0, 0]), [TOOL_LEN / 2, TOOL_HALF_W, TOOL_HALF_H])
+HOOK = (sapien.Pose([TOOL_LEN - TOOL_HALF_W, TOOL_HALF_W + HOOK_LEN / 2, 0]), [TOOL_HALF_W, HOOK_LEN / 2, TOOL_HALF_H])
 
 
 def build_l_tool(scene, name: str, color):
-    b = scene.create_actor_builder()
-    mat = sapien.render.RenderMaterial(base_color=list(color))
-    handle = (sapien.Pose([TOOL_LEN / 2, 0, 0]), [TOOL_LEN / 2, TOOL_HALF_W, TOOL_HALF_H])
-    hook = (sapien.Pose([TOOL_LEN - TOOL_HALF_W, TOOL_HALF_W + HOOK_LEN / 2, 0]), [TOOL_HALF_W, HOOK_LEN / 2, TOOL_HALF_H])
-    for pose, half in (handle, hook):
-        b.add_box_collision(pose, half)
-        b.add_box_visual(pose, half, material=mat)
-    b.initial_pose = sapien.Pose([0, 0, TOOL_HALF_H + 1.0])
-    return b.build(name=name)
+    return build_boxes(scene, name, [HANDLE, HOOK], color, initial_z=TOOL_HALF_H + 1.0)
 
 
 def build_stick(scene, name: str, color):
-    b = scene.create_actor_builder()
-    pose, half = sapien.Pose([TOOL_LEN / 2, 0, 0]), [TOOL_LEN / 2, TOOL_HALF_W, TOOL_HALF_H]
-    b.add_box_collision(pose, half)
-    b.add_box_visual(pose, half, material=sapien.render.RenderMaterial(base_color=list(color)))
-    b.initial_pose = sapien.Pose([0, 0, TOOL_HALF_H + 1.0])
-    return b.build(name=name)
+    return build_boxes(scene, name, [HANDLE], color, initial_z=TOOL_HALF_H + 1.0)
 
 
 def _u(n: int, lo: float, hi: float) -> torch.Tensor:
