@@ -4,13 +4,9 @@ steps, and the record holds the scene's score and the planner's view of the same
 
 import json
 
-import pytest
-
 from clients import FocusClient
 from clients.sim import main as sim_main
 from clients.sim import observation, run_episode
-
-pytest.importorskip("mani_skill")
 
 
 def test_observation_is_what_act_takes():
