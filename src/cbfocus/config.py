@@ -79,7 +79,8 @@ class DiffusionConfig(_Cfg):
     num_train_timesteps: int = 100
     beta_schedule: str = "squaredcos_cap_v2"
     clip_sample: bool = True
-    prediction_type: Literal["epsilon"] = "epsilon"
+    # what the denoiser predicts: the noise (Diffusion Policy) or the clean action chunk (DP3)
+    prediction_type: Literal["epsilon", "sample"] = "epsilon"
     sampler: Sampler = "ddim"        # default sampler at inference
     num_inference_steps: int = 8     # default step count at inference
 

@@ -53,3 +53,15 @@ def test_sampler_batches(tmp_path):
     assert b["action"].shape == (5, 4, 3) and b["state"].shape == (5, 2, 2)
     # the observation frames are the first frames of the action sequence
     np.testing.assert_array_equal(b["state"][:, :, 0], b["action"][:, :2, 0])
+
+
+def test_load_episodes_picks_whole_episodes_in_order(tmp_path):
+    s = EpisodeStore(tmp_path / "d", "a", max_nodes=4, points_per_node=8, state_dim=2, action_dim=3)
+    for n in (5, 3, 4):
+        s.add_episode([frame(10 * n + t) for t in range(n)], EpisodeInfo("reach"))
+    d, ends = s.load_episodes([2, 0])
+    assert ends.tolist() == [4, 9]
+    assert d["state"][:, 0].tolist() == [40, 41, 42, 43, 50, 51, 52, 53, 54]
+    assert d["points"].shape == (9, 4, 8, 3)
+    with pytest.raises(ValueError, match="not in the store"):
+        s.load_episodes([3])

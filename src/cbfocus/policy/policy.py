@@ -176,16 +176,22 @@ class FocusPolicy:
         cache = self.backend.cond_cache(feats, st, temb)
         t2 = time.perf_counter()
         gen = torch.Generator().manual_seed(int(seed)) if seed is not None else None
-        x = torch.randn((1, cfg.horizon, cfg.action_dim), generator=gen)
-        for t in sched.timesteps:
-            tt = torch.full((1,), int(t), dtype=torch.long)
-            eps = self.backend.denoise(x, tt, cache)
-            x = sched.step(eps.cpu(), int(t), x, generator=gen).prev_sample
+        x = self.sample(cache, sched, gen)
         t3 = time.perf_counter()
         actions = self.normalizer.action.unnormalize(x[0].numpy())
         start = cfg.n_obs_steps - 1
         return ActionChunk(actions, actions[start:start + cfg.n_action_steps], sampler, steps,
                            {"text_ms": (t1 - t0) * 1e3, "cond_ms": (t2 - t1) * 1e3, "denoise_ms": (t3 - t2) * 1e3})
+
+    def sample(self, cache, sched, gen: torch.Generator | None = None) -> torch.Tensor:
+        """The reverse diffusion: (B, horizon, action_dim) normalized action chunks for the
+        conditioning ``cache`` (B, K) from the backend's ``cond_cache``."""
+        B = len(cache)
+        x = torch.randn((B, self.cfg.horizon, self.cfg.action_dim), generator=gen)
+        for t in sched.timesteps:
+            out = self.backend.denoise(x, torch.full((B,), int(t), dtype=torch.long), cache)
+            x = sched.step(out.cpu(), int(t), x, generator=gen).prev_sample
+        return x
 
     def predict(self, history: Sequence[SceneGraph], text: str, sampler: str | None = None,
                 steps: int | None = None, seed: int | None = None) -> ActionChunk:

@@ -29,6 +29,7 @@ from cbfocus.graph.scene_graph import SceneGraph
 from cbfocus.graph.tensors import NUM_RELATIONS, edge_bits, edges_from_bits, graph_arrays
 
 STORE_FORMAT = "cbfocus-episodes-v1"
+FIELDS = ("points", "node_mask", "roles", "edge_bits", "state", "action", "text_id")
 
 
 @dataclass
@@ -123,8 +124,20 @@ class EpisodeStore:
     def load(self) -> dict[str, np.ndarray]:
         """All frames in memory, cut to the recorded episodes."""
         n = int(self.episode_ends[-1]) if self.n_episodes else 0
-        return {k: np.asarray(self.root[k][:n]) for k in
-                ("points", "node_mask", "roles", "edge_bits", "state", "action", "text_id")}
+        return {k: np.asarray(self.root[k][:n]) for k in FIELDS}
+
+    def load_episodes(self, episodes: Sequence[int]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """The frames of the given episodes (in that order) and their cumulative ends, e.g. a
+        training or a held-out split."""
+        ends = self.episode_ends
+        eps = [int(e) for e in episodes]
+        bad = [e for e in eps if not 0 <= e < len(ends)]
+        if bad or not eps:
+            raise ValueError(f"episodes {bad or eps} not in the store's {len(ends)} episodes")
+        starts = np.r_[0, ends[:-1]]
+        rows = np.concatenate([np.arange(starts[e], ends[e]) for e in eps])
+        data = self.load()
+        return {k: v[rows] for k, v in data.items()}, np.cumsum([ends[e] - starts[e] for e in eps])
 
 
 def sequence_indices(episode_ends: np.ndarray, horizon: int, pad_before: int, pad_after: int) -> np.ndarray:

@@ -1,7 +1,7 @@
 """End-to-end training of node encoder, GAT, text projection and U-Net.
 
 AdamW, cosine schedule with linear warm-up (diffusers ``get_scheduler``), EMA of the weights
-(diffusers ``EMAModel``), epsilon-prediction loss under a DDPM schedule. Progress bar
+(diffusers ``EMAModel``), noise- or sample-prediction loss under a DDPM schedule. Progress bar
 (tqdm), loss CSV and PNG curve, periodic checkpoints of the EMA weights, and a resumable
 training state. Batches are drawn with a generator seeded by (seed, step), so a resumed
 run sees the same batches as an uninterrupted one.
@@ -15,6 +15,7 @@ import os
 import time
 import warnings
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -49,16 +50,25 @@ def diffusion_loss(net: FocusPolicyNet, batch: dict[str, torch.Tensor], text_emb
     gfeat = net.encode_graph(flat(pts), flat(batch["node_mask"]), flat(batch["roles"]), flat(batch["edges"]),
                              flat(batch["state"])).view(B, To, -1)
     cond = net.global_cond(gfeat, batch["state"], text_emb)
-    action = batch["action"]
+    return denoising_loss(net.unet, cond, batch["action"], noise_sched, gen)
+
+
+def denoising_loss(unet: torch.nn.Module, cond: torch.Tensor, action: torch.Tensor, noise_sched,
+                   gen: torch.Generator | None = None) -> torch.Tensor:
+    """The U-Net's loss for normalized action chunks (B, H, A) under global conditioning (B, K):
+    noise them at random DDPM timesteps, predict the noise (or the clean chunk)."""
     noise = torch.randn(action.shape, generator=gen, device="cpu").to(action.device)
-    t = torch.randint(0, noise_sched.config.num_train_timesteps, (B,), generator=gen, device="cpu").to(action.device)
+    t = torch.randint(0, noise_sched.config.num_train_timesteps, (len(action),), generator=gen, device="cpu").to(action.device)
     noisy = noise_sched.add_noise(action, noise, t)
-    return F.mse_loss(net.unet(noisy, t, cond), noise)
+    target = action if noise_sched.config.prediction_type == "sample" else noise
+    return F.mse_loss(unet(noisy, t, cond), target)
 
 
 class Trainer:
     def __init__(self, store: EpisodeStore, cfg: PolicyConfig, tcfg: TrainConfig, out_dir: str | os.PathLike,
-                 text_encoder: TextEncoder, progress: bool = True) -> None:
+                 text_encoder: TextEncoder, progress: bool = True, episodes: Sequence[int] | None = None) -> None:
+        """``episodes``: train on these episodes of the store only (default: all), e.g. to hold
+        some out for :func:`cbfocus.training.evaluate.chunk_error`."""
         if store.max_nodes > cfg.gat.max_nodes or store.points_per_node != cfg.points_per_node:
             raise ValueError(f"store (max_nodes={store.max_nodes}, points={store.points_per_node}) does not fit "
                              f"the config (max_nodes={cfg.gat.max_nodes}, points={cfg.points_per_node})")
@@ -68,11 +78,14 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         self.device = pick_device(tcfg.device)
         self.progress = progress
-        data = store.load()
+        if episodes is None:
+            data, ends = store.load(), store.episode_ends
+        else:
+            data, ends = store.load_episodes(episodes)
         self.normalizer = PolicyNormalizer.fit(data["state"], data["action"])
         data["state"] = self.normalizer.state.normalize(data["state"])
         data["action"] = self.normalizer.action.normalize(data["action"])
-        self.sampler = SequenceSampler(data, store.episode_ends, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps)
+        self.sampler = SequenceSampler(data, ends, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps)
         self.texts = store.texts
         self.text_table = torch.as_tensor(text_encoder.encode(self.texts), dtype=torch.float32, device=self.device)
         torch.manual_seed(tcfg.seed)
@@ -83,7 +96,8 @@ class Trainer:
                                       num_training_steps=tcfg.num_steps)
         self.noise_sched = training_scheduler(cfg.diffusion)
         self.step = 0
-        self.meta = {"texts": self.texts, "store": str(store.path), "episodes": store.n_episodes,
+        self.meta = {"texts": self.texts, "store": str(store.path),
+                     "episodes": store.n_episodes if episodes is None else [int(e) for e in episodes],
                      "train": json.loads(tcfg.model_dump_json())}
 
     # ---- state ---------------------------------------------------------------------------
@@ -202,7 +216,7 @@ def plot_loss(csv_path: str | os.PathLike, png_path: str | os.PathLike) -> None:
     ax.plot(steps, loss, lw=1.5)
     ax.set_yscale("log")
     ax.set_xlabel("step")
-    ax.set_ylabel("noise-prediction MSE")
+    ax.set_ylabel("denoising loss (MSE)")
     ax.set_title("training loss")
     ax.grid(alpha=0.3)
     fig.tight_layout()
