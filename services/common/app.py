@@ -14,8 +14,9 @@ from typing import Any, Awaitable, Callable
 
 from fastapi import APIRouter, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from fastapi.responses import JSONResponse, PlainTextResponse
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from starlette.datastructures import Headers, MutableHeaders
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from services.common.protocol import ServiceError, body_schema, encode, parse, read_body
@@ -107,30 +108,6 @@ def create_app(service: str, settings: StackSettings, router: APIRouter,
     app.state.metrics = metrics
     app.state.settings = settings
 
-    @app.middleware("http")
-    async def request_context(request: Request, call_next):
-        rid = request.headers.get("x-request-id") or uuid.uuid4().hex[:16]
-        request.state.request_id = rid
-        t = time.perf_counter()
-        if settings.auth_token and request.url.path not in OPEN_PATHS:
-            if request.headers.get("authorization") != f"Bearer {settings.auth_token}":
-                resp: Response = _error(401, "missing or wrong bearer token", "Authorization", request)
-                metrics.requests.labels(request.url.path, request.method, "401").inc()
-                return resp
-        try:
-            resp = await call_next(request)
-        except Exception:  # noqa: BLE001 - the last line of defence; handlers cover known errors
-            log.exception("request %s failed", rid)
-            resp = _error(500, "internal error", None, request)
-        route = request.scope.get("route")
-        path = getattr(route, "path", "unmatched")
-        dt = time.perf_counter() - t
-        metrics.requests.labels(path, request.method, str(resp.status_code)).inc()
-        metrics.latency.labels(path).observe(dt)
-        resp.headers["X-Request-ID"] = rid
-        log.info("%s rid=%s %s %s -> %d %.1fms", service, rid, request.method, request.url.path, resp.status_code, dt * 1e3)
-        return resp
-
     @app.exception_handler(ServiceError)
     async def service_error(request: Request, exc: ServiceError):
         return _error(exc.status, exc.message, exc.field, request)
@@ -167,7 +144,53 @@ def create_app(service: str, settings: StackSettings, router: APIRouter,
         return PlainTextResponse(body, media_type=CONTENT_TYPE_LATEST)
 
     app.include_router(router)
+    app.add_middleware(RequestContext, service=service, settings=settings, metrics=metrics)
     return app
+
+
+class RequestContext:
+    """Request id, bearer-token check, metrics and the access log, as plain ASGI middleware
+    (Starlette's ``BaseHTTPMiddleware`` re-streams every response through a task and a
+    memory stream, which costs a large part of a millisecond per request)."""
+
+    def __init__(self, app, service: str, settings: StackSettings, metrics: Metrics) -> None:
+        self.app, self.service, self.settings, self.metrics = app, service, settings, metrics
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = Headers(scope=scope)
+        rid = headers.get("x-request-id") or uuid.uuid4().hex[:16]
+        scope.setdefault("state", {})["request_id"] = rid
+        t = time.perf_counter()
+        method, url_path = scope["method"], scope["path"]
+        token = self.settings.auth_token
+        if token and url_path not in OPEN_PATHS and headers.get("authorization") != f"Bearer {token}":
+            await _error(401, "missing or wrong bearer token", "Authorization", Request(scope))(scope, receive, send)
+            self.metrics.requests.labels(url_path, method, "401").inc()
+            return
+        status = {"code": 500, "started": False}
+
+        async def send_with_id(message) -> None:
+            if message["type"] == "http.response.start":
+                status["code"], status["started"] = message["status"], True
+                MutableHeaders(scope=message).append("X-Request-ID", rid)
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_with_id)
+        except Exception:  # noqa: BLE001 - the last line of defence; handlers cover known errors
+            log.exception("request %s failed", rid)
+            status["code"] = 500
+            if not status["started"]:
+                await _error(500, "internal error", None, Request(scope))(scope, receive, send)
+        route = scope.get("route")
+        path = getattr(route, "path", "unmatched")
+        dt = time.perf_counter() - t
+        self.metrics.requests.labels(path, method, str(status["code"])).inc()
+        self.metrics.latency.labels(path).observe(dt)
+        log.info("%s rid=%s %s %s -> %d %.1fms", self.service, rid, method, url_path, status["code"], dt * 1e3)
 
 
 def configure_logging(level: str = "info") -> None:

@@ -28,4 +28,4 @@ def run(service: str, make_app) -> None:
     set_threads(settings)
     configure_logging()
     uvicorn.run(make_app(settings), host=settings.host, port=settings.port(service), log_level="warning",
-                access_log=False)
+                access_log=False, http="httptools", loop="uvloop")

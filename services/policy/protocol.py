@@ -36,6 +36,7 @@ class Metadata(_M):
     backend: str
     sampler: str
     steps: int
+    prediction_type: str
     state_dim: int
     action_dim: int
     graph_feature_dim: int

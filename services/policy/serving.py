@@ -19,7 +19,8 @@ class PolicyServing:
         c = self.policy.cfg
         return Metadata(checkpoint_id=self.policy.checkpoint_id, fresh=self.fresh, preset=c.preset,
                         backend=self.policy.backend.name, sampler=c.diffusion.sampler,
-                        steps=c.diffusion.num_inference_steps, state_dim=c.state_dim, action_dim=c.action_dim,
+                        steps=c.diffusion.num_inference_steps, prediction_type=c.diffusion.prediction_type,
+                        state_dim=c.state_dim, action_dim=c.action_dim,
                         graph_feature_dim=c.gat.out_dim, horizon=c.horizon, n_obs_steps=c.n_obs_steps,
                         n_action_steps=c.n_action_steps, max_nodes=c.gat.max_nodes, points_per_node=c.points_per_node,
                         text_encoder=c.text.encoder)

@@ -6,7 +6,10 @@ Presets:
   -> 512, U-Net [256, 512, 1024], DDPM with 100 steps at inference), except that relation
   edges really reach the attention (``edge_dim``), which the published code omits.
 * ``cpu`` (the default): the same graph encoder with LayerNorm (DP3's own default) and a role
-  embedding, a U-Net of [64, 128, 256] and DDIM with 8 steps at inference.
+  embedding, a U-Net of [64, 128, 256] that predicts the clean action chunk (DP3's choice), and
+  DDIM with 2 steps at inference (chosen in ``bench/denoiser_choice.py``: on held-out benchmark
+  demonstrations 2 steps come within about 10 % of 16 steps' error, and noise prediction is 20x worse
+  at the same training budget).
 * ``tiny``: a very small network for tests and quick experiments.
 """
 
@@ -149,7 +152,7 @@ def preset(name: str, **overrides) -> PolicyConfig:
             diffusion=DiffusionConfig(sampler="ddpm", num_inference_steps=100),
         )
     elif name == "cpu":
-        cfg = PolicyConfig(preset="cpu")
+        cfg = PolicyConfig(preset="cpu", diffusion=DiffusionConfig(prediction_type="sample", num_inference_steps=2))
     elif name == "tiny":
         cfg = PolicyConfig(
             preset="tiny",

@@ -1,7 +1,9 @@
+import pytest
 import torch
 
 from cbfocus.config import NodeConfig, PointNetConfig, UNetConfig, preset
 from cbfocus.models.pointnet import NodeEncoder, PointNetEncoder
+from cbfocus.models.policy_net import FocusPolicyNet
 from cbfocus.models.unet import ConditionalUnet1D
 
 
@@ -39,10 +41,33 @@ def test_unet_precomputed_conditioning_matches_forward():
         assert (net(x, t, g + 1) - out).abs().max() > 1e-4
 
 
+@pytest.mark.parametrize("name", ["tiny", "cpu"])
+def test_text_part_plus_observation_part_is_the_whole_conditioning(name):
+    torch.manual_seed(0)
+    cfg = preset(name)
+    net = FocusPolicyNet(cfg).eval()
+    g, s = torch.randn(3, cfg.n_obs_steps, cfg.gat.out_dim), torch.randn(3, cfg.n_obs_steps, cfg.state_dim)
+    t = torch.randn(3, cfg.text.embed_dim)
+    with torch.no_grad():
+        whole = net.cond_cache(g, s, t)
+        split = net.obs_cond_cache(g, s, net.text_part(t))
+        assert (split - whole).abs().max() < 1e-5 * max(1.0, whole.abs().max().item())
+        # each part really depends on its inputs
+        assert (net.obs_cond_cache(g + 1, s, net.text_part(t)) - whole).abs().max() > 1e-4
+        assert (net.obs_cond_cache(g, s, net.text_part(t + 1)) - whole).abs().max() > 1e-4
+
+
+def test_cpu_preset_predicts_the_clean_chunk_in_two_steps():
+    cfg = preset("cpu")
+    assert (cfg.diffusion.prediction_type, cfg.diffusion.sampler, cfg.diffusion.num_inference_steps) == ("sample", "ddim", 2)
+    assert cfg.unet.down_dims == (64, 128, 256)
+
+
 def test_paper_preset_dims():
     cfg = preset("paper")
     assert cfg.unet.down_dims == (256, 512, 1024) and cfg.unet.kernel_size == 5 and cfg.unet.n_groups == 8
     assert cfg.diffusion.sampler == "ddpm" and cfg.diffusion.num_inference_steps == 100
+    assert cfg.diffusion.prediction_type == "epsilon"
     assert cfg.diffusion.beta_schedule == "squaredcos_cap_v2"
     assert cfg.node_dim == 128 and cfg.gat.heads == 4 and cfg.gat.out_dim == 512
     assert cfg.global_cond_dim == (512 + 9 + 512) * 2

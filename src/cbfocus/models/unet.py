@@ -101,6 +101,17 @@ class ConditionalUnet1D(nn.Module):
         g = F.mish(global_cond)
         return torch.cat([b.project_global(g) for b in self.blocks], dim=-1)
 
+    def global_columns(self, columns: list[tuple[int, int]]) -> torch.Tensor:
+        """Every block's FiLM weight on the global-condition entries ``start:stop`` of each of
+        ``columns``, stacked: (cache_dim, total width). Mish is elementwise and the projection
+        linear, so :meth:`project_global` is the sum of such parts over a partition of the
+        entries (plus :meth:`global_bias`)."""
+        return torch.cat([torch.cat([b.cond.weight[:, b.step_dim + a: b.step_dim + z] for a, z in columns], dim=1)
+                          for b in self.blocks], dim=0)
+
+    def global_bias(self) -> torch.Tensor:
+        return torch.cat([b.cond.bias for b in self.blocks])
+
     def denoise(self, sample: torch.Tensor, timestep: torch.Tensor, cache: torch.Tensor) -> torch.Tensor:
         """sample (B, T, A), timestep (B,), cache from :meth:`project_global` -> (B, T, A)."""
         step = F.mish(self.step_encoder(timestep))

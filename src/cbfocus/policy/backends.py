@@ -1,8 +1,11 @@
 """Inference backends: the same three calls in torch and in ONNX Runtime.
 
 * ``encode_graphs(points, node_mask, roles, edges, state_n) -> (B, G)``
-* ``cond_cache(graph_feat (B, To, G), state_n (B, To, S), text_emb (B, Dt)) -> (B, K)``
-* ``denoise(sample (B, H, A), timestep (B,), cache (B, K)) -> (B, H, A)``
+* ``text_part(text_emb (B, Dt)) -> (B, K)``: the text's share of the FiLM conditioning (once per
+  sub-goal text; the policy caches it)
+* ``cond_cache(graph_feat (B, To, G), state_n (B, To, S), text_part (B, K)) -> (B, K)``
+* ``denoise(sample (B, H, A), timestep (B,), cache (B, K)) -> (B, H, A)``: the noise or the clean
+  chunk, as the config's ``prediction_type`` says
 """
 
 from __future__ import annotations
@@ -16,7 +19,9 @@ import torch
 from cbfocus.config import PolicyConfig
 from cbfocus.graph.tensors import NUM_RELATIONS
 
-GRAPH_ONNX, COND_ONNX, DENOISER_ONNX = "graph_encoder.onnx", "cond.onnx", "denoiser.onnx"
+GRAPH_ONNX, TEXT_ONNX, COND_ONNX, DENOISER_ONNX = "graph_encoder.onnx", "text_part.onnx", "cond.onnx", "denoiser.onnx"
+ONNX_FILES = (GRAPH_ONNX, TEXT_ONNX, COND_ONNX, DENOISER_ONNX)
+EXPORT_VERSION = 2  # bumped when the exported graphs change; a folder stamped otherwise is exported again
 
 
 class TorchBackend:
@@ -25,6 +30,8 @@ class TorchBackend:
     def __init__(self, net: torch.nn.Module, device: str = "cpu") -> None:
         self.net = net.eval().to(device)
         self.device = torch.device(device)
+        with torch.inference_mode():
+            self.cond_weights = self.net.cond_weights()
 
     def _t(self, a: np.ndarray, dtype=torch.float32) -> torch.Tensor:
         return torch.as_tensor(a, device=self.device).to(dtype)
@@ -36,8 +43,12 @@ class TorchBackend:
         return f.float().cpu().numpy()
 
     @torch.inference_mode()
-    def cond_cache(self, graph_feat, state_n, text_emb) -> torch.Tensor:
-        return self.net.cond_cache(self._t(graph_feat), self._t(state_n), self._t(text_emb))
+    def text_part(self, text_emb) -> torch.Tensor:
+        return self.net.text_part(self._t(text_emb), self.cond_weights)
+
+    @torch.inference_mode()
+    def cond_cache(self, graph_feat, state_n, text_part) -> torch.Tensor:
+        return self.net.obs_cond_cache(self._t(graph_feat), self._t(state_n), self._t(text_part), self.cond_weights)
 
     @torch.inference_mode()
     def denoise(self, sample: torch.Tensor, timestep: torch.Tensor, cache) -> torch.Tensor:
@@ -59,11 +70,12 @@ class OnnxBackend:
         so.inter_op_num_threads = 1
         so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        missing = [f for f in (GRAPH_ONNX, COND_ONNX, DENOISER_ONNX) if not (d / f).is_file()]
+        missing = [f for f in ONNX_FILES if not (d / f).is_file()]
         if missing:
             raise FileNotFoundError(f"ONNX folder {str(d)!r} lacks {missing}; export it with cbfocus.policy.onnx_export")
         prov = ["CPUExecutionProvider"]
         self.graph = ort.InferenceSession(str(d / GRAPH_ONNX), so, providers=prov)
+        self.text = ort.InferenceSession(str(d / TEXT_ONNX), so, providers=prov)
         self.cond = ort.InferenceSession(str(d / COND_ONNX), so, providers=prov)
         self.den = ort.InferenceSession(str(d / DENOISER_ONNX), so, providers=prov)
         # the exporter drops unused inputs (e.g. roles without a role embedding)
@@ -75,10 +87,13 @@ class OnnxBackend:
                 "state": np.asarray(state_n, np.float32)}
         return self.graph.run(None, {k: v for k, v in feed.items() if k in self.graph_inputs})[0]
 
-    def cond_cache(self, graph_feat, state_n, text_emb) -> np.ndarray:
+    def text_part(self, text_emb) -> np.ndarray:
+        return self.text.run(None, {"text_emb": np.asarray(text_emb, np.float32)})[0]
+
+    def cond_cache(self, graph_feat, state_n, text_part) -> np.ndarray:
         return self.cond.run(None, {"graph_feat": np.asarray(graph_feat, np.float32),
                                     "state": np.asarray(state_n, np.float32),
-                                    "text_emb": np.asarray(text_emb, np.float32)})[0]
+                                    "text_part": np.asarray(text_part, np.float32)})[0]
 
     def denoise(self, sample: torch.Tensor, timestep: torch.Tensor, cache) -> torch.Tensor:
         out = self.den.run(None, {"sample": sample.cpu().numpy().astype(np.float32),
@@ -95,13 +110,22 @@ class _GraphModule(torch.nn.Module):
         return self.net.encode_graph(points, node_mask, roles, edges, state)
 
 
+class _TextModule(torch.nn.Module):
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+
+    def forward(self, text_emb):
+        return self.net.text_part(text_emb)
+
+
 class _CondModule(torch.nn.Module):
     def __init__(self, net):
         super().__init__()
         self.net = net
 
-    def forward(self, graph_feat, state, text_emb):
-        return self.net.cond_cache(graph_feat, state, text_emb)
+    def forward(self, graph_feat, state, text_part):
+        return self.net.obs_cond_cache(graph_feat, state, text_part)
 
 
 class _DenoiseModule(torch.nn.Module):
@@ -114,7 +138,7 @@ class _DenoiseModule(torch.nn.Module):
 
 
 def export_onnx(net: torch.nn.Module, cfg: PolicyConfig, out_dir: str | os.PathLike, opset: int = 17) -> Path:
-    """Export the graph encoder, the conditioning and the denoiser to ``out_dir``."""
+    """Export the graph encoder, the two conditioning parts and the denoiser to ``out_dir``."""
     import warnings
 
     out = Path(out_dir)
@@ -126,18 +150,23 @@ def export_onnx(net: torch.nn.Module, cfg: PolicyConfig, out_dir: str | os.PathL
     mask[:, :3] = True
     g_args = (torch.randn(B, N, P, 3), mask, torch.zeros(B, N, dtype=torch.long), torch.zeros(B, N, N, R), torch.randn(B, S))
     gfeat = torch.randn(B, To, cfg.gat.out_dim)
-    c_args = (gfeat, torch.randn(B, To, S), torch.randn(B, cfg.text.embed_dim))
+    t_args = (torch.randn(B, cfg.text.embed_dim),)
     with torch.no_grad():
-        cache = net.cond_cache(*c_args)
+        tpart = net.text_part(*t_args)
+    c_args = (gfeat, torch.randn(B, To, S), tpart)
+    with torch.no_grad():
+        cache = net.obs_cond_cache(*c_args)
     d_args = (torch.randn(B, H, A), torch.full((B,), 10, dtype=torch.long), cache)
     specs = [
         (_GraphModule(net), g_args, GRAPH_ONNX, ["points", "node_mask", "roles", "edges", "state"],
          {"points": {0: "b", 1: "n"}, "node_mask": {0: "b", 1: "n"}, "roles": {0: "b", 1: "n"},
           "edges": {0: "b", 1: "n", 2: "n"}, "state": {0: "b"}, "feature": {0: "b"}}, ["feature"]),
-        (_CondModule(net), c_args, COND_ONNX, ["graph_feat", "state", "text_emb"],
-         {"graph_feat": {0: "b"}, "state": {0: "b"}, "text_emb": {0: "b"}, "cache": {0: "b"}}, ["cache"]),
+        (_TextModule(net), t_args, TEXT_ONNX, ["text_emb"], {"text_emb": {0: "b"}, "text_part": {0: "b"}},
+         ["text_part"]),
+        (_CondModule(net), c_args, COND_ONNX, ["graph_feat", "state", "text_part"],
+         {"graph_feat": {0: "b"}, "state": {0: "b"}, "text_part": {0: "b"}, "cache": {0: "b"}}, ["cache"]),
         (_DenoiseModule(net), d_args, DENOISER_ONNX, ["sample", "timestep", "cache"],
-         {"sample": {0: "b"}, "timestep": {0: "b"}, "cache": {0: "b"}, "eps": {0: "b"}}, ["eps"]),
+         {"sample": {0: "b"}, "timestep": {0: "b"}, "cache": {0: "b"}, "output": {0: "b"}}, ["output"]),
     ]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -16,7 +16,7 @@ from cbfocus.graph.scene_graph import SceneGraph
 from cbfocus.graph.tensors import graph_arrays
 from cbfocus.lru import LRU
 from cbfocus.models.text import TextEncoder, make_text_encoder
-from cbfocus.policy.backends import OnnxBackend, TorchBackend, export_onnx
+from cbfocus.policy.backends import EXPORT_VERSION, OnnxBackend, TorchBackend, export_onnx
 from cbfocus.policy.checkpoint import build_net, load_checkpoint
 from cbfocus.policy.diffusion import SchedulerCache
 from cbfocus.policy.normalizer import PolicyNormalizer
@@ -57,6 +57,7 @@ class FocusPolicy:
         self._te_lock = threading.Lock()
         self.feature_cache = feature_cache
         self._features: LRU[np.ndarray] = LRU(feature_cache)
+        self._text_parts: LRU[np.ndarray] = LRU(256)  # the text's share of the FiLM conditioning
 
     @property
     def text_encoder(self) -> TextEncoder:
@@ -73,12 +74,12 @@ class FocusPolicy:
             be = TorchBackend(build_net(ck), device)
         elif backend == "onnx":
             d = onnx_dir or os.path.join(str(path), "onnx")
-            stamp = os.path.join(d, "checkpoint_id")
+            stamp, want = os.path.join(d, "checkpoint_id"), f"{ck.checkpoint_id} export-v{EXPORT_VERSION}"
             current = open(stamp).read().strip() if os.path.isfile(stamp) else None
-            if current != ck.checkpoint_id:  # missing or exported from other weights
+            if current != want:  # missing, exported from other weights or by another exporter
                 export_onnx(build_net(ck), ck.config, d)
                 with open(stamp, "w") as f:
-                    f.write(ck.checkpoint_id)
+                    f.write(want)
             be = OnnxBackend(d)
         else:
             raise ValueError(f"unknown backend {backend!r}; choose torch or onnx")
@@ -171,9 +172,9 @@ class FocusPolicy:
             raise PolicyInputError(str(exc)) from None
         feats = self._pad_history(features)[None]
         st = self.normalizer.state.normalize(self._pad_history(states))[None]
-        temb = self.text_encoder.encode([text])
+        tpart = self.text_parts([text])
         t1 = time.perf_counter()
-        cache = self.backend.cond_cache(feats, st, temb)
+        cache = self.backend.cond_cache(feats, st, tpart)
         t2 = time.perf_counter()
         gen = torch.Generator().manual_seed(int(seed)) if seed is not None else None
         x = self.sample(cache, sched, gen)
@@ -182,6 +183,16 @@ class FocusPolicy:
         start = cfg.n_obs_steps - 1
         return ActionChunk(actions, actions[start:start + cfg.n_action_steps], sampler, steps,
                            {"text_ms": (t1 - t0) * 1e3, "cond_ms": (t2 - t1) * 1e3, "denoise_ms": (t3 - t2) * 1e3})
+
+    def text_parts(self, texts: Sequence[str]) -> np.ndarray:
+        """(len(texts), K): each text's share of the FiLM conditioning, computed once per text."""
+        found = self._text_parts.get_many(list(texts))
+        missing = [t for t in dict.fromkeys(texts) if t not in found]
+        if missing:
+            new = dict(zip(missing, np.asarray(self.backend.text_part(self.text_encoder.encode(missing)), np.float32)))
+            self._text_parts.put_many(new)
+            found.update(new)
+        return np.stack([found[t] for t in texts])
 
     def sample(self, cache, sched, gen: torch.Generator | None = None) -> torch.Tensor:
         """The reverse diffusion: (B, horizon, action_dim) normalized action chunks for the

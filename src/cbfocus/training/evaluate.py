@@ -37,7 +37,7 @@ def chunk_error(policy: FocusPolicy, store: EpisodeStore, episodes: Sequence[int
     seqs = SequenceSampler(data, ends, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps)
     rows = np.arange(0, len(seqs), max(1, int(stride)))
     sched = policy.schedulers.get(sampler or cfg.diffusion.sampler, int(steps or cfg.diffusion.num_inference_steps))
-    text_table = policy.text_encoder.encode(store.texts)
+    text_table = policy.text_parts(store.texts)
     gen = torch.Generator().manual_seed(seed)
     To, start, n_exec = cfg.n_obs_steps, cfg.n_obs_steps - 1, cfg.n_action_steps
     sq_exec, sq_all = [], []
@@ -48,7 +48,7 @@ def chunk_error(policy: FocusPolicy, store: EpisodeStore, episodes: Sequence[int
         flat = lambda x: x.reshape(B * To, *x.shape[2:])  # noqa: E731
         feats = policy.backend.encode_graphs(flat(b["points"]), flat(b["node_mask"]), flat(b["roles"]),
                                              flat(b["edges"]), flat(state_n)).reshape(B, To, -1)
-        cache = policy.backend.cond_cache(feats, state_n, text_table[b["text_id"]])
+        cache = policy.backend.cond_cache(feats, state_n, text_table[b["text_id"]])  # text part per sequence
         pred = policy.sample(cache, sched, gen).numpy()
         target = policy.normalizer.action.normalize(b["action"])
         err = (pred - target) ** 2
