@@ -1,5 +1,6 @@
 import pytest
 import torch
+import torch.nn.functional as F
 
 from cbfocus.config import NodeConfig, PointNetConfig, UNetConfig, preset
 from cbfocus.models.pointnet import NodeEncoder, PointNetEncoder
@@ -39,6 +40,10 @@ def test_unet_precomputed_conditioning_matches_forward():
         assert (net.denoise(x, t, cache) - out).abs().max() < 1e-5
         # conditioning matters
         assert (net(x, t, g + 1) - out).abs().max() > 1e-4
+        # the split FiLM (global part + step part) is the paper's Linear(Mish([step_emb, cond]))
+        with torch.no_grad():
+            whole = torch.cat([b.cond(F.mish(torch.cat([net.step_encoder(t), g], -1))) for b in net.blocks], -1)
+            assert (cache + net.step_film(t) - whole).abs().max() < 1e-5
 
 
 @pytest.mark.parametrize("name", ["tiny", "cpu"])

@@ -3,8 +3,9 @@
 The conditioning of every residual block is ``Linear(Mish([step_emb, global_cond]))``. That
 linear map splits into a part on the step embedding and a part on the global condition, so
 :meth:`ConditionalUnet1D.project_global` computes the global part of every block once per
-action chunk and :meth:`ConditionalUnet1D.denoise` only adds the step part at each
-denoising step. ``forward`` is the plain one-shot form used in training.
+action chunk, :meth:`ConditionalUnet1D.step_film` the step part (a table over the training
+timesteps, in the backends) and :meth:`ConditionalUnet1D.denoise_film` runs the network on
+their sum. ``forward`` is the plain one-shot form used in training.
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ class CondResBlock(nn.Module):
         self.cond = nn.Linear(step_dim + cond_dim, self.film_dim)
         self.residual = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
-    def film_split(self, step_feat: torch.Tensor, global_part: torch.Tensor) -> torch.Tensor:
+    def film_split(self, step_feat: torch.Tensor, global_part: torch.Tensor | float) -> torch.Tensor:
         """FiLM parameters from Mish(step_emb) and the precomputed global part."""
         w = self.cond.weight[:, : self.step_dim]
         return F.linear(step_feat, w) + global_part
@@ -112,13 +113,22 @@ class ConditionalUnet1D(nn.Module):
     def global_bias(self) -> torch.Tensor:
         return torch.cat([b.cond.bias for b in self.blocks])
 
+    def step_film(self, timestep: torch.Tensor) -> torch.Tensor:
+        """(B,) -> (B, cache_dim): the diffusion step's part of every block's FiLM. It depends on
+        the timestep only, so backends tabulate it once for all training timesteps."""
+        step = F.mish(self.step_encoder(timestep))
+        return torch.cat([b.film_split(step, 0) for b in self.blocks], dim=-1)
+
     def denoise(self, sample: torch.Tensor, timestep: torch.Tensor, cache: torch.Tensor) -> torch.Tensor:
         """sample (B, T, A), timestep (B,), cache from :meth:`project_global` -> (B, T, A)."""
-        step = F.mish(self.step_encoder(timestep))
+        return self.denoise_film(sample, cache + self.step_film(timestep))
+
+    def denoise_film(self, sample: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
+        """sample (B, T, A) and every block's whole FiLM (B, cache_dim) -> (B, T, A)."""
         films = {}
         off = 0
         for b in self.blocks:
-            films[id(b)] = b.film_split(step, cache[:, off: off + b.film_dim])
+            films[id(b)] = film[:, off: off + b.film_dim]
             off += b.film_dim
         x = sample.transpose(1, 2)
         skips = []

@@ -5,7 +5,9 @@
   sub-goal text; the policy caches it)
 * ``cond_cache(graph_feat (B, To, G), state_n (B, To, S), text_part (B, K)) -> (B, K)``
 * ``denoise(sample (B, H, A), timestep (B,), cache (B, K)) -> (B, H, A)``: the noise or the clean
-  chunk, as the config's ``prediction_type`` says
+  chunk, as the config's ``prediction_type`` says. The diffusion step's share of the FiLM
+  conditioning is a table over the training timesteps (computed once, saved next to the ONNX
+  graphs), so each step runs only the convolutions.
 """
 
 from __future__ import annotations
@@ -15,13 +17,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors.numpy import load_file as np_load_file
+from safetensors.torch import save_file
 
 from cbfocus.config import PolicyConfig
 from cbfocus.graph.tensors import NUM_RELATIONS
 
 GRAPH_ONNX, TEXT_ONNX, COND_ONNX, DENOISER_ONNX = "graph_encoder.onnx", "text_part.onnx", "cond.onnx", "denoiser.onnx"
-ONNX_FILES = (GRAPH_ONNX, TEXT_ONNX, COND_ONNX, DENOISER_ONNX)
-EXPORT_VERSION = 2  # bumped when the exported graphs change; a folder stamped otherwise is exported again
+STEP_TABLE = "step_film.safetensors"
+ONNX_FILES = (GRAPH_ONNX, TEXT_ONNX, COND_ONNX, DENOISER_ONNX, STEP_TABLE)
+EXPORT_VERSION = 3  # bumped when the exported graphs change; a folder stamped otherwise is exported again
 
 
 class TorchBackend:
@@ -32,6 +37,7 @@ class TorchBackend:
         self.device = torch.device(device)
         with torch.inference_mode():
             self.cond_weights = self.net.cond_weights()
+            self.step_table = step_table(self.net)
 
     def _t(self, a: np.ndarray, dtype=torch.float32) -> torch.Tensor:
         return torch.as_tensor(a, device=self.device).to(dtype)
@@ -52,7 +58,8 @@ class TorchBackend:
 
     @torch.inference_mode()
     def denoise(self, sample: torch.Tensor, timestep: torch.Tensor, cache) -> torch.Tensor:
-        return self.net.unet.denoise(sample.to(self.device), timestep.to(self.device), cache)
+        film = cache + self.step_table[timestep.to(self.device)]
+        return self.net.unet.denoise_film(sample.to(self.device), film)
 
 
 class OnnxBackend:
@@ -80,6 +87,7 @@ class OnnxBackend:
         self.den = ort.InferenceSession(str(d / DENOISER_ONNX), so, providers=prov)
         # the exporter drops unused inputs (e.g. roles without a role embedding)
         self.graph_inputs = {i.name for i in self.graph.get_inputs()}
+        self.step_table = np_load_file(str(d / STEP_TABLE))["step_film"]
 
     def encode_graphs(self, points, node_mask, roles, edges, state_n) -> np.ndarray:
         feed = {"points": np.asarray(points, np.float32), "node_mask": np.asarray(node_mask, bool),
@@ -96,8 +104,8 @@ class OnnxBackend:
                                     "text_part": np.asarray(text_part, np.float32)})[0]
 
     def denoise(self, sample: torch.Tensor, timestep: torch.Tensor, cache) -> torch.Tensor:
-        out = self.den.run(None, {"sample": sample.cpu().numpy().astype(np.float32),
-                                  "timestep": timestep.cpu().numpy().astype(np.int64), "cache": cache})[0]
+        film = cache + self.step_table[timestep.cpu().numpy()]
+        out = self.den.run(None, {"sample": sample.cpu().numpy().astype(np.float32), "film": film})[0]
         return torch.from_numpy(out)
 
 
@@ -133,8 +141,14 @@ class _DenoiseModule(torch.nn.Module):
         super().__init__()
         self.net = net
 
-    def forward(self, sample, timestep, cache):
-        return self.net.unet.denoise(sample, timestep, cache)
+    def forward(self, sample, film):
+        return self.net.unet.denoise_film(sample, film)
+
+
+def step_table(net: torch.nn.Module) -> torch.Tensor:
+    """(num_train_timesteps, K): the diffusion step's share of the FiLM for every timestep."""
+    with torch.no_grad():
+        return net.unet.step_film(torch.arange(net.cfg.diffusion.num_train_timesteps))
 
 
 def export_onnx(net: torch.nn.Module, cfg: PolicyConfig, out_dir: str | os.PathLike, opset: int = 17) -> Path:
@@ -156,7 +170,9 @@ def export_onnx(net: torch.nn.Module, cfg: PolicyConfig, out_dir: str | os.PathL
     c_args = (gfeat, torch.randn(B, To, S), tpart)
     with torch.no_grad():
         cache = net.obs_cond_cache(*c_args)
-    d_args = (torch.randn(B, H, A), torch.full((B,), 10, dtype=torch.long), cache)
+    table = step_table(net)
+    save_file({"step_film": table.contiguous()}, str(out / STEP_TABLE))
+    d_args = (torch.randn(B, H, A), cache + table[10])
     specs = [
         (_GraphModule(net), g_args, GRAPH_ONNX, ["points", "node_mask", "roles", "edges", "state"],
          {"points": {0: "b", 1: "n"}, "node_mask": {0: "b", 1: "n"}, "roles": {0: "b", 1: "n"},
@@ -165,8 +181,8 @@ def export_onnx(net: torch.nn.Module, cfg: PolicyConfig, out_dir: str | os.PathL
          ["text_part"]),
         (_CondModule(net), c_args, COND_ONNX, ["graph_feat", "state", "text_part"],
          {"graph_feat": {0: "b"}, "state": {0: "b"}, "text_part": {0: "b"}, "cache": {0: "b"}}, ["cache"]),
-        (_DenoiseModule(net), d_args, DENOISER_ONNX, ["sample", "timestep", "cache"],
-         {"sample": {0: "b"}, "timestep": {0: "b"}, "cache": {0: "b"}, "output": {0: "b"}}, ["output"]),
+        (_DenoiseModule(net), d_args, DENOISER_ONNX, ["sample", "film"],
+         {"sample": {0: "b"}, "film": {0: "b"}, "output": {0: "b"}}, ["output"]),
     ]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
