@@ -4,7 +4,7 @@ export OMP_NUM_THREADS ?= 2
 export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 
-.PHONY: venv demo test bench up
+.PHONY: venv demo test bench bench-denoiser up
 
 venv:
 	scripts/setup.sh $(VENV)
@@ -25,3 +25,13 @@ bench: venv
 	$(PY) bench/policy_latency.py
 	$(PY) bench/act_latency.py
 	$(PY) bench/experts.py
+	$(PY) bench/synthetic_steps.py
+
+## the denoiser study: expert demonstrations of the CubeOutAndIn family -> graphs -> candidates (about 1 h on 2 cores)
+DATA ?= data
+bench-denoiser: venv
+	$(PY) -m cbfocus.sim demos --skill put_into_bin -n 61 --workers 2 --out $(DATA)/demos/put_into_bin
+	$(PY) -m cbfocus.sim demos --skill take_out_of_bin -n 24 --workers 2 --out $(DATA)/demos/take_out_of_bin
+	$(PY) -m cbfocus.sim convert $(DATA)/demos/put_into_bin --skill put_into_bin --out $(DATA)/cube_in_out.zarr --workers 2
+	$(PY) -m cbfocus.sim convert $(DATA)/demos/take_out_of_bin --skill take_out_of_bin --out $(DATA)/cube_in_out.zarr --workers 2
+	$(PY) bench/denoiser_choice.py --store $(DATA)/cube_in_out.zarr --work $(DATA)/denoiser_runs --encoder-steps 1200 --steps 1500

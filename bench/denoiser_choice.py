@@ -3,19 +3,21 @@ DDIM step counts, on demonstrations of the benchmark.
 
     python bench/denoiser_choice.py --store data/cube_in_out.zarr [--encoder-steps 1500] [--steps 2500]
 
-1. The whole network of the current ``cpu`` preset is trained end to end (``Trainer``) on the
-   training split of the store (every ``--holdout``-th episode is held out).
+1. The whole network of the ``cpu`` preset with the reference denoiser (``cpu-eps``: the
+   preset's former noise-predicting U-Net) is trained end to end (``Trainer``) on the training
+   split of the store (every ``--holdout``-th episode is held out).
 2. Its node encoder, GAT and text projection are frozen, and the graph feature of every frame
    is computed once. Every candidate denoiser, the current one included, is then trained from
    scratch on these same features, with the same batches, for ``--steps`` steps (EMA weights).
    The candidates thus differ only in the denoiser; the graph encoder was shaped by the
-   current preset's denoiser, which, if anything, favours the reference row.
+   reference denoiser, which, if anything, favours the reference row.
 3. Each candidate samples action chunks on the held-out episodes at several DDIM step counts
    (``cbfocus.training.evaluate.chunk_error``: MSE to the demonstrated chunk, normalized
    action units), and one chunk's latency is timed in ONNX Runtime (1 thread, the services'
    backend), median of ``--repeats``.
 
-Ratios are to the reference row (current preset, 8 steps), measured in this process. Writes
+Ratios are to the reference row (``cpu-eps`` at 8 steps, the former default), measured in this
+process. Writes
 ``bench/results/denoiser_choice.md``, ``.png`` and ``.json`` (every row; ``--replot`` redoes the
 table, plot and choice from it, e.g. with another ``--tolerance``); the last line printed is
 ``choice: <name> steps: <n> executed_mse: <x> chunk_ms: <y>``: the fastest row whose held-out
@@ -175,7 +177,8 @@ def main(argv=None) -> int:
 
     # 1. the encoder: the current preset trained end to end
     tc = TrainConfig(num_steps=args.encoder_steps, checkpoint_every=10**9)
-    trainer = Trainer(store, base, tc, work / "encoder", text_encoder, episodes=train)
+    reference = next(c for c in CANDIDATES if c.name == REFERENCE)
+    trainer = Trainer(store, reference.config(base), tc, work / "encoder", text_encoder, episodes=train)
     ck = load_checkpoint(trainer.train(resume=True))
     encoder_net = build_net(ck)
     normalizer = ck.normalizer
@@ -229,7 +232,7 @@ def write(rows, ref, best, choice, args, meta) -> None:
     skills, held, train = meta["skills"], meta["held"], meta["train"]
     lines = [
         f"Denoiser candidates for the `cpu` preset, trained on {len(train)} demonstrations ({', '.join(skills)}), "
-        f"evaluated on {len(held)} held-out ones. Encoder: the current preset trained end to end for "
+        f"evaluated on {len(held)} held-out ones. Encoder: the preset with `{REFERENCE}` trained end to end for "
         f"{args.encoder_steps} steps, then frozen; each denoiser trained from scratch on its features for "
         f"{args.steps} steps (batch 64, same batches). MSE in normalized action units (range [-1, 1]) to the "
         f"demonstrated chunk, over the executed actions and the whole horizon; chunk latency: ONNX Runtime, "

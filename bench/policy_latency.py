@@ -115,12 +115,13 @@ def main(argv=None) -> int:
                 print(f"  {name:6s} {bname:5s} {sampler}-{steps:<3d} {ms:9.1f} ms", file=sys.stderr, flush=True)
     ref = next(r[4] for r in rows if r[:4] == ("paper", "torch", "ddpm", 100))
     default = next(r[4] for r in rows if (r[0], r[1]) == DEFAULT and r[2:4] == ("ddim", preset("cpu").diffusion.num_inference_steps))
-    lines = ["| preset | backend | sampler | steps | median ms / chunk | speedup vs paper |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| preset | predicts | backend | sampler | steps | median ms / chunk | speedup vs paper |",
+             "|---|---|---|---|---|---|---|"]
     for name, bname, sampler, steps, ms in rows:
         tag = " (paper config)" if (name, bname, sampler, steps) == ("paper", "torch", "ddpm", 100) else (
             " (our default)" if (name, bname) == DEFAULT and sampler == "ddim" and steps == preset("cpu").diffusion.num_inference_steps else "")
-        lines.append(f"| {name}{tag} | {bname} | {sampler} | {steps} | {ms:.1f} | {ref / ms:.1f}x |")
+        lines.append(f"| {name}{tag} | {preset(name).diffusion.prediction_type} | {bname} | {sampler} | {steps} | "
+                     f"{ms:.1f} | {ref / ms:.1f}x |")
     table = "\n".join(lines)
     header = (f"One action chunk, torch {torch.__version__} with {args.threads} threads, onnxruntime with "
               f"{args.ort_threads} thread(s), "

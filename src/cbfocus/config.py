@@ -10,7 +10,8 @@ Presets:
   DDIM with 2 steps at inference (chosen in ``bench/denoiser_choice.py``: on held-out benchmark
   demonstrations 2 steps come within about 10 % of 16 steps' error, and noise prediction is 20x worse
   at the same training budget).
-* ``tiny``: a very small network for tests and quick experiments.
+* ``tiny``: a very small network for tests and quick experiments (the same diffusion settings as
+  ``cpu``).
 """
 
 from __future__ import annotations
@@ -162,7 +163,7 @@ def preset(name: str, **overrides) -> PolicyConfig:
             gat=GATConfig(hidden_dim=32, heads=4, out_dim=64, edge_dim=16),
             text=TextConfig(proj_dims=(64, 64, 64)),
             unet=UNetConfig(down_dims=(32, 64), diffusion_step_embed_dim=32),
-            diffusion=DiffusionConfig(num_inference_steps=8),
+            diffusion=DiffusionConfig(prediction_type="sample", num_inference_steps=2),
         )
     else:
         raise ValueError(f"unknown preset {name!r}; choose paper, cpu or tiny")

@@ -16,7 +16,7 @@ from cbfocus.graph.scene_graph import FrameMeta, Node, Role, SceneGraph
 from cbfocus.perception.camera import Camera, depth_to_points
 from cbfocus.perception.fps import farthest_point_sample
 from cbfocus.perception.gripper import gripper_model_points
-from cbfocus.perception.segment import Segmenter, SegmentationError
+from cbfocus.perception.segment import Segmenter, SegmentationError, id_mask
 from cbfocus.relations.base import GripperState, ObjectCloud, RelationBackend, RelationQuery, RelationResult
 
 GRIPPER = "gripper"
@@ -130,7 +130,7 @@ class GraphBuilder:
             seg = seg[..., 0]
         wanted = {link.lower() for link in links}
         ids = [int(k) for k, v in frame.extras["id_to_name"].items() if str(v).lower() in wanted]
-        return np.isin(seg, ids)
+        return id_mask(seg, ids) if ids else np.zeros(seg.shape, bool)
 
     def perceive(self, frames: list[CameraFrame], objects: list[FocusObject], *,
                  tcp_pose: np.ndarray | None = None, gripper_width: float = 0.08,

@@ -23,18 +23,20 @@ def farthest_point_sample(points: np.ndarray, n: int, seed: int = 0) -> np.ndarr
         return pts[idx]
     rng = np.random.default_rng(seed)
     chosen = np.empty(n, dtype=np.int64)
-    chosen[0] = rng.integers(m)
-    # |p - q|^2 = |p|^2 - 2 p.q + |q|^2: one matrix-vector product per pick (float64 against cancellation)
-    p64 = pts.astype(np.float64)
-    sq = np.einsum("ij,ij->i", p64, p64)
-    dist = sq - 2.0 * (p64 @ p64[chosen[0]]) + sq[chosen[0]]
-    tmp = np.empty_like(dist)
+    c = chosen[0] = rng.integers(m)
+    # squared distances coordinate by coordinate, in place: no cancellation, few temporaries
+    x, y, z = (np.ascontiguousarray(pts[:, k]) for k in range(3))
+    dist = (x - x[c]) ** 2 + (y - y[c]) ** 2 + (z - z[c]) ** 2
+    d, t = np.empty_like(dist), np.empty_like(dist)
     for i in range(1, n):
-        c = int(np.argmax(dist))
-        chosen[i] = c
-        np.matmul(p64, p64[c], out=tmp)
-        tmp *= -2.0
-        tmp += sq
-        tmp += sq[c]
-        np.minimum(dist, tmp, out=dist)
+        c = chosen[i] = int(dist.argmax())
+        np.subtract(x, x[c], out=d)
+        d *= d
+        np.subtract(y, y[c], out=t)
+        t *= t
+        d += t
+        np.subtract(z, z[c], out=t)
+        t *= t
+        d += t
+        np.minimum(dist, d, out=dist)
     return pts[chosen]

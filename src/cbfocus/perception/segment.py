@@ -24,6 +24,15 @@ class SegmentationError(ValueError):
     """A request the segmenter cannot serve (e.g. an unknown object name)."""
 
 
+def id_mask(seg: np.ndarray, ids: list[int]) -> np.ndarray:
+    """Pixels whose segmentation id is one of ``ids`` (a few ids: one comparison each, faster
+    than ``np.isin``'s sort-based path)."""
+    mask = seg == ids[0]
+    for i in ids[1:]:
+        mask |= seg == i
+    return mask
+
+
 def normalize_name(name: str) -> str:
     return re.sub(r"[\s_\-]+", " ", str(name).strip().lower())
 
@@ -77,7 +86,7 @@ class OracleSegmenter:
             if not ids:
                 raise SegmentationError(f"unknown object name {name!r}: not in the segmentation id map "
                                         f"(known: {sorted(by_name)})")
-            out[name] = np.isin(seg, ids)
+            out[name] = id_mask(seg, ids)
         return out
 
 
