@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from diffusers.optimization import get_scheduler
 from diffusers.training_utils import EMAModel
 from tqdm.auto import tqdm
 
@@ -47,7 +48,7 @@ from cbfocus.policy.backends import OnnxBackend, TorchBackend, export_onnx
 from cbfocus.policy.checkpoint import build_net, load_checkpoint
 from cbfocus.policy.diffusion import training_scheduler
 from cbfocus.policy.policy import FocusPolicy
-from cbfocus.training.dataset import EpisodeStore, SequenceSampler
+from cbfocus.training.dataset import EpisodeStore, sequence_indices
 from cbfocus.training.evaluate import chunk_error
 from cbfocus.training.trainer import Trainer, denoising_loss
 
@@ -95,14 +96,12 @@ def train_denoiser(net: FocusPolicyNet, feats: np.ndarray, data: dict, ends: np.
                    steps: int, tc: TrainConfig, desc: str) -> FocusPolicyNet:
     """Train ``net.unet`` from scratch on frozen features; EMA weights copied in at the end."""
     cfg = net.cfg
-    sampler = SequenceSampler({"i": np.arange(len(feats))}, ends, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps)
+    indices = sequence_indices(ends, cfg.horizon, cfg.n_obs_steps - 1, cfg.n_action_steps - 1)
     state_n = torch.from_numpy(normalizer.state.normalize(data["state"]))
     action_n = torch.from_numpy(normalizer.action.normalize(data["action"]))
     feats_t, text_id = torch.from_numpy(feats), torch.from_numpy(data["text_id"].astype(np.int64))
     params = list(net.unet.parameters())
     opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay, betas=tc.betas)
-    from diffusers.optimization import get_scheduler
-
     lr = get_scheduler("cosine", optimizer=opt, num_warmup_steps=min(tc.warmup_steps, steps // 10), num_training_steps=steps)
     ema = EMAModel(params, power=tc.ema_power)
     noise_sched = training_scheduler(cfg.diffusion)
@@ -110,7 +109,7 @@ def train_denoiser(net: FocusPolicyNet, feats: np.ndarray, data: dict, ends: np.
     for step in tqdm(range(steps), desc=desc, dynamic_ncols=True):
         rng = np.random.default_rng([tc.seed, step])  # the same batches for every candidate
         gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
-        idx = torch.from_numpy(sampler.indices[rng.integers(0, len(sampler), size=tc.batch_size)])
+        idx = torch.from_numpy(indices[rng.integers(0, len(indices), size=tc.batch_size)])
         obs = idx[:, : cfg.n_obs_steps]
         with torch.no_grad():
             cond = net.global_cond(feats_t[obs], state_n[obs], text_table[text_id[idx[:, 0]]])
@@ -157,6 +156,8 @@ def main(argv=None) -> int:
     ap.add_argument("--replot", action="store_true",
                     help="only redo the table, the plot and the choice from the --out .json of a previous run")
     args = ap.parse_args(argv)
+    if 8 not in args.eval_steps:
+        ap.error("--eval-steps must include 8 (the reference row)")
     if args.replot:
         doc = json.loads(Path(args.out).with_suffix(".json").read_text())
         for k, v in doc["args"].items():

@@ -54,7 +54,7 @@ def test_text_part_plus_observation_part_is_the_whole_conditioning(name):
     g, s = torch.randn(3, cfg.n_obs_steps, cfg.gat.out_dim), torch.randn(3, cfg.n_obs_steps, cfg.state_dim)
     t = torch.randn(3, cfg.text.embed_dim)
     with torch.no_grad():
-        whole = net.cond_cache(g, s, t)
+        whole = net.unet.project_global(net.global_cond(g, s, t))
         split = net.obs_cond_cache(g, s, net.text_part(t))
         assert (split - whole).abs().max() < 1e-5 * max(1.0, whole.abs().max().item())
         # each part really depends on its inputs

@@ -130,7 +130,7 @@ class GraphBuilder:
             seg = seg[..., 0]
         wanted = {link.lower() for link in links}
         ids = [int(k) for k, v in frame.extras["id_to_name"].items() if str(v).lower() in wanted]
-        return id_mask(seg, ids) if ids else np.zeros(seg.shape, bool)
+        return id_mask(seg, ids)
 
     def perceive(self, frames: list[CameraFrame], objects: list[FocusObject], *,
                  tcp_pose: np.ndarray | None = None, gripper_width: float = 0.08,

@@ -34,12 +34,10 @@ class FocusPolicyNet(nn.Module):
         t = self.text_proj(text_emb)[:, None, :].expand(-1, graph_feat.shape[1], -1)
         return torch.cat([graph_feat, state, t], dim=-1).flatten(1)
 
-    def cond_cache(self, graph_feat: torch.Tensor, state: torch.Tensor, text_emb: torch.Tensor) -> torch.Tensor:
-        """Everything constant across denoising steps, projected for the U-Net's FiLM layers."""
-        return self.unet.project_global(self.global_cond(graph_feat, state, text_emb))
-
-    # The same in two parts: the text's share is constant for a sub-goal and is computed once
-    # per text (``text_part``); each action chunk then projects only the observations.
+    # Everything constant across denoising steps, projected for the U-Net's FiLM layers
+    # (``unet.project_global(global_cond(...))``), in two parts: the text's share is constant for
+    # a sub-goal and is computed once per text (``text_part``); each action chunk then projects
+    # only the observations (``obs_cond_cache``).
     def cond_weights(self) -> dict[str, torch.Tensor]:
         """The FiLM projection split by input: ``obs`` (cache_dim, To*(G+S)) on the flattened
         graph features and states, ``text`` (cache_dim, T) on the projected text (its columns
@@ -53,13 +51,13 @@ class FocusPolicyNet(nn.Module):
                 "text": text.view(len(text), c.n_obs_steps, txt).sum(1), "bias": self.unet.global_bias()}
 
     def text_part(self, text_emb: torch.Tensor, weights: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
-        """(B, Dt) -> (B, cache_dim): the text's share of :meth:`cond_cache`, bias included."""
+        """(B, Dt) -> (B, cache_dim): the text's share of the FiLM conditioning, bias included."""
         w = weights or self.cond_weights()
         return F.linear(F.mish(self.text_proj(text_emb)), w["text"], w["bias"])
 
     def obs_cond_cache(self, graph_feat: torch.Tensor, state: torch.Tensor, text_part: torch.Tensor,
                        weights: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
-        """:meth:`cond_cache` from the observations and a precomputed :meth:`text_part`."""
+        """The FiLM conditioning from the observations and a precomputed :meth:`text_part`."""
         w = weights or self.cond_weights()
         obs = torch.cat([graph_feat, state], dim=-1).flatten(1)
         return F.linear(F.mish(obs), w["obs"]) + text_part

@@ -51,10 +51,9 @@ class CondResBlock(nn.Module):
         self.cond = nn.Linear(step_dim + cond_dim, self.film_dim)
         self.residual = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
-    def film_split(self, step_feat: torch.Tensor, global_part: torch.Tensor | float) -> torch.Tensor:
-        """FiLM parameters from Mish(step_emb) and the precomputed global part."""
-        w = self.cond.weight[:, : self.step_dim]
-        return F.linear(step_feat, w) + global_part
+    def project_step(self, step_feat: torch.Tensor) -> torch.Tensor:
+        """The FiLM parameters' part on Mish(step_emb) (no bias: that is in the global part)."""
+        return F.linear(step_feat, self.cond.weight[:, : self.step_dim])
 
     def project_global(self, g: torch.Tensor) -> torch.Tensor:
         return F.linear(g, self.cond.weight[:, self.step_dim:], self.cond.bias)
@@ -117,7 +116,7 @@ class ConditionalUnet1D(nn.Module):
         """(B,) -> (B, cache_dim): the diffusion step's part of every block's FiLM. It depends on
         the timestep only, so backends tabulate it once for all training timesteps."""
         step = F.mish(self.step_encoder(timestep))
-        return torch.cat([b.film_split(step, 0) for b in self.blocks], dim=-1)
+        return torch.cat([b.project_step(step) for b in self.blocks], dim=-1)
 
     def denoise(self, sample: torch.Tensor, timestep: torch.Tensor, cache: torch.Tensor) -> torch.Tensor:
         """sample (B, T, A), timestep (B,), cache from :meth:`project_global` -> (B, T, A)."""

@@ -27,8 +27,8 @@ class SegmentationError(ValueError):
 def id_mask(seg: np.ndarray, ids: list[int]) -> np.ndarray:
     """Pixels whose segmentation id is one of ``ids`` (a few ids: one comparison each, faster
     than ``np.isin``'s sort-based path)."""
-    mask = seg == ids[0]
-    for i in ids[1:]:
+    mask = np.zeros(seg.shape, bool)
+    for i in ids:
         mask |= seg == i
     return mask
 

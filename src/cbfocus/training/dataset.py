@@ -136,8 +136,8 @@ class EpisodeStore:
             raise ValueError(f"episodes {bad or eps} not in the store's {len(ends)} episodes")
         starts = np.r_[0, ends[:-1]]
         rows = np.concatenate([np.arange(starts[e], ends[e]) for e in eps])
-        data = self.load()
-        return {k: v[rows] for k, v in data.items()}, np.cumsum([ends[e] - starts[e] for e in eps])
+        # only the chunks that hold these rows are read
+        return {k: np.asarray(self.root[k].oindex[rows]) for k in FIELDS}, np.cumsum([ends[e] - starts[e] for e in eps])
 
 
 def sequence_indices(episode_ends: np.ndarray, horizon: int, pad_before: int, pad_after: int) -> np.ndarray:
