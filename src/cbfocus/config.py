@@ -96,6 +96,9 @@ class PolicyConfig(_Cfg):
     horizon: int = 16                # predicted action-chunk length
     n_obs_steps: int = 2             # observation history T_o
     n_action_steps: int = 8          # executed actions per chunk
+    # control steps between the frames of the observation history. Serving sees one frame per
+    # action chunk, so the default (None) is ``n_action_steps``; training samples the same spacing
+    obs_stride: int = Field(None, ge=1, validate_default=False)
     points_per_node: int = 100
     pointnet: PointNetConfig = Field(default_factory=PointNetConfig)
     node: NodeConfig = Field(default_factory=NodeConfig)
@@ -104,6 +107,13 @@ class PolicyConfig(_Cfg):
     unet: UNetConfig = Field(default_factory=UNetConfig)
     diffusion: DiffusionConfig = Field(default_factory=DiffusionConfig)
 
+    @model_validator(mode="before")
+    @classmethod
+    def _default_stride(cls, data):
+        if isinstance(data, dict) and data.get("obs_stride") is None:
+            data = {**data, "obs_stride": data.get("n_action_steps", 8)}
+        return data
+
     @model_validator(mode="after")
     def _check(self) -> "PolicyConfig":
         if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:
@@ -111,6 +121,11 @@ class PolicyConfig(_Cfg):
         if self.horizon % (2 ** (len(self.unet.down_dims) - 1)):
             raise ValueError(f"horizon {self.horizon} must be divisible by 2^(len(down_dims)-1)")
         return self
+
+    def history_offsets(self) -> tuple[int, ...]:
+        """Step offsets of the observation history, oldest first, the current frame last
+        (``(-obs_stride, 0)`` for two frames). Training and serving both read them here."""
+        return tuple(-(self.n_obs_steps - 1 - k) * self.obs_stride for k in range(self.n_obs_steps))
 
     @property
     def node_dim(self) -> int:
@@ -168,8 +183,10 @@ def preset(name: str, **overrides) -> PolicyConfig:
     else:
         raise ValueError(f"unknown preset {name!r}; choose paper, cpu or tiny")
     if overrides:
-        cfg = cfg.model_copy(update=overrides)
-        cfg = PolicyConfig.model_validate(cfg.model_dump())
+        d = cfg.model_copy(update=overrides).model_dump()
+        if "n_action_steps" in overrides and "obs_stride" not in overrides:
+            d["obs_stride"] = None  # follows the new chunk length
+        cfg = PolicyConfig.model_validate(d)
     return cfg
 
 

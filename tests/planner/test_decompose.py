@@ -41,8 +41,26 @@ def test_sort_by_colour():
     assert p.sub_goals[1].objects[1].name == "yellow ellipse"
     p2 = D.decompose("put the three objects onto the ellipses of same colour",
                      scene(["purple cube", "red apple", "red ellipse", "purple ellipse"]))
-    assert skills(p2) == [("place_cube_on_ellipse", ["purple cube", "purple ellipse"]),
-                          ("place_apple_on_ellipse", ["red apple", "red ellipse"])]
+    # in the order of the skills (apple, banana, cube), as the benchmark scene tracks them
+    assert skills(p2) == [("place_apple_on_ellipse", ["red apple", "red ellipse"]),
+                          ("place_cube_on_ellipse", ["purple cube", "purple ellipse"])]
+
+
+def test_sort_by_the_colours_seen():
+    """Names without colour words (the benchmark's "apple", "banana"): the colour the scene
+    description saw decides; a distractor has no sorting skill and is left alone."""
+    g = scene(["banana", "distractor 0", "apple", "green cube", "red ellipse", "green ellipse", "yellow ellipse"])
+    colours = {"banana": "yellow", "apple": "red", "distractor 0": "red", "red ellipse": "red",
+               "green ellipse": "green", "yellow ellipse": "yellow", "green cube": "green"}
+    for n in g.nodes:
+        n.color = colours.get(n.name)
+    p = D.decompose("put the three objects onto the ellipses of same color", g)
+    assert skills(p) == [("place_apple_on_ellipse", ["apple", "red ellipse"]),
+                         ("place_banana_on_ellipse", ["banana", "yellow ellipse"]),
+                         ("place_cube_on_ellipse", ["green cube", "green ellipse"])]
+    g.node("banana").color = None   # not seen in any colour: not sorted
+    assert [s for s, _ in skills(D.decompose("put the three objects onto the ellipses of same color", g))] == \
+        ["place_apple_on_ellipse", "place_cube_on_ellipse"]
 
 
 def test_stacking_game_branches_on_the_scene():
@@ -66,10 +84,24 @@ def test_tools_and_obstacles():
     with pytest.raises(DecompositionError, match="scene's objects"):
         D.decompose(text)
     s = scene(["blue cube", "green cube", "red tool", "yellow tool", "obstacle"],
-              centroids={"blue cube": [0.1, 0.0, 0.02], "obstacle": [0.0, 0.05, 0.02]})
+              centroids={"blue cube": [0.1, 0.0, 0.02], "green cube": [-0.05, 0.1, 0.02], "obstacle": [0.0, 0.05, 0.02]})
     p2 = D.decompose(text, s)
     assert skills(p2) == [("pull_around_obstacle_right", ["blue cube", "red tool", "obstacle"]),
                           ("push_past_obstacle", ["green cube", "yellow tool", "obstacle"])]
+
+
+def test_obstacles_bound_by_geometry():
+    """The far cube is pulled back, the near one pushed; each stroke gets the obstacle on its
+    path; the side of the pull is away from its obstacle."""
+    text = "pull one cube back with red tool and push another cube away with yellow tool, while avoiding the obstacles."
+    names = ["blue cube", "green cube", "red tool", "yellow tool", "pull obstacle", "push obstacle"]
+    for far, near, dy, side in (("green cube", "blue cube", -0.05, "left"), ("blue cube", "green cube", 0.004, "right")):
+        c = {far: [0.17, -0.08, 0.02], near: [-0.02, 0.12, 0.02], "red tool": [-0.27, -0.25, 0.01],
+             "yellow tool": [-0.27, 0.27, 0.01], "pull obstacle": [-0.05, -0.08 + dy, 0.02],
+             "push obstacle": [0.07, 0.095, 0.02]}
+        p = D.decompose(text, scene(names, centroids=c))
+        assert skills(p) == [(f"pull_around_obstacle_{side}", [far, "red tool", "pull obstacle"]),
+                             ("push_past_obstacle", [near, "yellow tool", "push obstacle"])]
 
 
 def test_unparseable_is_explicit():

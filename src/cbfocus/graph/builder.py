@@ -16,7 +16,7 @@ from cbfocus.graph.scene_graph import FrameMeta, Node, Role, SceneGraph
 from cbfocus.perception.camera import Camera, depth_to_points
 from cbfocus.perception.fps import farthest_point_sample
 from cbfocus.perception.gripper import gripper_model_points
-from cbfocus.perception.segment import Segmenter, SegmentationError, id_mask
+from cbfocus.perception.segment import Segmenter, SegmentationError, color_name, id_mask
 from cbfocus.relations.base import GripperState, ObjectCloud, RelationBackend, RelationQuery, RelationResult
 
 GRIPPER = "gripper"
@@ -57,6 +57,10 @@ class BuildResult:
     relation_fallback: str | None = None
 
 
+def not_visible(name: str) -> str:
+    return f"object {name!r} is not visible in any camera (no valid depth in its mask)"
+
+
 class NodeMemory:
     """Object permanence over the frames of one episode.
 
@@ -90,8 +94,35 @@ class NodeMemory:
             pts = (pts.astype(np.float64) @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
         return pts
 
+    def fill(self, nodes: list[Node], tcp_pose: np.ndarray | None) -> list[Node]:
+        """``nodes`` with every empty node (no points: no camera saw it) recalled; raises
+        :class:`FocusError` for one the memory cannot recall."""
+        out = []
+        for n in nodes:
+            if len(n.points) == 0 and n.role != Role.GRIPPER:
+                pts = self.recall(n.name, tcp_pose)
+                if pts is None:
+                    raise FocusError(not_visible(n.name) + " and not seen in the last "
+                                     f"{self.max_age} frames of the episode")
+                n = Node(n.name, n.role, pts, mask_area=0)
+            out.append(n)
+        return out
+
     def clear(self) -> None:
         self._last.clear()
+
+    # ---- episode state (the planner keeps it in Redis between requests) ----------------------
+    def to_dict(self) -> dict[str, Any]:
+        return {"max_age": self.max_age, "objects": {
+            k: {"points": p, "tcp": t, "grasped": g, "age": a} for k, (p, t, g, a) in self._last.items()}}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any] | None) -> "NodeMemory":
+        m = cls(**({"max_age": int(d["max_age"])} if d else {}))
+        for k, v in ((d or {}).get("objects") or {}).items():
+            m._last[str(k)] = (np.asarray(v["points"], np.float32), None if v["tcp"] is None else np.asarray(v["tcp"]),
+                               bool(v["grasped"]), int(v["age"]))
+        return m
 
 
 class GraphBuilder:
@@ -134,8 +165,14 @@ class GraphBuilder:
 
     def perceive(self, frames: list[CameraFrame], objects: list[FocusObject], *,
                  tcp_pose: np.ndarray | None = None, gripper_width: float = 0.08,
-                 memory: NodeMemory | None = None) -> Perception:
-        """Segment, lift, fuse and sample: the nodes (gripper first) and the masks."""
+                 memory: NodeMemory | None = None, missing: str = "raise") -> Perception:
+        """Segment, lift, fuse and sample: the nodes (gripper first) and the masks.
+
+        An object no camera sees is recalled from ``memory`` when it can be; otherwise
+        ``missing`` decides: ``"raise"`` (:class:`FocusError`), ``"empty"`` (a node with no
+        points and ``mask_area == 0``, for a caller that keeps the memory itself) or ``"omit"``."""
+        if missing not in ("raise", "empty", "omit"):
+            raise ValueError(f"missing must be raise, empty or omit, got {missing!r}")
         if not frames:
             raise FocusError("at least one camera frame is needed")
         names = [o.name for o in objects]
@@ -159,15 +196,17 @@ class GraphBuilder:
             nodes.append(Node(GRIPPER, Role.GRIPPER, farthest_point_sample(gp, self.points_per_node, self.seed)))
         for o in objects:
             cloud = np.concatenate(clouds[o.name])
-            if len(cloud) == 0 and memory is not None:
-                recalled = memory.recall(o.name, tcp_pose)
-                if recalled is not None:
-                    nodes.append(Node(o.name, o.role, recalled, mask_area=0))
-                    continue
             if len(cloud) == 0:
-                raise FocusError(f"object {o.name!r} is not visible in any camera (no valid depth in its mask)")
+                if missing == "omit":
+                    continue
+                if missing == "raise" and memory is None:
+                    raise FocusError(not_visible(o.name))
+                nodes.append(Node(o.name, o.role, np.zeros((0, 3), np.float32), mask_area=0))
+                continue
             sampled = farthest_point_sample(cloud, self.points_per_node, self.seed)
             nodes.append(Node(o.name, o.role, sampled, mask_area=areas[o.name]))
+        if memory is not None:
+            nodes = memory.fill(nodes, tcp_pose)
         return Perception(nodes, masks_out)
 
     def build(self, frames: list[CameraFrame], objects: list[FocusObject], *,
@@ -183,6 +222,32 @@ class GraphBuilder:
         return BuildResult(graph, p.masks, res.backend, res.fallback_reason)
 
 
+def describe(builder: GraphBuilder, frames: list[CameraFrame], names: list[str] | None = None, *,
+             gripper: GripperState | None = None, tcp_pose: np.ndarray | None = None,
+             robot_state: np.ndarray | None = None) -> SceneGraph:
+    """An unfocused scene graph of the whole observation, for planning: every object (``names``,
+    or those the segmenter finds in the frames: :meth:`OracleSegmenter.discover`), each with the
+    colour it is seen in, and the geometric relations among them (the gripper included). Objects
+    no camera sees are left out."""
+    if names is None:
+        discover = getattr(builder.segmenter, "discover", None)
+        if discover is None:
+            raise FocusError(f"the {builder.segmenter.name!r} segmenter cannot list a scene's objects: "
+                             "pass the object names")
+        names = []
+        for f in frames:
+            names += [n for n in discover(f.extras) if n not in names and n != GRIPPER]
+    width = gripper.width if gripper is not None else 0.08
+    p = builder.perceive(frames, [FocusObject(n) for n in names], tcp_pose=tcp_pose, gripper_width=width,
+                         missing="omit")
+    for node in p.nodes:
+        px = [f.rgb[m[node.name]] for f, m in zip(frames, p.masks) if f.rgb is not None and node.name in m]
+        if px and node.role != Role.GRIPPER:
+            node.color = color_name(np.concatenate(px)[:, :3])
+    res = infer_edges(builder.relations, p.nodes, gripper if builder.include_gripper else None, None, frames[0].rgb)
+    return SceneGraph(nodes=p.nodes, edges=res.edges, robot_state=robot_state)
+
+
 def infer_edges(backend: RelationBackend, nodes: list[Node], gripper: GripperState | None = None,
                 goals: dict[str, np.ndarray] | None = None, rgb: np.ndarray | None = None) -> RelationResult:
     """Relations among the object nodes (and the gripper), keeping only edges between ``nodes``."""
@@ -196,4 +261,4 @@ def infer_edges(backend: RelationBackend, nodes: list[Node], gripper: GripperSta
 
 
 __all__ = ["BuildResult", "CameraFrame", "FocusError", "FocusObject", "GraphBuilder", "GRIPPER", "NodeMemory", "Perception",
-           "SegmentationError", "infer_edges"]
+           "SegmentationError", "describe", "infer_edges"]

@@ -35,6 +35,7 @@ class Node:
     role: Role
     points: np.ndarray  # (P, 3) float32, world frame, metres
     mask_area: int = 0  # pixels in the segmentation mask(s), 0 when unknown
+    color: str | None = None  # colour word seen in the image (scene descriptions for planning)
 
     def __post_init__(self) -> None:
         self.role = Role(self.role)
@@ -120,7 +121,8 @@ class SceneGraph:
         return {
             "format": GRAPH_FORMAT,
             "nodes": [
-                {"name": n.name, "role": n.role.value, "points": n.points, "mask_area": int(n.mask_area)}
+                {"name": n.name, "role": n.role.value, "points": n.points, "mask_area": int(n.mask_area),
+                 **({"color": n.color} if n.color else {})}
                 for n in self.nodes
             ],
             "edges": [{"src": e.src, "dst": e.dst, "relation": e.relation.value} for e in self.edges],
@@ -138,7 +140,7 @@ class SceneGraph:
             raise ValueError(f"scene graph format {fmt} is not supported (this library reads {GRAPH_FORMAT})")
         try:
             nodes = [Node(name=str(n["name"]), role=Role(n["role"]), points=n["points"],
-                          mask_area=int(n.get("mask_area", 0))) for n in d["nodes"]]
+                          mask_area=int(n.get("mask_area", 0)), color=n.get("color")) for n in d["nodes"]]
             edges = [Edge(str(e["src"]), str(e["dst"]), Relation.parse(e["relation"])) for e in d.get("edges", [])]
             meta = FrameMeta(**(d.get("meta") or {}))
         except KeyError as exc:
@@ -162,7 +164,7 @@ class SceneGraph:
         h = hashlib.sha256()
         h.update(b"cbfocus-graph-v1")
         for n in self.nodes:
-            h.update(msgpack.packb([n.name, n.role.value, list(n.points.shape)]))
+            h.update(msgpack.packb([n.name, n.role.value, list(n.points.shape)] + ([n.color] if n.color else [])))
             h.update(np.ascontiguousarray(n.points, dtype="<f4").tobytes())
         for e in self.edges:
             h.update(msgpack.packb([e.src, e.dst, e.relation.value]))

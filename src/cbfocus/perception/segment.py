@@ -13,6 +13,7 @@ resolve at all raises :class:`SegmentationError`.
 
 from __future__ import annotations
 
+import fnmatch
 import re
 from typing import Any, Protocol, runtime_checkable
 
@@ -52,6 +53,9 @@ def _image_shape(rgb: np.ndarray | None, depth: np.ndarray | None, extras: dict 
     raise SegmentationError("no image given")
 
 
+BACKGROUND = ("ground", "table*", "panda *")   # what a scene description leaves out (normalized names)
+
+
 class OracleSegmenter:
     """Simulator segmentation. ``aliases`` maps a requested name to other names it may have
     in the id->name map (compared after lower-casing and folding ``_``/``-`` to spaces)."""
@@ -88,6 +92,42 @@ class OracleSegmenter:
                                         f"(known: {sorted(by_name)})")
             out[name] = id_mask(seg, ids)
         return out
+
+
+    def discover(self, extras: dict[str, Any] | None, background: tuple[str, ...] = BACKGROUND,
+                 min_pixels: int = 4) -> list[str]:
+        """The names of the objects this camera sees (at least ``min_pixels`` pixels), in id
+        order, without the background (``fnmatch`` patterns over normalized names: the table,
+        the floor and the robot's links by default)."""
+        extras = extras or {}
+        seg, id_to_name = extras.get("segmentation"), extras.get("id_to_name")
+        if seg is None or id_to_name is None:
+            raise SegmentationError("oracle segmentation needs extras 'segmentation' and 'id_to_name'")
+        ids, counts = np.unique(np.asarray(seg).reshape(-1), return_counts=True)
+        seen = {int(i) for i, c in zip(ids, counts) if c >= min_pixels}
+        out = []
+        for k in sorted(id_to_name, key=int):
+            name = normalize_name(id_to_name[k])
+            if int(k) in seen and name not in out and not any(fnmatch.fnmatch(name, b) for b in background):
+                out.append(name)
+        return out
+
+
+def color_name(rgb_pixels: np.ndarray, min_saturation: int = 60, min_value: int = 40) -> str | None:
+    """The colour word (:data:`COLOR_RANGES`) of the median hue of saturated, lit pixels
+    ((N, 3) uint8 RGB), or None when too few are saturated (grey, white, black, brown)."""
+    px = np.asarray(rgb_pixels, np.uint8).reshape(-1, 1, 3)
+    if len(px) == 0:
+        return None
+    hsv = cv2.cvtColor(px, cv2.COLOR_RGB2HSV).reshape(-1, 3).astype(np.int32)
+    ok = (hsv[:, 1] >= min_saturation) & (hsv[:, 2] >= min_value)
+    if ok.sum() < max(3, 0.3 * len(hsv)):
+        return None
+    h = hsv[ok, 0]
+    # red wraps around 0: take the median on a circle by shifting hues above 90 down by 180
+    shifted = np.where(h > 90, h - 180, h) if ((h < 10) | (h > 165)).mean() > 0.5 else h
+    med = int(round(float(np.median(shifted)))) % 180
+    return next((c for c, rs in COLOR_RANGES.items() for lo, hi in rs if lo <= med <= hi), None)
 
 
 # Hue in OpenCV units (0..180). Red wraps around 0.

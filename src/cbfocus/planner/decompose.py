@@ -5,9 +5,13 @@ their paraphrases within the patterns below); anything else raises
 :class:`DecompositionError` saying what it could not parse. An LLM decomposer (services)
 implements the same :class:`Decomposer` interface.
 
-Scene knowledge is optional: a scene graph of the whole scene (all objects, unfocused) lets
-the rules bind "one cube" / "another cube", find which cubes lie in the bin, choose between
-the stacking skills and pick the side to pull around an obstacle.
+Scene knowledge is optional: a scene graph of the whole scene (all objects, unfocused, with
+the colour each was seen in: :meth:`~cbfocus.graph.builder.GraphBuilder.describe`) lets the
+rules find which cubes lie in the bin, match objects to ellipses by colour, choose between the
+stacking skills, bind "one cube" / "another cube" (the far cube is pulled back, the near one
+pushed away), bind each stroke's obstacle (the one on its path) and pick the side to pull around
+it. Without a scene (object names only, or nothing) the rules assume the benchmark's default
+layout.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from __future__ import annotations
 import re
 from typing import Protocol, runtime_checkable
 
-from cbfocus.graph.scene_graph import SceneGraph
+from cbfocus.graph.scene_graph import Node, SceneGraph
 from cbfocus.planner.plan import FocusObjectSpec, Plan, SubGoal
 from cbfocus.planner.predicates import AllOf, rel
 from cbfocus.planner.skills import SKILLS
@@ -49,6 +53,14 @@ def _color_of(name: str) -> str | None:
     return next((c for c in COLORS if c in name.split()), None)
 
 
+SORT_KINDS = ("apple", "banana", "cube")   # the objects with a sorting skill
+PULL_SIDE_OFFSET = 0.025                   # m: an obstacle this far right of the pulled cube's line is passed on the left
+
+
+def _kind(name: str) -> str | None:
+    return next((k for k in SORT_KINDS if k in name.split()), None)
+
+
 class RuleBasedDecomposer:
     name = "rule"
 
@@ -65,6 +77,8 @@ class RuleBasedDecomposer:
         else:
             objs = [n.name.lower() for n in scene.nodes if n.name != "gripper"] if scene else []
             edges = {(e.src.lower(), e.relation.value, e.dst.lower()) for e in scene.edges} if scene else set()
+            if scene is not None:  # rules look nodes up by lower-case name
+                scene = SceneGraph([Node(n.name.lower(), n.role, n.points, n.mask_area, n.color) for n in scene.nodes])
         for rule in (self._cube_in_out, self._sort, self._stacking, self._obstacles, self._tools):
             goals = rule(text, objs, edges, scene)
             if goals:
@@ -93,17 +107,25 @@ class RuleBasedDecomposer:
     def _sort(self, text, objs, edges, scene):
         if not re.search(r"onto the (?:\w+ )?ellipses? of (?:the )?same colou?r", text):
             return None
-        movable = [o for o in objs if "ellipse" not in o and _color_of(o)]
         if not objs:
-            movable = ["red apple", "yellow banana", "green cube"]
+            objs = ["red apple", "yellow banana", "green cube", "red ellipse", "yellow ellipse", "green ellipse"]
+
+        def colour(o):  # a colour word in the name, else the colour the scene saw it in
+            return _color_of(o) or (scene.node(o).color if scene is not None and o in scene.names else None)
+
+        ellipses = {colour(o): o for o in objs if "ellipse" in o and colour(o)}
+        movable = [o for o in objs if "ellipse" not in o and _kind(o)]
         goals = []
-        for o in movable:
-            kind = next((k for k in ("apple", "banana", "cube") if k in o), None)
-            if kind is None:
-                raise DecompositionError(f"cannot sort {o!r}: only apples, bananas and cubes have a sorting skill")
-            goals.append(make_sub_goal(f"place_{kind}_on_ellipse", obj=o, target=f"{_color_of(o)} ellipse"))
+        # in the order of the skills (apple, banana, cube), as the benchmark scene counts them
+        for o in sorted(movable, key=lambda o: (SORT_KINDS.index(_kind(o)), o)):
+            target = ellipses.get(colour(o))
+            if target is None:
+                if scene is None:
+                    raise DecompositionError(f"no ellipse of the colour of {o!r} among {sorted(objs)}")
+                continue  # an object of no listed ellipse's colour is not one of those to sort
+            goals.append(make_sub_goal(f"place_{_kind(o)}_on_ellipse", obj=o, target=target))
         if not goals:
-            raise DecompositionError("no coloured objects to sort in the scene")
+            raise DecompositionError("no objects with an ellipse of their colour in the scene")
         return goals
 
     # 3. "move the red cube to the center while avoiding the green cube, and then stack the
@@ -119,7 +141,8 @@ class RuleBasedDecomposer:
         else:
             goals = [make_sub_goal("lift_cube_to_center", obj=obj, obstacle=avoid)]
         s = re.search(r"stack the (\w+ cube) on (?:top of )?the (\w+ cube)( if there is no other cube on it)?", text)
-        if s:
+        # pushing the stack keeps the other cube on the base: "if there is no other cube on it" cannot hold
+        if s and not (on_top and s.group(3) and s.group(2) == obj):
             top, base = s.group(1), s.group(2)
             pre = None
             if s.group(3):
@@ -133,7 +156,10 @@ class RuleBasedDecomposer:
     def _tool_clauses(self, text):
         return re.findall(self._TOOL, text)
 
-    def _bind_cubes(self, clauses, objs):
+    def _bind_cubes(self, clauses, objs, scene=None):
+        """Named cubes as named; "one cube" / "another cube": with a scene, the pull takes the
+        free cube farthest from the robot and the push the nearest (a pull needs room in front of
+        the robot, a push room beyond); without one, the free cubes in the order of ``objs``."""
         cubes = [o for o in objs if o.endswith("cube")]
         named = {c for _, c, _ in clauses if c not in ("one cube", "another cube", "the other cube")}
         free = [c for c in cubes if c not in named]
@@ -142,6 +168,8 @@ class RuleBasedDecomposer:
             if cube in ("one cube", "another cube", "the other cube"):
                 if not free:
                     raise DecompositionError(f"the instruction says {cube!r}: pass the scene's objects to bind it")
+                if scene is not None:
+                    free.sort(key=lambda c: -scene.node(c).centroid[0] if verb == "pull" else scene.node(c).centroid[0])
                 cube = free.pop(0)
             out.append((verb, cube, tool))
         return out
@@ -152,7 +180,7 @@ class RuleBasedDecomposer:
         if not clauses:
             return None
         skill = {"pull": "pull_cube_with_tool", "push": "push_cube_with_stick"}
-        return [make_sub_goal(skill[v], obj=c, tool=t) for v, c, t in self._bind_cubes(clauses, objs)]
+        return [make_sub_goal(skill[v], obj=c, tool=t) for v, c, t in self._bind_cubes(clauses, objs, scene)]
 
     # 5. "... while avoiding the obstacles"
     def _obstacles(self, text, objs, edges, scene):
@@ -162,10 +190,11 @@ class RuleBasedDecomposer:
         if not clauses:
             return None
         obstacles = [o for o in objs if "obstacle" in o or "brick" in o] or ["obstacle"]
-        goals = []
-        for verb, cube, tool in self._bind_cubes(clauses, objs):
+        goals, used = [], set()
+        for verb, cube, tool in self._bind_cubes(clauses, objs, scene):
             blocking = sorted(a for a, r, b in edges if r == "blocking" and b == cube)
-            obst = blocking[0] if blocking else obstacles[0]
+            obst = blocking[0] if blocking else self._obstacle_on_path(scene, cube, verb, obstacles, used)
+            used.add(obst)
             if verb == "push":
                 goals.append(make_sub_goal("push_past_obstacle", obj=cube, tool=tool, obstacle=obst))
             else:
@@ -174,8 +203,26 @@ class RuleBasedDecomposer:
         return goals
 
     @staticmethod
+    def _obstacle_on_path(g: SceneGraph | None, cube: str, verb: str, obstacles: list[str], used: set[str]) -> str:
+        """The obstacle on the stroke's side of the cube (towards the robot for a pull, beyond it for
+        a push) nearest to the cube's line; another stroke's obstacle only when no other is left."""
+        free = [o for o in obstacles if o not in used] or obstacles
+        if g is None or cube not in g.names or not all(o in g.names for o in free):
+            return free[0]
+        c = g.node(cube).centroid
+        sign = -1.0 if verb == "pull" else 1.0
+
+        def cost(o):
+            d = g.node(o).centroid - c
+            ahead = sign * d[0]
+            return abs(d[1]) + 0.2 * abs(d[0]) + (0.0 if ahead > 0 else 10.0)
+
+        return min(free, key=cost)
+
+    @staticmethod
     def _pull_side(g: SceneGraph | None, cube: str, obstacle: str) -> str:
-        """Pass the obstacle on the side away from it (left = +y); right without a scene."""
+        """Pass the obstacle on the side away from it: left (+y) when it lies right of the cube's
+        line (by more than ``PULL_SIDE_OFFSET``), else right; right without a scene."""
         if g is None or cube not in g.names or obstacle not in g.names:
             return "right"
-        return "right" if g.node(obstacle).centroid[1] >= g.node(cube).centroid[1] else "left"
+        return "left" if g.node(obstacle).centroid[1] < g.node(cube).centroid[1] - PULL_SIDE_OFFSET else "right"

@@ -155,22 +155,39 @@ def sequence_indices(episode_ends: np.ndarray, horizon: int, pad_before: int, pa
 
 
 class SequenceSampler:
-    """Random batches of (observation history, action chunk) from an in-memory store."""
+    """Random batches of (observation history, action chunk) from an in-memory store.
+
+    The action chunk is the ``horizon`` frames from ``t - (n_obs_steps - 1)`` (Diffusion
+    Policy's window); the observation history is the frames at ``t + offset`` for each of
+    ``history_offsets`` (default: consecutive frames), clamped to the episode's first frame,
+    as serving pads the history at a sub-goal's start."""
 
     def __init__(self, data: dict[str, np.ndarray], episode_ends: np.ndarray, horizon: int,
-                 n_obs_steps: int, n_action_steps: int) -> None:
+                 n_obs_steps: int, n_action_steps: int, history_offsets: Sequence[int] | None = None) -> None:
         self.data = data
         self.n_obs_steps = n_obs_steps
         self.indices = sequence_indices(episode_ends, horizon, n_obs_steps - 1, n_action_steps - 1)
         if len(self.indices) == 0:
             raise ValueError("the store has no frames")
+        offsets = np.asarray(history_offsets if history_offsets is not None else range(1 - n_obs_steps, 1), np.int64)
+        if offsets.shape != (n_obs_steps,) or offsets[-1] != 0:
+            raise ValueError(f"history_offsets must be {n_obs_steps} offsets ending at 0, got {list(offsets)}")
+        ends = np.asarray(episode_ends, np.int64)
+        current = self.indices[:, n_obs_steps - 1]
+        start = np.r_[0, ends[:-1]][np.searchsorted(ends, current, side="right")]
+        self.obs_indices = np.maximum(current[:, None] + offsets[None], start[:, None])   # (M, To)
+
+    @classmethod
+    def for_policy(cls, data: dict[str, np.ndarray], episode_ends: np.ndarray, cfg) -> "SequenceSampler":
+        """The sampler of a :class:`~cbfocus.config.PolicyConfig`: its horizon, chunk and history spacing."""
+        return cls(data, episode_ends, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps, cfg.history_offsets())
 
     def __len__(self) -> int:
         return len(self.indices)
 
     def batch(self, rows: np.ndarray) -> dict[str, np.ndarray]:
         idx = self.indices[rows]                    # (B, H)
-        obs = idx[:, : self.n_obs_steps]            # (B, To)
+        obs = self.obs_indices[rows]                # (B, To)
         d = self.data
         return {
             "points": d["points"][obs], "node_mask": d["node_mask"][obs], "roles": d["roles"][obs].astype(np.int64),

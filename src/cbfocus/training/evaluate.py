@@ -34,7 +34,7 @@ def chunk_error(policy: FocusPolicy, store: EpisodeStore, episodes: Sequence[int
                 steps: int | None = None, stride: int = 4, batch_size: int = 128, seed: int = 0) -> ChunkError:
     cfg = policy.cfg
     data, ends = store.load_episodes(episodes)
-    seqs = SequenceSampler(data, ends, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps)
+    seqs = SequenceSampler.for_policy(data, ends, cfg)
     rows = np.arange(0, len(seqs), max(1, int(stride)))
     sched = policy.schedulers.get(sampler or cfg.diffusion.sampler, int(steps or cfg.diffusion.num_inference_steps))
     text_table = policy.text_parts(store.texts)

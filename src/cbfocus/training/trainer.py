@@ -85,7 +85,7 @@ class Trainer:
         self.normalizer = PolicyNormalizer.fit(data["state"], data["action"])
         data["state"] = self.normalizer.state.normalize(data["state"])
         data["action"] = self.normalizer.action.normalize(data["action"])
-        self.sampler = SequenceSampler(data, ends, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps)
+        self.sampler = SequenceSampler.for_policy(data, ends, cfg)
         self.texts = store.texts
         self.text_table = torch.as_tensor(text_encoder.encode(self.texts), dtype=torch.float32, device=self.device)
         torch.manual_seed(tcfg.seed)
