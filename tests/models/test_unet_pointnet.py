@@ -1,6 +1,7 @@
 import pytest
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from cbfocus.config import NodeConfig, PointNetConfig, UNetConfig, preset
 from cbfocus.models.pointnet import NodeEncoder, PointNetEncoder
@@ -44,6 +45,45 @@ def test_unet_precomputed_conditioning_matches_forward():
         with torch.no_grad():
             whole = torch.cat([b.cond(F.mish(torch.cat([net.step_encoder(t), g], -1))) for b in net.blocks], -1)
             assert (cache + net.step_film(t) - whole).abs().max() < 1e-5
+        # and every block, called as an ordinary module, gets its own part of it
+        got = {}
+        hooks = [b.register_forward_hook(lambda m, args, out: got.__setitem__(m, args[1])) for b in net.blocks]
+        with torch.no_grad():
+            net(x, t, g)
+            for b in net.blocks:
+                assert (got[b] - b.cond(F.mish(torch.cat([net.step_encoder(t), g], -1)))).abs().max() < 1e-5
+        for h in hooks:
+            h.remove()
+        assert len(got) == len(net.blocks)
+
+
+def test_module_apply_initializes_the_whole_policy_net():
+    torch.manual_seed(0)
+    cfg = preset("tiny")
+    net = FocusPolicyNet(cfg)
+    layers = (nn.Linear, nn.Conv1d, nn.ConvTranspose1d)
+    init_names = {f"{n}.{p}" for n, m in net.named_modules() if isinstance(m, layers) for p in ("weight", "bias")}
+    assert any(".cond." in n for n in init_names)  # the U-Net blocks' FiLM projections are among them
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    seen = []
+
+    def init(m):
+        seen.append(m)
+        if isinstance(m, layers):
+            nn.init.constant_(m.weight, 0.01)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+
+    assert net.apply(init) is net
+    assert set(seen) == set(net.modules())
+    for k, v in net.state_dict().items():
+        if k in init_names:
+            assert torch.all(v == (0.01 if k.endswith("weight") else 0.0)), k
+            assert not torch.equal(v, before[k]), k
+        else:
+            assert torch.equal(v, before[k]), k
+    x = torch.randn(2, cfg.horizon, cfg.action_dim)
+    assert torch.isfinite(net.unet(x, torch.tensor([0, 99]), torch.randn(2, cfg.global_cond_dim))).all()
 
 
 @pytest.mark.parametrize("name", ["tiny", "cpu"])

@@ -1,4 +1,5 @@
 import json
+import stat
 
 import numpy as np
 import pytest
@@ -7,8 +8,10 @@ import torch
 from cbfocus.config import preset
 from cbfocus.graph.scene_graph import Edge, Node, Role, SceneGraph
 from cbfocus.models.policy_net import FocusPolicyNet
-from cbfocus.policy.backends import OnnxBackend, TorchBackend, export_onnx
+from cbfocus.policy import backends
+from cbfocus.policy.backends import EXPORT_VERSION, OnnxBackend, TorchBackend, export_onnx, step_table
 from cbfocus.policy.checkpoint import CheckpointError, build_net, load_checkpoint, save_checkpoint
+from cbfocus.policy.diffusion import SAMPLERS, SchedulerCache
 from cbfocus.policy.normalizer import PolicyNormalizer, RangeNormalizer
 from cbfocus.policy.policy import FocusPolicy, PolicyInputError
 
@@ -129,16 +132,82 @@ def test_onnx_backend_matches_torch(tmp_path, tiny, minilm, rng):
             assert np.abs(a - b).max() < ONNX_TOL
 
 
-def test_from_checkpoint_both_backends(tmp_path, tiny, minilm, rng):
+def test_from_checkpoint_both_backends(tmp_path, monkeypatch, tiny, minilm, rng):
     cfg, net, norm = tiny
-    save_checkpoint(tmp_path / "ck", net, cfg, norm)
+    monkeypatch.setenv("CBF_CACHE", str(tmp_path / "cache"))
+    cid = save_checkpoint(tmp_path / "ck", net, cfg, norm)
     p1 = FocusPolicy.from_checkpoint(tmp_path / "ck", text_encoder=minilm)
     p2 = FocusPolicy.from_checkpoint(tmp_path / "ck", backend="onnx", text_encoder=minilm)
-    assert (tmp_path / "ck" / "onnx" / "denoiser.onnx").is_file()
+    assert (tmp_path / "cache" / "onnx" / cid / "denoiser.onnx").is_file()
     hist = graphs(cfg, rng)
     assert np.abs(p1.predict(hist, "go", seed=0).actions - p2.predict(hist, "go", seed=0).actions).max() < ONNX_TOL
     with pytest.raises(ValueError, match="backend"):
         FocusPolicy.from_checkpoint(tmp_path / "ck", backend="tensorrt", text_encoder=minilm)
+
+
+def _snapshot(folder):
+    return {str(p.relative_to(folder)): (p.stat().st_mtime_ns, p.stat().st_size) for p in folder.rglob("*")}
+
+
+def _chmod_tree(folder, write: bool):
+    for p in [folder, *folder.rglob("*")]:
+        mode = p.stat().st_mode
+        p.chmod(mode | stat.S_IWUSR if write else mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
+
+
+def test_onnx_backend_loads_a_read_only_checkpoint(tmp_path, monkeypatch, tiny, minilm, rng):
+    cfg, net, norm = tiny
+    ck, cache = tmp_path / "ck", tmp_path / "cache"
+    monkeypatch.setenv("CBF_CACHE", str(cache))
+    cid = save_checkpoint(ck, net, cfg, norm)
+    before = _snapshot(ck)
+    _chmod_tree(ck, write=False)  # root ignores this: the snapshot is the real check
+    try:
+        ox = FocusPolicy.from_checkpoint(ck, backend="onnx", text_encoder=minilm)
+        export = cache / "onnx" / cid
+        stamped = _snapshot(export)
+        FocusPolicy.from_checkpoint(ck, backend="onnx", text_encoder=minilm)  # the export is reused
+    finally:
+        _chmod_tree(ck, write=True)
+    assert _snapshot(ck) == before
+    assert _snapshot(export) == stamped
+    assert (export / "checkpoint_id").read_text() == f"{cid} export-v{EXPORT_VERSION}"
+    assert sorted(p.name for p in (cache / "onnx").iterdir()) == [cid]  # no temporary folder left
+    pt = FocusPolicy.from_checkpoint(ck, text_encoder=minilm)
+    hist = graphs(cfg, rng)
+    assert np.abs(ox.predict(hist, "go", seed=0).actions - pt.predict(hist, "go", seed=0).actions).max() < ONNX_TOL
+
+
+def test_an_export_inside_the_checkpoint_is_read_not_written(tmp_path, monkeypatch, tiny, minilm):
+    cfg, net, norm = tiny
+    ck, cache = tmp_path / "ck", tmp_path / "cache"
+    monkeypatch.setenv("CBF_CACHE", str(cache))
+    save_checkpoint(ck, net, cfg, norm)
+    FocusPolicy.from_checkpoint(ck, backend="onnx", onnx_dir=str(ck / "onnx"), text_encoder=minilm)
+    before = _snapshot(ck)
+    FocusPolicy.from_checkpoint(ck, backend="onnx", text_encoder=minilm)
+    assert _snapshot(ck) == before and not cache.exists()
+
+
+def test_installing_an_export_keeps_a_current_one_and_replaces_a_stale_one(tmp_path):
+    def folder(name, stamp):
+        d = tmp_path / name
+        d.mkdir()
+        (d / backends.STAMP).write_text(stamp)
+        return d
+
+    target = folder("target", "cid export-v1")
+    backends._install(folder("stale-new", "cid export-v2"), target, "cid export-v2")  # replaces a stale one
+    assert (target / backends.STAMP).read_text() == "cid export-v2"
+    backends._install(folder("late", "cid export-v2"), target, "cid export-v2")  # another process was first
+    assert (target / backends.STAMP).read_text() == "cid export-v2"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["late", "target"]  # the caller removes its own
+    mine = tmp_path / "mine"  # a folder that is not an export is never replaced
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    with pytest.raises(FileExistsError, match="not an ONNX export"):
+        backends._install(tmp_path / "late", mine, "cid export-v2")
+    assert (mine / "notes.txt").read_text() == "keep"
 
 
 def test_onnx_export_follows_the_checkpoint_weights(tmp_path, tiny, minilm, rng):
@@ -174,3 +243,30 @@ def test_feature_cache_encodes_each_frame_once(tiny, minilm, rng):
     off = FocusPolicy(cfg, norm, Counting(net), minilm, feature_cache=0)
     np.testing.assert_allclose(off.graph_features(g[1:3]), again, atol=1e-6)
     assert Counting.graphs == 5
+
+
+@pytest.mark.parametrize("sampler", SAMPLERS)
+@pytest.mark.parametrize("steps", [1, 2, 8, 100])
+def test_sampling_starts_at_the_last_training_timestep(tiny, sampler, steps):
+    cfg, net, _ = tiny
+    n_train = cfg.diffusion.num_train_timesteps
+    ts = SchedulerCache(cfg.diffusion).get(sampler, steps).timesteps.tolist()
+    assert len(ts) == steps and ts[0] == n_train - 1
+    assert all(a > b for a, b in zip(ts, ts[1:])) and ts[-1] >= 0
+
+
+def test_step_film_table_covers_every_timestep_the_samplers_use(tiny):
+    cfg, net, _ = tiny
+    table = step_table(net)
+    cache = SchedulerCache(cfg.diffusion)
+    used = set()
+    for s in SAMPLERS:
+        for k in range(1, cfg.diffusion.num_train_timesteps + 1):
+            ts = cache.get(s, k).timesteps.tolist()
+            assert len(ts) == k and ts[0] == cfg.diffusion.num_train_timesteps - 1, (s, k, ts)
+            assert all(a > b for a, b in zip(ts, ts[1:])), (s, k, ts)
+            used.update(ts)
+    assert min(used) >= 0 and max(used) < len(table) == cfg.diffusion.num_train_timesteps
+    ts = torch.tensor(sorted(used))
+    with torch.no_grad():
+        assert (table[ts] - net.unet.step_film(ts)).abs().max() < 1e-5

@@ -58,7 +58,8 @@ class CondResBlock(nn.Module):
     def project_global(self, g: torch.Tensor) -> torch.Tensor:
         return F.linear(g, self.cond.weight[:, self.step_dim:], self.cond.bias)
 
-    def apply(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+    def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
+        """x (B, c_in, T) and this block's whole FiLM (B, film_dim) -> (B, c_out, T)."""
         out = self.block1(x)
         if self.scale:
             s, b = film[:, : self.c_out, None], film[:, self.c_out:, None]
@@ -89,6 +90,7 @@ class ConditionalUnet1D(nn.Module):
             self.up.append(nn.ModuleList([blk(b * 2, a), blk(a, a), nn.ConvTranspose1d(a, a, 4, 2, 1)]))
         start = cfg.down_dims[0]
         self.final = nn.Sequential(Conv1dBlock(start, start, k, g), nn.Conv1d(start, input_dim, 1))
+        # registration order, which is also the order ``denoise_film`` calls them in
         self.blocks: list[CondResBlock] = [m for m in self.modules() if isinstance(m, CondResBlock)]
         self.global_cond_dim = global_cond_dim
 
@@ -124,22 +126,20 @@ class ConditionalUnet1D(nn.Module):
 
     def denoise_film(self, sample: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
         """sample (B, T, A) and every block's whole FiLM (B, cache_dim) -> (B, T, A)."""
-        films = {}
-        off = 0
-        for b in self.blocks:
-            films[id(b)] = film[:, off: off + b.film_dim]
-            off += b.film_dim
+        films = iter(film.split([b.film_dim for b in self.blocks], dim=1))  # in the order of self.blocks
         x = sample.transpose(1, 2)
         skips = []
         for r1, r2, ds in self.down:
-            x = r2.apply(r1.apply(x, films[id(r1)]), films[id(r2)])
+            x = r1(x, next(films))
+            x = r2(x, next(films))
             skips.append(x)
             x = ds(x)
         for r in self.mid:
-            x = r.apply(x, films[id(r)])
+            x = r(x, next(films))
         for r1, r2, us in self.up:
             x = torch.cat([x, skips.pop()], dim=1)
-            x = r2.apply(r1.apply(x, films[id(r1)]), films[id(r2)])
+            x = r1(x, next(films))
+            x = r2(x, next(films))
             x = us(x)
         return self.final(x).transpose(1, 2)
 

@@ -8,11 +8,18 @@
   chunk, as the config's ``prediction_type`` says. The diffusion step's share of the FiLM
   conditioning is a table over the training timesteps (computed once, saved next to the ONNX
   graphs), so each step runs only the convolutions.
+
+A checkpoint's ONNX export is made on first use (:func:`checkpoint_onnx_dir`) into the cache
+folder, ``$CBF_CACHE/onnx/<checkpoint_id>/``, never into the checkpoint folder (it may be
+read-only).
 """
 
 from __future__ import annotations
 
 import os
+import re
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -22,11 +29,13 @@ from safetensors.torch import save_file
 
 from cbfocus.config import PolicyConfig
 from cbfocus.graph.tensors import NUM_RELATIONS
+from cbfocus.policy.checkpoint import Checkpoint, CheckpointError, build_net
 
 GRAPH_ONNX, TEXT_ONNX, COND_ONNX, DENOISER_ONNX = "graph_encoder.onnx", "text_part.onnx", "cond.onnx", "denoiser.onnx"
 STEP_TABLE = "step_film.safetensors"
 ONNX_FILES = (GRAPH_ONNX, TEXT_ONNX, COND_ONNX, DENOISER_ONNX, STEP_TABLE)
 EXPORT_VERSION = 3  # bumped when the exported graphs change; a folder stamped otherwise is exported again
+STAMP = "checkpoint_id"  # in an export folder: "<checkpoint_id> export-v<EXPORT_VERSION>"
 
 
 class TorchBackend:
@@ -79,7 +88,7 @@ class OnnxBackend:
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         missing = [f for f in ONNX_FILES if not (d / f).is_file()]
         if missing:
-            raise FileNotFoundError(f"ONNX folder {str(d)!r} lacks {missing}; export it with cbfocus.policy.onnx_export")
+            raise FileNotFoundError(f"ONNX folder {str(d)!r} lacks {missing}; export it with cbfocus.policy.backends.export_onnx")
         prov = ["CPUExecutionProvider"]
         self.graph = ort.InferenceSession(str(d / GRAPH_ONNX), so, providers=prov)
         self.text = ort.InferenceSession(str(d / TEXT_ONNX), so, providers=prov)
@@ -190,3 +199,71 @@ def export_onnx(net: torch.nn.Module, cfg: PolicyConfig, out_dir: str | os.PathL
             torch.onnx.export(mod, args, str(out / fname), input_names=inames, output_names=onames,
                               dynamic_axes=axes, opset_version=opset, dynamo=False)
     return out
+
+
+def cache_dir() -> Path:
+    """The project's cache folder: ``CBF_CACHE``, default ``.cache`` in the checkout. It is the
+    same folder as ``cbfocus.sim.setup.cache_dir()``, which the policy package does not import
+    (``cbfocus.sim`` pulls in ManiSkill)."""
+    return Path(os.environ.get("CBF_CACHE", Path(__file__).resolve().parents[3] / ".cache"))
+
+
+def _stamp(d: Path) -> str | None:
+    try:
+        return (d / STAMP).read_text().strip()
+    except OSError:
+        return None
+
+
+def checkpoint_onnx_dir(ck: Checkpoint, onnx_dir: str | os.PathLike | None = None) -> Path:
+    """The folder of the ONNX export of ``ck``, exported first if it is missing or stale (other
+    weights, other ``EXPORT_VERSION``). Without ``onnx_dir``: an up-to-date ``onnx/`` inside the
+    checkpoint folder is used as it is (read only), and otherwise the export lives in
+    ``cache_dir() / "onnx" / <checkpoint_id>``; nothing is ever written into the checkpoint
+    folder. The export is written into a temporary folder beside the target and renamed into
+    place, so processes loading the same checkpoint at once do not see half-written files."""
+    want = f"{ck.checkpoint_id} export-v{EXPORT_VERSION}"
+    if onnx_dir is None:
+        if ck.path is not None and _stamp(ck.path / "onnx") == want:
+            return ck.path / "onnx"
+        if not re.fullmatch(r"[0-9A-Za-z][0-9A-Za-z_.-]*", ck.checkpoint_id):
+            raise CheckpointError(f"checkpoint id {ck.checkpoint_id!r} is not a plain file name")
+        onnx_dir = cache_dir() / "onnx" / ck.checkpoint_id
+    d = Path(onnx_dir)
+    if _stamp(d) == want:
+        return d
+    d.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{d.name}-", dir=d.parent))
+    try:
+        os.chmod(tmp, 0o755)  # mkdtemp makes it private
+        export_onnx(build_net(ck), ck.config, tmp)
+        (tmp / STAMP).write_text(want)
+        _install(tmp, d, want)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)  # gone already once installed
+    return d
+
+
+def _install(tmp: Path, d: Path, want: str) -> None:
+    """Rename the finished export ``tmp`` to ``d``. A ``d`` holding an older export is replaced,
+    one that another process has just installed with the same stamp is kept, and any other
+    non-empty folder is left alone (an error)."""
+    err: OSError | None = None
+    for _ in range(3):
+        try:
+            tmp.rename(d)
+            return
+        except OSError as exc:  # d exists and is not empty
+            err = exc
+        stamp = _stamp(d)
+        if stamp == want:  # another process installed the same export first
+            return
+        if stamp is None and d.exists():
+            raise FileExistsError(f"{str(d)!r} exists and is not an ONNX export folder; not replacing it") from err
+        old = d.with_name(f".old-{d.name}-{os.getpid()}")
+        try:
+            d.rename(old)
+        except FileNotFoundError:  # another process moved it away first
+            continue
+        shutil.rmtree(old, ignore_errors=True)
+    raise OSError(f"could not install the ONNX export into {str(d)!r}") from err

@@ -16,7 +16,7 @@ from cbfocus.graph.scene_graph import SceneGraph
 from cbfocus.graph.tensors import graph_arrays
 from cbfocus.lru import LRU
 from cbfocus.models.text import TextEncoder, make_text_encoder
-from cbfocus.policy.backends import EXPORT_VERSION, OnnxBackend, TorchBackend, export_onnx
+from cbfocus.policy.backends import OnnxBackend, TorchBackend, checkpoint_onnx_dir, export_onnx
 from cbfocus.policy.checkpoint import build_net, load_checkpoint
 from cbfocus.policy.diffusion import SchedulerCache
 from cbfocus.policy.normalizer import PolicyNormalizer
@@ -69,18 +69,14 @@ class FocusPolicy:
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, backend: str = "torch", onnx_dir: str | None = None,
                         text_encoder: TextEncoder | None = None, device: str = "cpu") -> "FocusPolicy":
+        """``backend="onnx"`` exports the checkpoint on first use into ``onnx_dir``, by default
+        the cache folder ``$CBF_CACHE/onnx/<checkpoint_id>/`` (see
+        :func:`~cbfocus.policy.backends.checkpoint_onnx_dir`); the checkpoint folder is only read."""
         ck = load_checkpoint(path)
         if backend == "torch":
             be = TorchBackend(build_net(ck), device)
         elif backend == "onnx":
-            d = onnx_dir or os.path.join(str(path), "onnx")
-            stamp, want = os.path.join(d, "checkpoint_id"), f"{ck.checkpoint_id} export-v{EXPORT_VERSION}"
-            current = open(stamp).read().strip() if os.path.isfile(stamp) else None
-            if current != want:  # missing, exported from other weights or by another exporter
-                export_onnx(build_net(ck), ck.config, d)
-                with open(stamp, "w") as f:
-                    f.write(want)
-            be = OnnxBackend(d)
+            be = OnnxBackend(checkpoint_onnx_dir(ck, onnx_dir))
         else:
             raise ValueError(f"unknown backend {backend!r}; choose torch or onnx")
         if text_encoder is not None and text_encoder.dim != ck.config.text.embed_dim:
