@@ -11,6 +11,8 @@ from cbfocus.perception.camera import Camera
 from services.common.protocol import NDArray, ServiceError, check_array
 
 MAX_SIDE = 2048
+K_TOL = 1e-5      # intrinsics' fixed entries (K[1, 0] and the last row [0, 0, 1])
+RIGID_TOL = 1e-3  # extrinsics: max |R^T R - I|, |det R - 1|, and the last row [0, 0, 0, 1]
 
 
 class _M(BaseModel):
@@ -19,8 +21,10 @@ class _M(BaseModel):
 
 class CameraFrameIn(_M):
     depth: NDArray = Field(description="(H, W) float metres or integer millimetres; 0 = invalid")
-    intrinsics: NDArray = Field(description="(3, 3) OpenCV camera matrix")
-    extrinsics: NDArray = Field(description="(4, 4) camera-to-world pose of the OpenCV camera frame")
+    intrinsics: NDArray = Field(description="(3, 3) float OpenCV camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]], "
+                                            "fx, fy > 0")
+    extrinsics: NDArray = Field(description="(4, 4) float camera-to-world pose of the OpenCV camera frame: a rigid "
+                                            "transform (orthonormal rotation, det +1, last row [0, 0, 0, 1])")
     rgb: NDArray | None = Field(None, description="(H, W, 3) uint8")
     segmentation: NDArray | None = Field(None, description="(H, W) integer simulator ids")
     id_to_name: dict[int, str] | None = None
@@ -59,6 +63,39 @@ class SegmentResponse(_M):
     timing_ms: dict[str, float] = {}
 
 
+def _row(a: np.ndarray) -> str:
+    return "[" + ", ".join(f"{v:.6g}" for v in a) + "]"
+
+
+def check_intrinsics(K: np.ndarray, field: str) -> np.ndarray:
+    """A real OpenCV camera matrix ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` (finite, checked
+    before): positive focal lengths; any skew ``s``; anything else is a 422 naming ``field``."""
+    fx, fy = float(K[0, 0]), float(K[1, 1])
+    if not (fx > 0 and fy > 0):
+        raise ServiceError(422, f"focal lengths must be positive, got fx={fx:.6g}, fy={fy:.6g}", field)
+    if not np.allclose(K[2], (0.0, 0.0, 1.0), rtol=0, atol=K_TOL) or abs(float(K[1, 0])) > K_TOL:
+        raise ServiceError(422, "not an OpenCV camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]: "
+                                f"row 1 is {_row(K[1])}, row 2 is {_row(K[2])}", field)
+    return K
+
+
+def check_rigid(T: np.ndarray, field: str) -> np.ndarray:
+    """A rigid transform (finite, checked before): last row ``[0, 0, 0, 1]`` and a rotation
+    block with ``R^T R = I`` and ``det R = +1`` within :data:`RIGID_TOL`; anything else (a
+    scale, a shear, a reflection, a projective row) is a 422 naming ``field``."""
+    T = np.asarray(T, np.float64)
+    if not np.allclose(T[3], (0.0, 0.0, 0.0, 1.0), rtol=0, atol=RIGID_TOL):
+        raise ServiceError(422, f"not a rigid transform: the last row is {_row(T[3])}, expected [0, 0, 0, 1]", field)
+    R = T[:3, :3]
+    ortho = float(np.abs(R.T @ R - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if ortho > RIGID_TOL or abs(det - 1.0) > RIGID_TOL:
+        raise ServiceError(422, "not a rigid transform: the rotation block must be orthonormal with determinant +1 "
+                                f"(max |R^T R - I| = {ortho:.3g}, det R = {det:.6g}); no scale, shear or reflection",
+                           field)
+    return T
+
+
 def to_camera_frames(frames: list[CameraFrameIn], field: str = "frames") -> list[CameraFrame]:
     out = []
     for i, f in enumerate(frames):
@@ -69,8 +106,10 @@ def to_camera_frames(frames: list[CameraFrameIn], field: str = "frames") -> list
             raise ServiceError(422, f"image size {h}x{w} outside 1..{MAX_SIDE}", f"{p}.depth")
         if np.issubdtype(d.dtype, np.floating) and not np.isfinite(d).all():
             raise ServiceError(422, "depth contains NaN or inf; send 0 for invalid pixels", f"{p}.depth")
-        K = check_array(f.intrinsics, f"{p}.intrinsics", dtypes=("float",), shape=(3, 3), finite=True)
-        T = check_array(f.extrinsics, f"{p}.extrinsics", dtypes=("float",), shape=(4, 4), finite=True)
+        K = check_intrinsics(check_array(f.intrinsics, f"{p}.intrinsics", dtypes=("float",), shape=(3, 3),
+                                         finite=True), f"{p}.intrinsics")
+        T = check_rigid(check_array(f.extrinsics, f"{p}.extrinsics", dtypes=("float",), shape=(4, 4), finite=True),
+                        f"{p}.extrinsics")
         if f.rgb is not None:
             check_array(f.rgb, f"{p}.rgb", dtypes=("uint8",), shape=(h, w, 3))
         extras: dict = {}

@@ -72,6 +72,66 @@ def test_missing_fields(planner, good):
     check(planner.post("/episodes", json={}), 422, "instruction")
 
 
+def _edit(a, index, value=None, scale=None):
+    """A copy of ``a`` with ``a[index]`` set to ``value`` or multiplied by ``scale``."""
+    a = np.array(a, copy=True)
+    a[index] = value if scale is None else a[index] * scale
+    return a
+
+
+# the frame field, the bad value made from the good one, words of the error; the id says what is wrong
+BAD_CAMERAS = [
+    pytest.param("intrinsics", lambda K: _edit(K, (0, 0), scale=-1), "focal lengths must be positive",
+                 id="negative focal length"),
+    pytest.param("intrinsics", lambda K: _edit(K, (1, 1), 0.0), "focal lengths must be positive", id="zero focal length"),
+    pytest.param("intrinsics", lambda K: K * 2.0, "OpenCV camera matrix", id="scaled camera matrix"),
+    pytest.param("extrinsics", lambda T: _edit(T, np.s_[:3, :3], scale=1.5), "orthonormal", id="scaled rotation"),
+    pytest.param("extrinsics", lambda T: _edit(T, (0, 1), T[0, 1] + 0.2), "orthonormal", id="sheared rotation"),
+    pytest.param("extrinsics", lambda T: _edit(T, np.s_[:3, 0], scale=-1), "determinant +1", id="reflection"),
+    pytest.param("extrinsics", lambda T: _edit(T, (3, 0), 0.2), "last row", id="bad last row"),
+]
+
+
+@pytest.mark.parametrize("key,bad,words", BAD_CAMERAS)
+def test_unreal_cameras_act(planner, good, key, bad, words):
+    o = obs()
+    o["frames"][1][key] = bad(o["frames"][1][key])
+    body = check(post_act(planner, good[0], o), 422, f"frames.1.{key}")
+    assert words in body["error"], body
+
+
+@pytest.fixture(scope="module")
+def perception(stack):
+    import httpx
+
+    with httpx.Client(base_url=stack.s.url("perception"), timeout=60) as c:
+        yield c
+
+
+def segment(perception, o):
+    body = {"frames": o["frames"], "objects": [{"name": "blue cube"}, {"name": "bin", "role": "object"}],
+            "gripper": o["gripper"]}
+    return perception.post("/segment", content=wire.packb(body), headers=MP)
+
+
+@pytest.mark.parametrize("key,bad,words", BAD_CAMERAS)
+def test_unreal_cameras_segment(perception, key, bad, words):
+    o = obs()
+    o["frames"][0][key] = bad(o["frames"][0][key])
+    body = check(segment(perception, o), 422, f"frames.0.{key}")
+    assert body["field"] == f"frames.0.{key}" and words in body["error"], body
+
+
+def test_real_cameras_pass(perception):
+    o = obs()
+    assert segment(perception, o).status_code == 200
+    o["frames"][0]["intrinsics"] = _edit(o["frames"][0]["intrinsics"], (0, 1), 0.5)   # skew is allowed
+    o["frames"][1]["extrinsics"] = o["frames"][1]["extrinsics"].astype(np.float32)   # float32 round-off is rigid
+    r = segment(perception, o)
+    assert r.status_code == 200, r.text
+    assert {n["name"] for n in wire.unpackb(r.content)["nodes"]} >= {"blue cube", "bin"}
+
+
 def test_unknown_episode(planner):
     check(post_act(planner, "no-such-episode", obs()), 404, "episode_id")
     check(planner.get("/episodes/no-such-episode"), 404, "episode_id")

@@ -1,18 +1,43 @@
 """The benchmark's command line.
 
+    python -m cbfocus.sim setup                                 unpack SAPIEN's CPU Vulkan driver (once)
     python -m cbfocus.sim list                                  families, skills, scenes
     python -m cbfocus.sim render CBF-SortByColor-v1 [--skill S] [--seed 0] [--plain] [--out x.png]
     python -m cbfocus.sim demos --skill put_into_bin -n 100 --workers 2 --out demos/
     python -m cbfocus.sim convert demos/ --skill put_into_bin --out data/put_into_bin.zarr [--workers 2]
     python -m cbfocus.sim replay demos/CBF-PutIntoBin-v1.put_into_bin.w0.<run>.h5 [--episode 0] [--out x.mp4]
+
+Every command runs the setup step first: scripts/setup_vulkan.sh (apt-get), only while
+$CBF_CACHE/vulkan holds no driver and VK_ICD_FILENAMES is unset. Importing the scenes never does.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
+
+
+def _sim_setup() -> int:
+    """The explicit setup step; 0 when SAPIEN has a Vulkan driver to use."""
+    from cbfocus.sim.setup import SCRIPT, lavapipe_icd, setup
+
+    if not os.environ.get("VK_ICD_FILENAMES") and not lavapipe_icd().is_file():
+        print(f"unpacking the CPU Vulkan driver into {lavapipe_icd().parent} ({SCRIPT.name}, apt-get) ...",
+              file=sys.stderr)
+    try:
+        setup()
+    except RuntimeError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _setup(args) -> int:
+    print(f"VK_ICD_FILENAMES={os.environ['VK_ICD_FILENAMES']}")
+    return 0
 
 
 def _list(args) -> int:
@@ -69,6 +94,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m cbfocus.sim", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="verb", required=True)
+    sub.add_parser("setup", help="unpack SAPIEN's CPU Vulkan driver (Mesa lavapipe, apt-get) unless it is there")
     sub.add_parser("list", help="families, atomic skills and scenes")
     r = sub.add_parser("render", help="a scene picture with a skill's scene-graph overlay")
     r.add_argument("env_id", choices=[e for e, _, _ in scenes()], metavar="ENV_ID")
@@ -92,9 +118,15 @@ def main(argv=None) -> int:
     if argv[:1] == ["demos"]:
         from cbfocus.sim.demos import main as demos_main
 
+        if not {"-h", "--help"} & set(argv):
+            if rc := _sim_setup():
+                return rc
         return demos_main(argv[1:])
     args = ap.parse_args(argv)
-    return {"list": _list, "render": _render, "convert": _convert, "replay": _replay}[args.verb](args)
+    if rc := _sim_setup():
+        return rc
+    return {"setup": _setup, "list": _list, "render": _render, "convert": _convert,
+            "replay": _replay}[args.verb](args)
 
 
 if __name__ == "__main__":
