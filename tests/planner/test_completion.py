@@ -1,10 +1,13 @@
 import numpy as np
+import pytest
+from pydantic import TypeAdapter
 
 from cbfocus.graph.scene_graph import Edge, Node, Role, SceneGraph
 from cbfocus.planner.completion import CompletionContext, default_detector
 from cbfocus.planner.decompose import make_sub_goal
 from cbfocus.planner.plan import Plan
-from cbfocus.planner.predicates import RegionPredicate
+from cbfocus.planner.predicates import Predicate, RegionPredicate, StillPredicate
+from cbfocus.planner.skills import DISPLACEMENT, LATERAL, STILL
 
 
 def g(pos, edges=()):
@@ -44,3 +47,43 @@ def test_region_and_plan_json_roundtrip():
     back = Plan.model_validate_json(plan.model_dump_json())
     assert back == plan
     assert back.sub_goals[0].predicate.holds(g({"red cube": [0.0, 0.01, 0.02], "gripper": [0, 0, 0.3]}), None)
+
+
+def test_still_predicate_and_json():
+    p = StillPredicate(node="block", tolerance=0.02)
+    start = g({"block": [0.1, 0.0, 0.02]})
+    assert not p.holds(start, None)                                     # no start: nothing to compare with
+    assert p.holds(g({"block": [0.11, 0.01, 0.05]}), start)             # 1.4 cm in the plane (height ignored)
+    assert not p.holds(g({"block": [0.1, -0.025, 0.02]}), start)
+    assert p.nodes() == {"block"}
+    assert p.model_dump() == {"kind": "still", "node": "block", "tolerance": 0.02}
+    assert TypeAdapter(Predicate).validate_json(p.model_dump_json()) == p
+
+
+@pytest.mark.parametrize("skill,dx,dy", [("pull_around_obstacle_left", -1, 1), ("pull_around_obstacle_right", -1, -1),
+                                         ("push_past_obstacle", 1, 1)])
+def test_obstacle_skills_need_the_side_and_a_still_obstacle(skill, dx, dy):
+    """Family 5: the cube moved 0.1 along the stroke and LATERAL to the skill's side, the
+    obstacle (a focused node) left in place; the other pull side fails on the same graphs."""
+    names = dict(obj="blue cube", tool="red tool", obstacle="pull obstacle")
+    sg = make_sub_goal(skill, **names)
+    assert "pull obstacle" in sg.predicate.nodes()
+    det = default_detector()
+    start = g({"blue cube": [0.15, 0.0, 0.02], "red tool": [-0.25, -0.25, 0.01], "pull obstacle": [-0.07, -0.05, 0.02]})
+
+    def now(lateral, block_dx=0.0):
+        return g({"blue cube": [0.15 + dx * (DISPLACEMENT + 0.01), dy * lateral, 0.02],
+                  "red tool": [-0.25, -0.25, 0.01], "pull obstacle": [-0.07 + block_dx, -0.05, 0.02]})
+
+    done = lambda graph, s=sg: det.check(CompletionContext(s, graph, start, 10)).done  # noqa: E731
+    assert done(now(LATERAL + 0.01))
+    assert not done(now(LATERAL - 0.01))                                # not far enough sideways
+    assert not done(now(0.0))                                           # straight
+    assert not done(now(LATERAL + 0.01, block_dx=STILL + 0.005))        # the obstacle knocked
+    other = {"pull_around_obstacle_left": "pull_around_obstacle_right",
+             "pull_around_obstacle_right": "pull_around_obstacle_left"}.get(skill)
+    if other:
+        assert not done(now(LATERAL + 0.01), make_sub_goal(other, **names))
+    plan = Plan(instruction="x", sub_goals=[sg])
+    back = Plan.model_validate_json(plan.model_dump_json())                 # the still predicate survives JSON
+    assert back == plan and back.sub_goals[0].predicate.holds(now(LATERAL + 0.01), start)

@@ -8,6 +8,8 @@ A predicate is one of:
   ``radius`` of ``center`` in the table plane;
 * ``{"kind": "displaced", "node": a, "direction": [dx, dy, dz], "distance": m}``: a's centroid
   has moved at least ``distance`` along ``direction`` since the sub-goal started;
+* ``{"kind": "still", "node": a, "tolerance": m}``: a's centroid has moved less than
+  ``tolerance`` in the table plane since the sub-goal started (an obstacle left in place);
 * ``{"kind": "all", "of": [...]}`` / ``{"kind": "any", "of": [...]}``.
 """
 
@@ -72,6 +74,21 @@ class DisplacedPredicate(_P):
         return {self.node}
 
 
+class StillPredicate(_P):
+    kind: Literal["still"] = "still"
+    node: str
+    tolerance: float = 0.02
+
+    def holds(self, g: SceneGraph, start: SceneGraph | None) -> bool:
+        if start is None:
+            return False
+        moved = g.node(self.node).centroid[:2] - start.node(self.node).centroid[:2]
+        return float(np.hypot(moved[0], moved[1])) < self.tolerance
+
+    def nodes(self) -> set[str]:
+        return {self.node}
+
+
 class _Combination(_P):
     of: list["Predicate"]
     _combine = staticmethod(all)
@@ -92,7 +109,7 @@ class AnyOf(_Combination):
     _combine = staticmethod(any)
 
 
-Predicate = Annotated[Union[RelationPredicate, RegionPredicate, DisplacedPredicate, AllOf, AnyOf],
+Predicate = Annotated[Union[RelationPredicate, RegionPredicate, DisplacedPredicate, StillPredicate, AllOf, AnyOf],
                       Field(discriminator="kind")]
 AllOf.model_rebuild()
 AnyOf.model_rebuild()

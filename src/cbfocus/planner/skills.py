@@ -11,16 +11,32 @@ from dataclasses import dataclass
 from typing import Callable
 
 from cbfocus.graph.scene_graph import Role
-from cbfocus.planner.predicates import AllOf, DisplacedPredicate, Predicate, RegionPredicate, rel
+from cbfocus.planner.predicates import AllOf, DisplacedPredicate, Predicate, RegionPredicate, StillPredicate, rel
 
 GRIPPER = "gripper"
 TOWARDS_ROBOT = (-1.0, 0.0, 0.0)   # the robot base sits at -x of the table centre
 AWAY_FROM_ROBOT = (1.0, 0.0, 0.0)
+LEFT, RIGHT = (0.0, 1.0, 0.0), (0.0, -1.0, 0.0)   # as seen from the robot
 TABLE_CENTER = (0.0, 0.0)
+# the tool skills' thresholds, shared with the benchmark's success checks (cbfocus.sim.tasks.tools)
+DISPLACEMENT = 0.1      # how far a tool stroke moves its cube along the stroke (x)
+LATERAL = 0.04          # family 5: and how far sideways (the expert's diagonal strokes: 7.4-9 cm)
+STILL = 0.02            # family 5: how far the obstacle may move in the table plane
 
 
 def _released(obj: str) -> Predicate:
     return rel(GRIPPER, "grasping", obj, negate=True)
+
+
+def _stroke(obj: str, direction) -> Predicate:
+    return DisplacedPredicate(node=obj, direction=direction, distance=DISPLACEMENT)
+
+
+def _around(direction, side):
+    """Family 5: the cube moved along ``direction`` and sideways to ``side``, the obstacle left in place."""
+    return lambda obj, tool, obstacle: AllOf(of=[
+        _stroke(obj, direction), DisplacedPredicate(node=obj, direction=side, distance=LATERAL),
+        StillPredicate(node=obstacle, tolerance=STILL)])
 
 
 @dataclass(frozen=True)
@@ -68,20 +84,17 @@ SKILLS: dict[str, AtomicSkill] = {s.name: s for s in [
     # 4. tools usage
     _s("pull_cube_with_tool", "tools", "pull back the {obj} with the {tool}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL)],
-       lambda obj, tool: DisplacedPredicate(node=obj, direction=TOWARDS_ROBOT, distance=0.1), 500),
+       lambda obj, tool: _stroke(obj, TOWARDS_ROBOT), 500),
     _s("push_cube_with_stick", "tools", "push away the {obj} with the {tool}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL)],
-       lambda obj, tool: DisplacedPredicate(node=obj, direction=AWAY_FROM_ROBOT, distance=0.1), 500),
+       lambda obj, tool: _stroke(obj, AWAY_FROM_ROBOT), 500),
     # 5. obstacle avoidance
     _s("pull_around_obstacle_left", "obstacles", "pull back the {obj} with the {tool} around the left of the {obstacle}",
-       [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)],
-       lambda obj, tool, obstacle: DisplacedPredicate(node=obj, direction=TOWARDS_ROBOT, distance=0.1), 500),
+       [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)], _around(TOWARDS_ROBOT, LEFT), 500),
     _s("pull_around_obstacle_right", "obstacles", "pull back the {obj} with the {tool} around the right of the {obstacle}",
-       [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)],
-       lambda obj, tool, obstacle: DisplacedPredicate(node=obj, direction=TOWARDS_ROBOT, distance=0.1), 500),
+       [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)], _around(TOWARDS_ROBOT, RIGHT), 500),
     _s("push_past_obstacle", "obstacles", "push away the {obj} with the {tool} avoiding the {obstacle}",
-       [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)],
-       lambda obj, tool, obstacle: DisplacedPredicate(node=obj, direction=AWAY_FROM_ROBOT, distance=0.1), 500),
+       [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)], _around(AWAY_FROM_ROBOT, LEFT), 500),
 ]}
 
 FAMILIES = ("cube_in_out", "sort_by_color", "stacking", "tools", "obstacles")

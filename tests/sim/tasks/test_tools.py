@@ -1,16 +1,25 @@
 """Families 4 ("tools usage") and 5 ("obstacle avoidance"): displacement predicates on
 constructed states; the composition's seed picks which cube is pulled and which pushed (and, in
 family 5, the side of the pull), and its bindings and instruction follow; the obstacles really
-block the straight strokes; the held-out scene has another obstacle shape."""
+block the straight strokes; the held-out scene has another obstacle shape; family 5's checks
+need the side and a still obstacle, and the planner's completion predicates, on the focused
+scene graphs of real expert episodes, agree with the env's."""
 
 import gymnasium as gym
 import pytest
+import torch
 
 import cbfocus.sim.tasks  # noqa: F401
+from cbfocus.planner.predicates import DisplacedPredicate, StillPredicate
+from cbfocus.planner.skills import LATERAL, LEFT, RIGHT, SKILLS, STILL
 from cbfocus.sim.convert import skill_graph
 from cbfocus.sim.tasks.base import CUBE_HALF
-from cbfocus.sim.tasks.tools import DISPLACEMENT
+from cbfocus.sim.tasks.tools import DISPLACEMENT, OBSTACLE_SKILLS, SIDEWAYS
 from tests.helpers import shift
+
+OBSTACLE_SCENES = [("CBF-PullAroundObstacleLeft-v1", "pull_around_obstacle_left"),
+                   ("CBF-PullAroundObstacleRight-v1", "pull_around_obstacle_right"),
+                   ("CBF-PushPastObstacle-v1", "push_past_obstacle")]
 
 
 @pytest.fixture(scope="module")
@@ -59,9 +68,7 @@ def test_reverse_case_swaps_the_cubes(env):
     assert g.names == ["gripper", "green cube", "red tool"]            # the other cube and tool out of focus
 
 
-@pytest.mark.parametrize("env_id,skill", [("CBF-PullAroundObstacleLeft-v1", "pull_around_obstacle_left"),
-                                          ("CBF-PullAroundObstacleRight-v1", "pull_around_obstacle_right"),
-                                          ("CBF-PushPastObstacle-v1", "push_past_obstacle")])
+@pytest.mark.parametrize("env_id,skill", OBSTACLE_SCENES)
 def test_a_straight_stroke_hits_the_obstacle(env_id, skill):
     """The obstacle matters: the family-4 stroke (straight, same length) moves the cube far
     enough but knocks the obstacle, so the skill fails; the diagonal expert succeeds."""
@@ -110,9 +117,93 @@ def test_obstacle_predicate_on_constructed_states():
         env.reset(seed=0)
         u = env.unwrapped
         cube, block = u.objects["green cube"], u.objects["push obstacle"]
-        shift(cube, DISPLACEMENT + 0.01, 0.08)                  # forward, and beside the block, well past it
+        shift(cube, DISPLACEMENT + 0.01, LATERAL - 0.01)        # forward, but not far enough to the left
+        assert not bool(u.sub_skill_success()["push_past_obstacle"][0])
+        shift(cube, 0.0, 0.08 - (LATERAL - 0.01))               # and beside the block, well past it
         assert bool(u.sub_skill_success()["push_past_obstacle"][0])
         shift(block, 0.03)                                      # the block knocked 3 cm
         assert not bool(u.sub_skill_success()["push_past_obstacle"][0])
     finally:
         env.close()
+
+
+def test_pull_sides_on_constructed_states():
+    """A pull around the left must end left (+y) of where the cube started, one around the
+    right right of it; the same objects, checked as the other side's skill, fail."""
+    env = gym.make("CBF-PullAroundObstacleLeft-v1", obs_mode="state")
+    try:
+        env.reset(seed=0)
+        u = env.unwrapped
+        b = u.episode_bindings()["pull_around_obstacle_left"]
+        side = lambda s: bool(u.skill_success(s, b)[0])  # noqa: E731
+        shift(u.objects[b["obj"]], -(DISPLACEMENT + 0.01))                    # straight back
+        assert not side("pull_around_obstacle_left") and not side("pull_around_obstacle_right")
+        assert not bool(u.sub_skill_success()["pull_around_obstacle_left"][0])
+        shift(u.objects[b["obj"]], 0.0, LATERAL + 0.01)                       # and to the left
+        assert side("pull_around_obstacle_left") and not side("pull_around_obstacle_right")
+        assert bool(u.sub_skill_success()["pull_around_obstacle_left"][0])
+        shift(u.objects[b["obj"]], 0.0, -2 * (LATERAL + 0.01))                # to the right instead
+        assert not side("pull_around_obstacle_left") and side("pull_around_obstacle_right")
+        assert not side("push_past_obstacle")                                 # the wrong way for a push
+    finally:
+        env.close()
+
+
+def _episode_graphs(cam, run, skill, seed, stroke=None):
+    """One real episode of ``skill``: the expert (or ``stroke(env, planner)``) runs in the
+    state-only ``run`` env; the camera env ``cam``, reset with the same seed, gives the focused
+    graph at the start and, set to the final state, at the end (the same pictures as a camera
+    episode, without rendering every step)."""
+    from cbfocus.sim import experts as E
+
+    obs, _ = cam.reset(seed=seed)
+    b = cam.unwrapped.episode_bindings()[skill]
+    start = skill_graph(cam, obs, skill, b)
+    if stroke is None:
+        assert E.solve(run, seed=seed) == {skill: True}
+    else:
+        run.reset(seed=seed)
+        pl = E.planner_for(run)
+        try:
+            stroke(run, pl)
+            E.settle(run, pl)
+        finally:
+            pl.close()
+    for name, p in run.unwrapped._start.items():
+        assert torch.equal(p, cam.unwrapped._start[name]), name                # the same episode
+    cam.unwrapped.set_state_dict(run.unwrapped.get_state_dict())
+    end = skill_graph(cam, cam.unwrapped.get_obs(), skill, b)
+    return b, start, end
+
+
+@pytest.mark.parametrize("env_id,skill", OBSTACLE_SCENES)
+def test_env_and_planner_predicates_agree_on_expert_episodes(env_id, skill):
+    """On real episodes, the env's success check of every family-5 skill (the episode's own and
+    the others, with the episode's objects) equals the planner's completion predicate on the
+    focused graph at the end, relative to the start: true for the expert's own skill, false for
+    the other side's; a straight stroke (the block knocked) fails both."""
+    from cbfocus.sim import experts as E
+
+    cam = gym.make(env_id, obs_mode="rgb+depth+segmentation")
+    run = gym.make(env_id, obs_mode="state")
+    try:
+        straight = (E._pull if "pull" in skill else E._push)(skill, 0.0, 0.17)
+        for seed, stroke in ((0, None), (1, None), (2, None), (0, straight)):
+            b, start, end = _episode_graphs(cam, run, skill, seed, stroke)
+            u = cam.unwrapped
+            assert SKILLS[skill].predicate(**b).nodes() <= set(end.names)      # the obstacle is in focus
+            for other in OBSTACLE_SKILLS:
+                env_ok = bool(u.skill_success(other, b)[0])
+                graph_ok = SKILLS[other].predicate(**b).holds(end, start)
+                assert env_ok == graph_ok, (seed, stroke is not None, other, env_ok, graph_ok)
+                assert env_ok == (other == skill and stroke is None), (seed, other)
+            # the parts agree too: the mirrored side fails, the block stays put unless knocked
+            mirrored = RIGHT if SIDEWAYS[skill] > 0 else LEFT
+            assert not bool(u.lateral(b["obj"], -SIDEWAYS[skill])[0])
+            assert not DisplacedPredicate(node=b["obj"], direction=mirrored, distance=LATERAL).holds(end, start)
+            still = bool(u.still(b["obstacle"])[0])
+            assert still == StillPredicate(node=b["obstacle"], tolerance=STILL).holds(end, start)
+            assert still == (stroke is None)
+    finally:
+        cam.close()
+        run.close()

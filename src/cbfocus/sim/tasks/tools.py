@@ -31,7 +31,12 @@ would hit it, so the cube has to go diagonally, about 30 degrees off the straigh
 * ``CBF-PushPastObstacle-v1`` — ``push_past_obstacle``: the block lies 9 cm in front of the
   green cube, slightly right of its line; push away and to the left past it.
 
-Success as in family 4, and the block moved less than 2 cm. Composition scenes
+Success: as in family 4 (at least ``DISPLACEMENT`` back, or away, and resting on the table), and
+also at least ``LATERAL`` (4 cm) sideways to the skill's side — +y for the left pull and for the
+push, -y for the right pull; the expert's 30-degree strokes move the cube 7.4-9 cm sideways, a
+straight one under 1 cm — and the block moved less than ``STILL`` (2 cm) in the table plane.
+The planner's completion predicates (``cbfocus.planner.skills``) check the same on the scene
+graph's centroids, with the same thresholds. Composition scenes
 ``CBF-ObstacleAvoidance-v1`` (the pull side drawn from the seed; "pull one cube back with red
 tool and push another cube away with yellow tool, while avoiding the obstacles") and the held-out
 ``CBF-ObstacleAvoidanceBricks-v1``, whose blocks are rows of three small bricks, a shape no
@@ -45,16 +50,18 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
+from cbfocus.planner.skills import DISPLACEMENT, LATERAL, STILL
 from cbfocus.sim.tasks.base import (BLUE, CUBE_HALF, GREEN, RED, YELLOW, FocusTableEnv, SceneVariation, build_boxes,
                                     cube, episode_limit, set_xy)
 
 TOOL_LEN, TOOL_HALF_W, TOOL_HALF_H = 0.2, 0.0125, 0.0125     # handle (and stick) length, half width, half height
 HOOK_LEN = 0.07                                              # how far the hook sticks out sideways
 GRIP_AT = 0.08                                               # where the hand holds a tool, from its back end
-DISPLACEMENT = 0.1
 PULL_SKILLS = ("pull_cube_with_tool", "pull_around_obstacle_left", "pull_around_obstacle_right")
 PUSH_SKILLS = ("push_cube_with_stick", "push_past_obstacle")
 OBSTACLE_SKILLS = ("pull_around_obstacle_left", "pull_around_obstacle_right", "push_past_obstacle")
+# the side each family-5 stroke moves its cube to, along y (+1: left, as seen from the robot)
+SIDEWAYS = {"pull_around_obstacle_left": 1.0, "pull_around_obstacle_right": -1.0, "push_past_obstacle": 1.0}
 OBSTACLE_HALF = (0.015, 0.04, 0.02)      # a block lying across the path
 BRICK_HALF = 0.012                       # the held-out shape: three bricks in a row
 PULL_OBSTACLE_BEHIND = 0.22              # how far behind the pulled cube the block lies
@@ -166,18 +173,28 @@ class ToolsEnv(FocusTableEnv):
         self._start = {k: a.pose.p.clone() for k, a in o.items()}
 
     def displaced(self, name: str, direction: float) -> torch.Tensor:
+        """Moved at least ``DISPLACEMENT`` along x (``direction`` -1: towards the robot) and on the table."""
         p = self.objects[name].pose.p
         return (direction * (p[:, 0] - self._start[name][:, 0]) >= DISPLACEMENT) & (p[:, 2] < CUBE_HALF + 0.01)
 
+    def lateral(self, name: str, side: float) -> torch.Tensor:
+        """Moved at least ``LATERAL`` along y to ``side`` (+1: left, -1: right)."""
+        return side * (self.objects[name].pose.p[:, 1] - self._start[name][:, 1]) >= LATERAL
+
     def still(self, name: str) -> torch.Tensor:
-        return torch.linalg.norm(self.objects[name].pose.p[:, :2] - self._start[name][:, :2], dim=1) < 0.02
+        """Moved less than ``STILL`` in the table plane."""
+        return torch.linalg.norm(self.objects[name].pose.p[:, :2] - self._start[name][:, :2], dim=1) < STILL
+
+    def skill_success(self, skill: str, b: dict[str, str]) -> torch.Tensor:
+        """``skill``'s success check with the objects ``b`` (any skill of the family, not only the
+        episode's: a left pull's objects checked as a right pull, say)."""
+        ok = self.displaced(b["obj"], -1.0 if skill in PULL_SKILLS else 1.0)
+        if skill in OBSTACLE_SKILLS:
+            ok = ok & self.lateral(b["obj"], SIDEWAYS[skill]) & self.still(b["obstacle"])
+        return ok
 
     def sub_skill_success(self) -> dict[str, torch.Tensor]:
-        out = {}
-        for s, b in self.episode_bindings().items():
-            ok = self.displaced(b["obj"], -1.0 if s in PULL_SKILLS else 1.0)
-            out[s] = ok & self.still(b["obstacle"]) if "obstacle" in b else ok
-        return out
+        return {s: self.skill_success(s, b) for s, b in self.episode_bindings().items()}
 
 
 @register_env("CBF-PullCubeWithTool-v1", max_episode_steps=episode_limit(["pull_cube_with_tool"]))
