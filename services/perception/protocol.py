@@ -46,8 +46,11 @@ class GripperIn(_M):
 
 class SegmentRequest(_M):
     frames: list[CameraFrameIn] = Field(min_length=1, max_length=8)
-    objects: list[ObjectIn] = Field(min_length=1, max_length=16)
+    objects: list[ObjectIn] | None = Field(None, min_length=1, max_length=16, description=(
+        "the focused objects; unset: every object the segmenter finds (a scene description, with colours)"))
     gripper: GripperIn | None = None
+    keep_hidden: bool = Field(False, description="an object no camera sees comes back with no points (else 422)")
+    points_per_node: int | None = Field(None, ge=1, le=4096, description="samples per node (default: the setting)")
 
 
 class NodeOut(_M):
@@ -55,6 +58,7 @@ class NodeOut(_M):
     role: Role
     mask_area: int
     points: NDArray
+    color: str | None = None
 
 
 class SegmentResponse(_M):

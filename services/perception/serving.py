@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from cbfocus.graph.builder import FocusError, GraphBuilder, Perception
+from cbfocus.graph.builder import FocusError, GraphBuilder, Perception, perceive_scene
 from cbfocus.perception.segment import SegmentationError, make_segmenter
 from cbfocus.relations.geometric import GeometricRelations
 from services.common.protocol import ServiceError
@@ -23,8 +23,13 @@ def perceive(builder: GraphBuilder, req: SegmentRequest) -> Perception:
     frames = to_camera_frames(req.frames)
     pose, _ = tcp_of(req.gripper)
     width = req.gripper.width if req.gripper is not None else 0.08
+    if req.points_per_node is not None and req.points_per_node != builder.points_per_node:
+        builder = GraphBuilder(builder.segmenter, builder.relations, points_per_node=req.points_per_node)
     try:
-        return builder.perceive(frames, to_focus_objects(req.objects), tcp_pose=pose, gripper_width=width)
+        if req.objects is None:
+            return perceive_scene(builder, frames, tcp_pose=pose, gripper_width=width)
+        return builder.perceive(frames, to_focus_objects(req.objects), tcp_pose=pose, gripper_width=width,
+                                missing="empty" if req.keep_hidden else "raise")
     except (SegmentationError, FocusError) as exc:
         raise ServiceError(422, str(exc), "objects") from None
 
@@ -38,5 +43,6 @@ class PerceptionServing:
         p = perceive(self.builder, req)
         seg = any("gripper" in m for m in p.masks)
         return SegmentResponse(
-            nodes=[NodeOut(name=n.name, role=n.role, mask_area=n.mask_area, points=n.points) for n in p.nodes],
+            nodes=[NodeOut(name=n.name, role=n.role, mask_area=n.mask_area, points=n.points, color=n.color)
+                   for n in p.nodes],
             gripper_source="segmentation" if seg else "model")

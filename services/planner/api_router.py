@@ -1,11 +1,13 @@
 from __future__ import annotations
 
+import httpx
 from fastapi import APIRouter, Request
 
 from services.common.app import Metrics, create_app
 from services.common.protocol import body_schema, encode, parse, read_body
 from services.common.settings import StackSettings
 from services.planner.protocol import ActRequest, EpisodeRequest, EpisodeStatus
+from services.planner.downstream import SERVICES
 from services.planner.serving import PlannerServing
 
 
@@ -19,7 +21,7 @@ def make_app(settings: StackSettings):
 
     @router.post("/episodes", openapi_extra=body_schema(EpisodeRequest), tags=["planner"])
     async def episodes(request: Request):
-        resp = await serving.create_episode(parse(EpisodeRequest, await body(request)))
+        resp = await serving.create_episode(parse(EpisodeRequest, await body(request)), request.state.request_id)
         return encode(resp, request, status=201)
 
     @router.get("/episodes/{episode_id}", response_model=EpisodeStatus, tags=["planner"])
@@ -31,15 +33,17 @@ def make_app(settings: StackSettings):
         req = parse(ActRequest, await body(request))
         return encode(await serving.act(req, request.state.request_id), request)
 
+    probe = httpx.AsyncClient(timeout=1.0, headers=serving.down.headers)
+
     async def ready():
         redis_ok = await serving.redis.ping()
         deps = {}
-        for s in ("perception", "relations", "graph", "policy"):
-            if serving.down.urls[s] == "embedded":
+        for s in SERVICES:
+            if serving.urls[s] == "embedded":
                 deps[s] = "ready"
                 continue
             try:
-                r = await serving.down.client.get(serving.down.urls[s] + "/readyz", timeout=1.0)
+                r = await probe.get(serving.urls[s] + "/readyz")
                 deps[s] = "ready" if r.status_code == 200 else f"status {r.status_code}"
             except Exception as exc:  # noqa: BLE001 - any failure means not ready
                 deps[s] = f"unreachable ({type(exc).__name__})"
@@ -47,7 +51,7 @@ def make_app(settings: StackSettings):
         return ok, {"dependencies": deps, "redis": "up" if redis_ok else "down", "degraded": not redis_ok}
 
     async def shutdown():
-        await serving.down.close()
-        await serving.redis.close()
+        await probe.aclose()
+        await serving.close()
 
     return create_app("planner", settings, router, ready, shutdown=shutdown, metrics=metrics)

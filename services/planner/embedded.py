@@ -1,52 +1,21 @@
-"""The planner's stages in its own process: the same serving objects the services wrap,
-called directly (no HTTP, no encoding), behind the same ``call`` as :class:`Downstream`.
-Graph and policy share one loaded policy."""
+"""The planner's stages in its own process: the library's :class:`~cbfocus.runner.LocalStages`
+over the segmenter and relation backend the services would use and one loaded policy (no HTTP,
+no encoding). Its builder samples the checkpoint's points per node."""
 
 from __future__ import annotations
 
-from typing import Any
-
-from services.common.app import InferenceExecutor, Metrics
+from cbfocus.graph.builder import GraphBuilder
+from cbfocus.runner import LocalStages
 from services.common.model import load_policy
-from services.common.protocol import ServiceError, parse
 from services.common.settings import StackSettings
-from services.graph.protocol import EncodeRequest
-from services.graph.serving import GraphServing
-from services.perception.protocol import SegmentRequest
-from services.perception.serving import PerceptionServing
-from services.policy.protocol import PredictRequest
-from services.policy.serving import PolicyServing
-from services.relations.protocol import RelationsRequest
-from services.relations.serving import RelationsServing
+from services.perception.serving import make_builder
+from services.relations.serving import make_backend
 
 
-class EmbeddedDownstream:
-    def __init__(self, settings: StackSettings, metrics: Metrics) -> None:
-        shared = load_policy(settings)
-        self.perception = PerceptionServing(settings)
-        self.relations = RelationsServing(settings)
-        self.policy = PolicyServing(settings, policy=shared)
-        self.graph = GraphServing(settings, metrics, policy=shared)
-        self.executor = InferenceExecutor(settings.inference_workers, settings.inference_queue)
-        self.urls = {s: "embedded" for s in ("perception", "relations", "graph", "policy")}
-
-    async def call(self, service: str, method: str, path: str, body: Any = None, request_id: str | None = None) -> Any:
-        run = self.executor.run
-        route = (service, method, path)
-        if route == ("perception", "POST", "/segment"):
-            return (await run(self.perception.segment, parse(SegmentRequest, body))).model_dump()
-        if route == ("relations", "POST", "/relations"):
-            return (await run(self.relations.relations, parse(RelationsRequest, body))).model_dump(mode="python")
-        if route == ("graph", "POST", "/encode"):
-            req = parse(EncodeRequest, body)
-            g, stored = await self.graph.store(req.graph)
-            feat, cached = await self.graph.feature(g, stored.key, run)
-            return self.graph.encode_response(stored.key, g, feat, cached).model_dump()
-        if route == ("policy", "POST", "/predict"):
-            return (await run(self.policy.predict, parse(PredictRequest, body))).model_dump()
-        if route == ("policy", "GET", "/metadata"):
-            return self.policy.metadata().model_dump()
-        raise ServiceError(500, f"no embedded route for {route}")
-
-    async def close(self) -> None:
-        await self.graph.redis.close()
+def embedded_stages(settings: StackSettings, detector) -> tuple[LocalStages, bool]:
+    """(stages, fresh)."""
+    policy, fresh = load_policy(settings)
+    seg = make_builder(settings).segmenter
+    builder = GraphBuilder(seg, make_backend(settings), points_per_node=policy.cfg.points_per_node)
+    policy.text_encoder  # load the text encoder now, not on the first request
+    return LocalStages(builder, policy, detector), fresh

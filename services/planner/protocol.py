@@ -3,6 +3,7 @@ from __future__ import annotations
 from pydantic import BaseModel, ConfigDict, Field
 
 from cbfocus.planner.plan import Plan
+from cbfocus.runner import SubGoalResult
 from services.common.protocol import NDArray
 from services.perception.protocol import CameraFrameIn, GripperIn
 
@@ -14,12 +15,16 @@ class _M(BaseModel):
 class EpisodeRequest(_M):
     instruction: str = Field(min_length=1, max_length=2000)
     episode_id: str | None = Field(None, min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.\-]+$")
-    scene_objects: list[str] | None = Field(None, max_length=64, description="names of the objects in the scene")
+    observation: "ObservationIn | None" = Field(None, description=(
+        "the first observation: the plan is made from its scene (every object, its colour, the relations)"))
+    scene_objects: list[str] | None = Field(None, max_length=64, description=(
+        "names of the objects in the scene, when no observation is given (a plan from names alone)"))
 
 
 class EpisodeResponse(_M):
     episode_id: str
     plan: Plan
+    scene: list[dict] | None = Field(None, description="the scene the plan was made from: objects, colours, relations")
 
 
 class ObservationIn(_M):
@@ -48,16 +53,8 @@ class ActResponse(_M):
     episode_done: bool
     graph_key: str | None = None
     completion: str | None = None    # why the last sub-goal ended
+    history_steps: list[int] = []    # the steps of the frames the policy saw (oldest first)
     timing_ms: dict[str, float] = {}
-
-
-class SubGoalResult(_M):
-    index: int
-    text: str
-    success: bool
-    reason: str
-    start_step: int
-    end_step: int
 
 
 class EpisodeStatus(_M):
@@ -70,3 +67,8 @@ class EpisodeStatus(_M):
     results: list[SubGoalResult]
     score: float                     # fraction of sub-goals achieved
     state_backend: str
+
+
+EpisodeRequest.model_rebuild()
+__all__ = ["ActRequest", "ActResponse", "EpisodeRequest", "EpisodeResponse", "EpisodeStatus", "ObservationIn",
+           "SubGoalResult"]

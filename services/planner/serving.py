@@ -1,26 +1,33 @@
-"""Serving logic of the planner: plans, and ``/act``, which runs one observation through
-perception -> relations -> graph (store + GAT feature) -> completion -> policy."""
+"""Serving logic of the planner: the library's episode runner (:mod:`cbfocus.runner`) behind
+``/episodes`` and ``/act``, its state in Redis. The stages run over HTTP on the other services
+(``CBF_PLANNER_MODE=http``) or in this process (``embedded``)."""
 
 from __future__ import annotations
 
-import asyncio
-import time
-import uuid
+import logging
 
 import numpy as np
 
-from cbfocus.graph.scene_graph import Edge, FrameMeta, Node, SceneGraph
-from cbfocus.planner.completion import CompletionChain, CompletionContext, StepBudget, default_detector
+from cbfocus.graph.builder import FocusError
+from cbfocus.perception.segment import SegmentationError
+from cbfocus.planner.completion import CompletionChain, StepBudget, default_detector
 from cbfocus.planner.decompose import DecompositionError, RuleBasedDecomposer
-from services.common.app import Metrics
+from cbfocus.relations.base import GripperState
+from cbfocus.runner import (EpisodeRunner, EpisodeState, Observation, PredictOptions, RunnerError, StepOrderError,
+                            new_episode)
+from services.common.app import InferenceExecutor, Metrics
 from services.common.protocol import ServiceError, check_array
 from services.common.settings import StackSettings
 from services.common.store import RedisStore
-from services.planner.downstream import Downstream
+from services.graph.serving import graph_key
+from services.perception.protocol import tcp_of, to_camera_frames
+from services.planner.downstream import SERVICES, Downstream, HttpStages, PolicyMeta
 from services.planner.protocol import (
-    ActRequest, ActResponse, EpisodeRequest, EpisodeResponse, EpisodeStatus, SubGoalResult,
+    ActRequest, ActResponse, EpisodeRequest, EpisodeResponse, EpisodeStatus, ObservationIn,
 )
-from services.planner.state import EpisodeState, EpisodeStore
+from services.planner.state import EpisodeStore
+
+log = logging.getLogger("cbfocus.services")
 
 
 def make_backends(s: StackSettings):
@@ -38,35 +45,65 @@ def make_backends(s: StackSettings):
     return decomposer, detector
 
 
+def to_observation(obs: ObservationIn, field: str = "observation") -> Observation:
+    frames = to_camera_frames(obs.frames, f"{field}.frames")
+    pose, pos = tcp_of(obs.gripper, f"{field}.gripper")
+    state = check_array(obs.robot_state, f"{field}.robot_state", dtypes=("float",), ndim=1, finite=True)
+    gripper = None if pos is None else GripperState(pos, obs.gripper.width, obs.gripper.closing)
+    goals = {}
+    for k, v in obs.goals.items():
+        if len(v) != 3 or not np.isfinite(v).all():
+            raise ServiceError(422, "a goal is 3 finite numbers", f"{field}.goals.{k}")
+        goals[k] = np.asarray(v, np.float32)
+    return Observation(frames, state.astype(np.float32), gripper, pose, goals)
+
+
 class PlannerServing:
     def __init__(self, settings: StackSettings, metrics: Metrics) -> None:
         self.settings, self.metrics = settings, metrics
         self.redis = RedisStore(settings.redis())
         self.episodes = EpisodeStore(self.redis, settings.episode_ttl_s)
-        if settings.planner_mode == "embedded":
-            from services.planner.embedded import EmbeddedDownstream
-            self.down = EmbeddedDownstream(settings, metrics)
-        else:
-            self.down = Downstream(settings)
         self.decomposer, self.detector = make_backends(settings)
-        self.meta: dict | None = None
+        self.executor = InferenceExecutor(settings.inference_workers, settings.inference_queue)
+        self.meta = PolicyMeta()
+        self.down = Downstream(settings)
+        self.local = None
+        if settings.planner_mode == "embedded":
+            from services.planner.embedded import embedded_stages
+            self.local, _ = embedded_stages(settings, self.detector)
+            self.urls = dict.fromkeys(SERVICES, "embedded")
+        else:
+            self.urls = dict(self.down.urls)
 
-    async def policy_meta(self, rid: str | None = None) -> dict:
-        if self.meta is None:
-            self.meta = await self.down.call("policy", "GET", "/metadata", request_id=rid)
-        return self.meta
+    def runner(self, rid: str | None) -> EpisodeRunner:
+        stages = self.local or HttpStages(self.down, self.detector, self.settings, self.meta, rid)
+        return EpisodeRunner(stages, self.decomposer)
 
-    # ---- episodes -----------------------------------------------------------------------
-    async def create_episode(self, req: EpisodeRequest) -> EpisodeResponse:
+    async def _run(self, fn, *args):
+        """A runner call in a worker thread, its errors as HTTP errors."""
         try:
-            plan = await asyncio.to_thread(self.decomposer.decompose, req.instruction, req.scene_objects)
+            return await self.executor.run(fn, *args)
+        except StepOrderError as exc:
+            raise ServiceError(409, str(exc), exc.field) from None
+        except RunnerError as exc:
+            raise ServiceError(422, str(exc), exc.field) from None
         except DecompositionError as exc:
             raise ServiceError(422, str(exc), "instruction") from None
-        eid = req.episode_id or uuid.uuid4().hex[:12]
-        if await self.episodes.get(eid) is not None:
-            raise ServiceError(409, f"episode {eid!r} exists", "episode_id")
-        await self.episodes.put(EpisodeState(episode_id=eid, instruction=req.instruction, plan=plan))
-        return EpisodeResponse(episode_id=eid, plan=plan)
+        except (FocusError, SegmentationError) as exc:
+            raise ServiceError(422, str(exc), "observation") from None
+
+    # ---- episodes -----------------------------------------------------------------------
+    async def create_episode(self, req: EpisodeRequest, rid: str | None = None) -> EpisodeResponse:
+        if req.episode_id is not None and await self.episodes.get(req.episode_id) is not None:
+            raise ServiceError(409, f"episode {req.episode_id!r} exists", "episode_id")
+        obs = to_observation(req.observation) if req.observation is not None else None
+        plan, scene = await self._run(self.runner(rid).plan, req.instruction, obs, req.scene_objects)
+        st = new_episode(req.instruction, plan, req.episode_id)
+        await self.episodes.put(st)
+        described = None if scene is None else [
+            {"name": n.name, "color": n.color, "centroid": n.centroid.round(4).tolist()} for n in scene.nodes] + [
+            {"edge": [e.src, e.relation.value, e.dst]} for e in scene.edges]
+        return EpisodeResponse(episode_id=st.episode_id, plan=st.plan, scene=described)
 
     async def _state(self, eid: str) -> EpisodeState:
         st = await self.episodes.get(eid)
@@ -76,113 +113,31 @@ class PlannerServing:
 
     async def status(self, eid: str) -> EpisodeStatus:
         st = await self._state(eid)
-        n = len(st.plan.sub_goals)
         return EpisodeStatus(episode_id=eid, instruction=st.instruction, plan=st.plan, sub_goal_index=st.index,
-                             episode_done=st.done, last_step=st.last_step, results=st.results,
-                             score=sum(r.success for r in st.results) / n,
+                             episode_done=st.done, last_step=st.last_step, results=st.results, score=st.score,
                              state_backend="memory" if self.redis.degraded else "redis")
 
     # ---- act ----------------------------------------------------------------------------
-    async def _observe(self, st: EpisodeState, req: ActRequest, rid: str, timings: dict,
-                       extra: list[str] = ()) -> SceneGraph:
-        """The graph of the sub-goal's objects (plus ``extra`` objects, as obstacles)."""
-        sg = st.plan.sub_goals[st.index]
-        obs = req.observation
-        frames = [f.model_dump(exclude_none=True) for f in obs.frames]
-        objects = [o.model_dump(mode="json") for o in sg.objects] + [{"name": n, "role": "obstacle"} for n in extra]
-        with self.metrics.time_stage("perception", timings):
-            seg = await self.down.call("perception", "POST", "/segment", {
-                "frames": frames, "objects": objects, "gripper": obs.gripper.model_dump(exclude_none=True)}, rid)
-        pose = obs.gripper.tcp_pose
-        pos = obs.gripper.position or (np.asarray(pose)[:3, 3].tolist() if pose is not None else None)
-        objects = [{"name": n["name"], "points": n["points"]} for n in seg["nodes"] if n["role"] != "gripper"]
-        with self.metrics.time_stage("relations", timings):
-            rel = await self.down.call("relations", "POST", "/relations", {
-                "objects": objects, "goals": obs.goals,
-                "gripper": None if pos is None else {"position": list(pos), "width": obs.gripper.width,
-                                                     "closing": obs.gripper.closing}}, rid)
-        nodes = [Node(n["name"], n["role"], n["points"], n["mask_area"]) for n in seg["nodes"]]
-        edges = [Edge(e["src"], e["dst"], e["relation"]) for e in rel["edges"]]
-        return SceneGraph(nodes, edges, FrameMeta(st.episode_id, req.step, sg.text), obs.robot_state)
-
-    async def _precondition_holds(self, st: EpisodeState, req: ActRequest, rid: str, timings: dict,
-                                  graph: SceneGraph) -> bool:
-        """Preconditions may name objects outside the focus ("no other cube on it"): look at them too."""
-        pre = st.plan.sub_goals[st.index].precondition
-        extra = sorted(pre.nodes() - set(graph.names))
-        if extra:
-            try:
-                graph = await self._observe(st, req, rid, timings, extra)
-            except ServiceError as exc:
-                if exc.status != 422:  # an object of the precondition is not in the scene: it cannot be on top
-                    raise
-        return pre.holds(graph, None)
-
     async def act(self, req: ActRequest, rid: str) -> ActResponse:
-        t0 = time.perf_counter()
-        timings: dict[str, float] = {}
-        meta = await self.policy_meta(rid)
         st = await self._state(req.episode_id)
-        state = check_array(req.observation.robot_state, "observation.robot_state", dtypes=("float",),
-                            shape=(meta["state_dim"],), finite=True).astype(np.float32)
-        req.observation.robot_state = state
-        if req.step < st.last_step:
-            raise ServiceError(409, f"step {req.step} is before the last step {st.last_step}", "step")
-        A = meta["action_dim"]
-        sub_goal_done, completion = False, None
-        while not st.done:
-            sg = st.plan.sub_goals[st.index]
-            graph = await self._observe(st, req, rid, timings)
-            if st.start_graph is None:
-                st.start_graph, st.start_step, st.history = graph.to_dict(), req.step, []
-                if sg.precondition is not None and not await self._precondition_holds(st, req, rid, timings, graph):
-                    self._finish(st, req.step, False, "skipped: precondition does not hold")
-                    sub_goal_done, completion = True, st.results[-1].reason
-                    continue
-            start = SceneGraph.from_dict(st.start_graph)
-            with self.metrics.time_stage("completion", timings):
-                ctx = CompletionContext(sg, graph, start, req.step - (st.start_step or 0), rgb=req.observation.frames[0].rgb)
-                verdict = await asyncio.to_thread(self.detector.check, ctx)
-            if verdict.done:
-                self._finish(st, req.step, verdict.success, f"{verdict.detector}: {verdict.reason}")
-                sub_goal_done, completion = True, st.results[-1].reason
-                continue
-            break
-        if st.done:
-            st.last_step = req.step
+        obs = to_observation(req.observation)
+        out = await self._run(self.runner(rid).act, st, req.step, obs,
+                              PredictOptions(req.sampler, req.steps, req.seed))
+        key = out.graph_key
+        if self.local is not None and out.graph is not None:   # embedded: store the graph as the graph service would
+            with self.metrics.time_stage("graph_store", out.timings_ms):
+                key = graph_key(st.episode_id, req.step, out.sub_goal or "", out.graph.digest())
+                await self.redis.set(f"cbf:graph:{key}", out.graph.to_msgpack(), self.settings.cache_ttl_s)
+        with self.metrics.time_stage("state", out.timings_ms):
             await self.episodes.put(st)
-            timings["total"] = round((time.perf_counter() - t0) * 1e3, 3)
-            return ActResponse(episode_id=st.episode_id, step=req.step, actions=np.zeros((0, A), np.float32),
-                               sub_goal_index=st.index, sub_goal=None, sub_goal_done=sub_goal_done, episode_done=True,
-                               completion=completion, timing_ms=timings)
-        with self.metrics.time_stage("graph", timings):
-            enc = await self.down.call("graph", "POST", "/encode", {"graph": {
-                "episode_id": st.episode_id, "frame": req.step, "sub_goal": sg.text,
-                "nodes": [{"name": n.name, "role": n.role.value, "points": n.points, "mask_area": n.mask_area}
-                          for n in graph.nodes],
-                "edges": [{"src": e.src, "dst": e.dst, "relation": e.relation.value} for e in graph.edges],
-                "robot_state": state}}, rid)
-        hist = (st.history + [{"feature": enc["feature"], "state": state}])[-meta["n_obs_steps"]:]
-        with self.metrics.time_stage("policy", timings):
-            pred = await self.down.call("policy", "POST", "/predict", {
-                "features": np.stack([h["feature"] for h in hist]).astype(np.float32),
-                "states": np.stack([h["state"] for h in hist]).astype(np.float32),
-                "text": sg.text, "sampler": req.sampler, "steps": req.steps, "seed": req.seed}, rid)
-        if pred.get("checkpoint_id") != meta.get("checkpoint_id"):
-            self.meta = None  # the policy service was restarted with other weights: re-read its dims next time
-        st.history = hist[-(meta["n_obs_steps"] - 1):] if meta["n_obs_steps"] > 1 else []
-        st.last_step = req.step
-        with self.metrics.time_stage("state", timings):
-            await self.episodes.put(st)
-        timings["total"] = round((time.perf_counter() - t0) * 1e3, 3)
-        return ActResponse(episode_id=st.episode_id, step=req.step, actions=pred["executable"], sub_goal_index=st.index,
-                           sub_goal=sg.text, sub_goal_done=sub_goal_done, episode_done=False, graph_key=enc["key"],
-                           completion=completion, timing_ms=timings)
+        for stage, ms in out.timings_ms.items():
+            if stage not in ("total", "state", "graph_store"):
+                self.metrics.stage.labels(stage).observe(ms / 1e3)
+        return ActResponse(episode_id=st.episode_id, step=req.step, actions=out.actions, sub_goal_index=out.sub_goal_index,
+                           sub_goal=out.sub_goal, sub_goal_done=out.sub_goal_done, episode_done=out.episode_done,
+                           graph_key=key, completion=out.completion, history_steps=out.history_steps,
+                           timing_ms=out.timings_ms)
 
-    def _finish(self, st: EpisodeState, step: int, success: bool, reason: str) -> None:
-        sg = st.plan.sub_goals[st.index]
-        st.results.append(SubGoalResult(index=st.index, text=sg.text, success=success, reason=reason,
-                                        start_step=st.start_step if st.start_step is not None else step, end_step=step))
-        st.index += 1
-        st.start_graph, st.start_step, st.history = None, None, []
-        st.done = st.index >= len(st.plan.sub_goals)
+    async def close(self) -> None:
+        self.down.close()
+        await self.redis.close()

@@ -1,31 +1,13 @@
 """Episode state in Redis (so planner replicas are interchangeable), with a process-memory
-fallback while Redis is down. Every write bumps a version; a read takes the newer copy."""
+fallback while Redis is down. Every write bumps a version; a read takes the newer copy. The
+state itself is the library's :class:`~cbfocus.runner.EpisodeState` (plan, sub-goal, history,
+the node memory of hidden objects), so a planner restart loses nothing."""
 
 from __future__ import annotations
 
-from typing import Any
-
-from pydantic import BaseModel, ConfigDict, Field
-
 from cbfocus import wire
-from cbfocus.planner.plan import Plan
+from cbfocus.runner import EpisodeState
 from services.common.store import RedisStore
-from services.planner.protocol import SubGoalResult
-
-
-class EpisodeState(BaseModel):
-    model_config = ConfigDict(arbitrary_types_allowed=True)
-    episode_id: str
-    instruction: str
-    plan: Plan
-    index: int = 0
-    start_step: int | None = None
-    start_graph: dict[str, Any] | None = None   # SceneGraph.to_dict() at the sub-goal's start
-    history: list[dict[str, Any]] = Field(default_factory=list)  # [{"feature", "state"}], oldest first
-    last_step: int = -1
-    done: bool = False
-    results: list[SubGoalResult] = Field(default_factory=list)
-    version: int = 0
 
 
 class EpisodeStore:
@@ -57,3 +39,6 @@ class EpisodeStore:
                 del self.memory[k]
         ok = await self.redis.set(self._key(st.episode_id), raw, self.ttl)
         return "redis" if ok else "memory"
+
+
+__all__ = ["EpisodeState", "EpisodeStore"]

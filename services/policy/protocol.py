@@ -45,4 +45,5 @@ class Metadata(_M):
     n_action_steps: int
     max_nodes: int
     points_per_node: int
+    obs_stride: int
     text_encoder: str

@@ -22,7 +22,7 @@ class PolicyServing:
                         steps=c.diffusion.num_inference_steps, prediction_type=c.diffusion.prediction_type,
                         state_dim=c.state_dim, action_dim=c.action_dim,
                         graph_feature_dim=c.gat.out_dim, horizon=c.horizon, n_obs_steps=c.n_obs_steps,
-                        n_action_steps=c.n_action_steps, max_nodes=c.gat.max_nodes, points_per_node=c.points_per_node,
+                        n_action_steps=c.n_action_steps, obs_stride=c.obs_stride, max_nodes=c.gat.max_nodes, points_per_node=c.points_per_node,
                         text_encoder=c.text.encoder)
 
     def predict(self, req: PredictRequest) -> PredictResponse:

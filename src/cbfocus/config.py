@@ -123,9 +123,7 @@ class PolicyConfig(_Cfg):
         return self
 
     def history_offsets(self) -> tuple[int, ...]:
-        """Step offsets of the observation history, oldest first, the current frame last
-        (``(-obs_stride, 0)`` for two frames). Training and serving both read them here."""
-        return tuple(-(self.n_obs_steps - 1 - k) * self.obs_stride for k in range(self.n_obs_steps))
+        return history_offsets(self.n_obs_steps, self.obs_stride)
 
     @property
     def node_dim(self) -> int:
@@ -138,6 +136,13 @@ class PolicyConfig(_Cfg):
     @property
     def global_cond_dim(self) -> int:
         return self.obs_feature_dim * self.n_obs_steps
+
+
+def history_offsets(n_obs_steps: int, obs_stride: int) -> tuple[int, ...]:
+    """Step offsets of the observation history, oldest first, the current frame last
+    (``(-obs_stride, 0)`` for two frames). The training sampler and the episode runner both
+    take them from here."""
+    return tuple(-(n_obs_steps - 1 - k) * obs_stride for k in range(n_obs_steps))
 
 
 class TrainConfig(_Cfg):

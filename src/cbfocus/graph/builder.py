@@ -222,13 +222,11 @@ class GraphBuilder:
         return BuildResult(graph, p.masks, res.backend, res.fallback_reason)
 
 
-def describe(builder: GraphBuilder, frames: list[CameraFrame], names: list[str] | None = None, *,
-             gripper: GripperState | None = None, tcp_pose: np.ndarray | None = None,
-             robot_state: np.ndarray | None = None) -> SceneGraph:
-    """An unfocused scene graph of the whole observation, for planning: every object (``names``,
-    or those the segmenter finds in the frames: :meth:`OracleSegmenter.discover`), each with the
-    colour it is seen in, and the geometric relations among them (the gripper included). Objects
-    no camera sees are left out."""
+def perceive_scene(builder: GraphBuilder, frames: list[CameraFrame], names: list[str] | None = None, *,
+                   tcp_pose: np.ndarray | None = None, gripper_width: float = 0.08) -> Perception:
+    """The nodes (and masks) of every object of the observation (``names``, or those the segmenter finds in
+    the frames: :meth:`OracleSegmenter.discover`), each with the colour it is seen in; the
+    gripper first. Objects no camera sees are left out."""
     if names is None:
         discover = getattr(builder.segmenter, "discover", None)
         if discover is None:
@@ -237,15 +235,24 @@ def describe(builder: GraphBuilder, frames: list[CameraFrame], names: list[str] 
         names = []
         for f in frames:
             names += [n for n in discover(f.extras) if n not in names and n != GRIPPER]
-    width = gripper.width if gripper is not None else 0.08
-    p = builder.perceive(frames, [FocusObject(n) for n in names], tcp_pose=tcp_pose, gripper_width=width,
+    p = builder.perceive(frames, [FocusObject(n) for n in names], tcp_pose=tcp_pose, gripper_width=gripper_width,
                          missing="omit")
     for node in p.nodes:
         px = [f.rgb[m[node.name]] for f, m in zip(frames, p.masks) if f.rgb is not None and node.name in m]
         if px and node.role != Role.GRIPPER:
             node.color = color_name(np.concatenate(px)[:, :3])
-    res = infer_edges(builder.relations, p.nodes, gripper if builder.include_gripper else None, None, frames[0].rgb)
-    return SceneGraph(nodes=p.nodes, edges=res.edges, robot_state=robot_state)
+    return p
+
+
+def describe(builder: GraphBuilder, frames: list[CameraFrame], names: list[str] | None = None, *,
+             gripper: GripperState | None = None, tcp_pose: np.ndarray | None = None,
+             robot_state: np.ndarray | None = None) -> SceneGraph:
+    """An unfocused scene graph of the whole observation, for planning: :func:`perceive_scene`'s
+    nodes and the relations among them (the gripper included)."""
+    nodes = perceive_scene(builder, frames, names, tcp_pose=tcp_pose,
+                           gripper_width=gripper.width if gripper is not None else 0.08).nodes
+    res = infer_edges(builder.relations, nodes, gripper if builder.include_gripper else None, None, frames[0].rgb)
+    return SceneGraph(nodes=nodes, edges=res.edges, robot_state=robot_state)
 
 
 def infer_edges(backend: RelationBackend, nodes: list[Node], gripper: GripperState | None = None,
@@ -261,4 +268,4 @@ def infer_edges(backend: RelationBackend, nodes: list[Node], gripper: GripperSta
 
 
 __all__ = ["BuildResult", "CameraFrame", "FocusError", "FocusObject", "GraphBuilder", "GRIPPER", "NodeMemory", "Perception",
-           "SegmentationError", "describe", "infer_edges"]
+           "SegmentationError", "describe", "infer_edges", "perceive_scene"]

@@ -1,0 +1,237 @@
+"""The composition loop of the paper, as a library object: plan an episode from the scene, then
+for every observation focus on the current sub-goal, check its precondition and completion,
+advance through the plan, and predict an action chunk.
+
+:class:`EpisodeRunner` is stateless between calls: everything an episode needs lives in its
+:class:`EpisodeState` (plain data, msgpack-able), so a service can keep it in Redis and any
+replica can take the next request. The stages behind it (:mod:`cbfocus.runner.stages`) run in
+this process or over HTTP.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from cbfocus.graph.builder import FocusError, FocusObject, NodeMemory, SegmentationError
+from cbfocus.graph.scene_graph import FrameMeta, SceneGraph
+from cbfocus.planner.completion import CompletionContext
+from cbfocus.planner.decompose import Decomposer
+from cbfocus.planner.plan import Plan, SubGoal
+from cbfocus.runner.stages import Observation, PolicyInfo, PredictOptions, Stages
+
+
+class RunnerError(ValueError):
+    """A request the runner refuses; ``field`` names the offending input."""
+
+    def __init__(self, message: str, field: str | None = None) -> None:
+        super().__init__(message)
+        self.field = field
+
+
+class StepOrderError(RunnerError):
+    """A step before the episode's last one."""
+
+
+class SubGoalResult(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    index: int
+    text: str
+    skill: str = ""
+    success: bool
+    reason: str
+    start_step: int
+    end_step: int
+
+
+class EpisodeState(BaseModel):
+    """One episode: its plan and where it stands. The history holds ``{"step", "feature",
+    "state"}`` of the current sub-goal's frames; ``memory`` is the :class:`NodeMemory` of the
+    objects seen so far (points of objects the camera loses, e.g. under the hand)."""
+
+    model_config = ConfigDict(arbitrary_types_allowed=True)
+    episode_id: str
+    instruction: str
+    plan: Plan
+    index: int = 0
+    start_step: int | None = None
+    start_graph: dict[str, Any] | None = None    # SceneGraph.to_dict() at the sub-goal's start
+    history: list[dict[str, Any]] = Field(default_factory=list)
+    memory: dict[str, Any] | None = None
+    last_step: int = -1
+    done: bool = False
+    results: list[SubGoalResult] = Field(default_factory=list)
+    version: int = 0
+
+    @property
+    def sub_goal(self) -> SubGoal | None:
+        return None if self.done else self.plan.sub_goals[self.index]
+
+    @property
+    def score(self) -> float:
+        return sum(r.success for r in self.results) / len(self.plan.sub_goals)
+
+
+@dataclass
+class ActOutcome:
+    actions: np.ndarray                   # (n_action_steps, action_dim); (0, action_dim) once done
+    sub_goal_index: int
+    sub_goal: str | None
+    sub_goal_done: bool                   # a sub-goal ended at this step
+    episode_done: bool
+    completion: str | None = None         # why the last sub-goal that ended did
+    graph: SceneGraph | None = None       # the focused graph the chunk was predicted from
+    graph_key: str | None = None
+    history_steps: list[int] = field(default_factory=list)   # the steps of the frames the policy saw
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class EpisodeRunner:
+    """Runs composed episodes over a set of :class:`~cbfocus.runner.stages.Stages`."""
+
+    def __init__(self, stages: Stages, decomposer: Decomposer) -> None:
+        self.stages, self.decomposer = stages, decomposer
+
+    @contextmanager
+    def _timed(self, stage: str, timings: dict[str, float]):
+        t = time.perf_counter()
+        try:
+            yield
+        finally:  # a stage may run more than once per step (sub-goal changes)
+            timings[stage] = round(timings.get(stage, 0.0) + (time.perf_counter() - t) * 1e3, 3)
+
+    # ---- planning --------------------------------------------------------------------------
+    def describe(self, obs: Observation, timings: dict[str, float] | None = None) -> SceneGraph:
+        """The unfocused scene graph of a whole observation that plans are made from."""
+        timings = {} if timings is None else timings
+        with self._timed("perception", timings):
+            nodes = self.stages.perceive(obs, None)
+        with self._timed("relations", timings):
+            edges = self.stages.relate(nodes, obs)
+        return SceneGraph(nodes, edges, robot_state=obs.robot_state)
+
+    def plan(self, instruction: str, observation: Observation | None = None,
+             scene_objects: list[str] | None = None) -> tuple[Plan, SceneGraph | None]:
+        """The plan, made from the scene of ``observation`` when given (every object, its
+        colour and the geometric relations: :meth:`describe`), else from the object names only;
+        and the scene graph it was made from."""
+        scene = self.describe(observation) if observation is not None else None
+        return self.decomposer.decompose(instruction, scene if scene is not None else scene_objects), scene
+
+    def start(self, instruction: str, observation: Observation | None = None, scene_objects: list[str] | None = None,
+              episode_id: str | None = None) -> EpisodeState:
+        """A new episode, planned by :meth:`plan`."""
+        plan, _ = self.plan(instruction, observation, scene_objects)
+        return new_episode(instruction, plan, episode_id)
+
+    # ---- one step ----------------------------------------------------------------------------
+    def observe(self, st: EpisodeState, step: int, obs: Observation, objects: list[FocusObject],
+                memory: NodeMemory, timings: dict[str, float]) -> SceneGraph:
+        """The focused graph of ``objects``; hidden objects carried by the episode's memory."""
+        with self._timed("perception", timings):
+            nodes = memory.fill(self.stages.perceive(obs, objects), obs.tcp_pose)
+        with self._timed("relations", timings):
+            edges = self.stages.relate(nodes, obs)
+        sg = st.sub_goal
+        graph = SceneGraph(nodes, edges, FrameMeta(st.episode_id, step, sg.text if sg else ""), obs.robot_state)
+        memory.remember(graph, obs.tcp_pose)
+        return graph
+
+    def _precondition_holds(self, st, step, obs, graph, memory, timings) -> bool:
+        """Preconditions may name objects outside the focus ("no other cube on it"): look at
+        them too; one the segmenter does not know or no camera sees is not in the scene, so it
+        cannot be on top."""
+        pre = st.sub_goal.precondition
+        extra = sorted(pre.nodes() - set(graph.names))
+        if extra:
+            objects = [FocusObject(o.name, o.role) for o in st.sub_goal.objects]
+            try:
+                graph = self.observe(st, step, obs, objects + [FocusObject(n, "obstacle") for n in extra], memory, timings)
+            except (FocusError, SegmentationError):
+                pass
+        return pre.holds(graph, None)
+
+    def act(self, st: EpisodeState, step: int, obs: Observation, options: PredictOptions | None = None) -> ActOutcome:
+        """One observation at control step ``step``: advances ``st`` in place and returns the
+        action chunk of the current sub-goal (none once the plan is done)."""
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        info = self.stages.info()
+        state = np.asarray(obs.robot_state, np.float32).reshape(-1)
+        if state.shape != (info.state_dim,) or not np.isfinite(state).all():
+            raise RunnerError(f"robot_state must be {info.state_dim} finite numbers, got shape {state.shape}",
+                              "observation.robot_state")
+        obs.robot_state = state
+        if step < st.last_step:
+            raise StepOrderError(f"step {step} is before the last step {st.last_step}", "step")
+        memory = NodeMemory.from_dict(st.memory)
+        sub_goal_done, completion, graph = False, None, None
+        while not st.done:
+            sg = st.sub_goal
+            graph = self.observe(st, step, obs, [FocusObject(o.name, o.role) for o in sg.objects], memory, timings)
+            if st.start_graph is None:
+                st.start_graph, st.start_step, st.history = graph.to_dict(), step, []
+                if sg.precondition is not None and not self._precondition_holds(st, step, obs, graph, memory, timings):
+                    completion = self._finish(st, step, False, "skipped: precondition does not hold")
+                    sub_goal_done = True
+                    continue
+            with self._timed("completion", timings):
+                ctx = CompletionContext(sg, graph, SceneGraph.from_dict(st.start_graph), step - st.start_step,
+                                        rgb=obs.rgb)
+                verdict = self.stages.complete(ctx)
+            if verdict.done:
+                completion = self._finish(st, step, verdict.success, f"{verdict.detector}: {verdict.reason}")
+                sub_goal_done = True
+                continue
+            break
+        st.memory = memory.to_dict()
+        st.last_step = step
+        if st.done:
+            timings["total"] = round((time.perf_counter() - t0) * 1e3, 3)
+            return ActOutcome(np.zeros((0, info.action_dim), np.float32), st.index, None, sub_goal_done, True,
+                              completion, timings_ms=timings)
+        with self._timed("graph", timings):
+            enc = self.stages.encode(graph)
+        st.history.append({"step": step, "feature": np.asarray(enc.feature, np.float32), "state": state})
+        window = history_window(st.history, step, info)
+        with self._timed("policy", timings):
+            actions = self.stages.predict(np.stack([h["feature"] for h in window]),
+                                          np.stack([h["state"] for h in window]), sg.text, options or PredictOptions())
+        oldest = step + min(info.history_offsets())
+        keep = [h for h in st.history if h["step"] >= oldest]
+        older = [h for h in st.history if h["step"] < oldest]
+        st.history = older[-1:] + keep   # the frame at the window's edge may still be needed next time
+        timings["total"] = round((time.perf_counter() - t0) * 1e3, 3)
+        return ActOutcome(np.asarray(actions, np.float32), st.index, sg.text, sub_goal_done, False, completion, graph,
+                          enc.key, [int(h["step"]) for h in window], timings)
+
+    @staticmethod
+    def _finish(st: EpisodeState, step: int, success: bool, reason: str) -> str:
+        sg = st.plan.sub_goals[st.index]
+        st.results.append(SubGoalResult(index=st.index, text=sg.text, skill=sg.skill, success=success, reason=reason,
+                                        start_step=st.start_step if st.start_step is not None else step, end_step=step))
+        st.index += 1
+        st.start_graph, st.start_step, st.history = None, None, []
+        st.done = st.index >= len(st.plan.sub_goals)
+        return reason
+
+
+def new_episode(instruction: str, plan: Plan, episode_id: str | None = None) -> EpisodeState:
+    return EpisodeState(episode_id=episode_id or uuid.uuid4().hex[:12], instruction=instruction, plan=plan)
+
+
+def history_window(history: list[dict[str, Any]], step: int, info: PolicyInfo) -> list[dict[str, Any]]:
+    """The frames the policy sees at ``step``: for each history offset the latest frame at or
+    before ``step + offset``, the sub-goal's first frame when there is none (the training
+    sampler pads at an episode's start the same way)."""
+    out = []
+    for off in info.history_offsets():
+        before = [h for h in history if h["step"] <= step + off]
+        out.append(before[-1] if before else history[0])
+    return out
