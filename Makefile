@@ -32,6 +32,7 @@ bench: venv sim-setup
 	$(PY) bench/act_latency.py
 	$(PY) bench/experts.py
 	$(PY) bench/synthetic_steps.py
+	$(PY) bench/composition_expert.py
 
 ## the denoiser study: expert demonstrations of the CubeOutAndIn family -> graphs -> candidates (about 1 h on 2 cores)
 DATA ?= data

@@ -48,7 +48,7 @@ from cbfocus.policy.backends import OnnxBackend, TorchBackend, export_onnx
 from cbfocus.policy.checkpoint import build_net, load_checkpoint
 from cbfocus.policy.diffusion import training_scheduler
 from cbfocus.policy.policy import FocusPolicy
-from cbfocus.training.dataset import EpisodeStore, sequence_indices
+from cbfocus.training.dataset import EpisodeStore, SequenceSampler
 from cbfocus.training.evaluate import chunk_error
 from cbfocus.training.trainer import Trainer, denoising_loss
 
@@ -96,7 +96,7 @@ def train_denoiser(net: FocusPolicyNet, feats: np.ndarray, data: dict, ends: np.
                    steps: int, tc: TrainConfig, desc: str) -> FocusPolicyNet:
     """Train ``net.unet`` from scratch on frozen features; EMA weights copied in at the end."""
     cfg = net.cfg
-    indices = sequence_indices(ends, cfg.horizon, cfg.n_obs_steps - 1, cfg.n_action_steps - 1)
+    seqs = SequenceSampler.for_policy({}, ends, cfg)   # the training windows and history spacing (indices only)
     state_n = torch.from_numpy(normalizer.state.normalize(data["state"]))
     action_n = torch.from_numpy(normalizer.action.normalize(data["action"]))
     feats_t, text_id = torch.from_numpy(feats), torch.from_numpy(data["text_id"].astype(np.int64))
@@ -109,8 +109,8 @@ def train_denoiser(net: FocusPolicyNet, feats: np.ndarray, data: dict, ends: np.
     for step in tqdm(range(steps), desc=desc, dynamic_ncols=True):
         rng = np.random.default_rng([tc.seed, step])  # the same batches for every candidate
         gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
-        idx = torch.from_numpy(indices[rng.integers(0, len(indices), size=tc.batch_size)])
-        obs = idx[:, : cfg.n_obs_steps]
+        rows = rng.integers(0, len(seqs), size=tc.batch_size)
+        idx, obs = torch.from_numpy(seqs.indices[rows]), torch.from_numpy(seqs.obs_indices[rows])
         with torch.no_grad():
             cond = net.global_cond(feats_t[obs], state_n[obs], text_table[text_id[idx[:, 0]]])
         loss = denoising_loss(net.unet, cond, action_n[idx], noise_sched, gen)

@@ -56,6 +56,13 @@ def _result(r: httpx.Response) -> Any:
     return wire.loads_json(r.content)
 
 
+def _episode_body(instruction: str, episode_id: str | None, scene_objects: list[str] | None,
+                  observation: dict | None) -> bytes:
+    body = {"instruction": instruction, "episode_id": episode_id, "scene_objects": scene_objects,
+            "observation": observation}
+    return wire.packb({k: v for k, v in body.items() if v is not None})
+
+
 def _act_body(episode_id: str, step: int, observation: dict, **kw: Any) -> bytes:
     return wire.packb({"episode_id": episode_id, "step": step, "observation": observation,
                        **{k: v for k, v in kw.items() if v is not None}})
@@ -65,9 +72,10 @@ class FocusClient:
     def __init__(self, base_url: str = "http://127.0.0.1:8000", token: str | None = None, timeout: float = 30.0) -> None:
         self.http = httpx.Client(base_url=base_url, headers=_headers(token), timeout=timeout)
 
-    def new_episode(self, instruction: str, episode_id: str | None = None, scene_objects: list[str] | None = None) -> dict:
-        body = {"instruction": instruction, "episode_id": episode_id, "scene_objects": scene_objects}
-        return _result(self.http.post("/episodes", content=wire.packb({k: v for k, v in body.items() if v is not None}),
+    def new_episode(self, instruction: str, episode_id: str | None = None, scene_objects: list[str] | None = None,
+                    observation: dict | None = None) -> dict:
+        """A planner episode; with ``observation`` (as for :meth:`act`) its plan is made from that scene."""
+        return _result(self.http.post("/episodes", content=_episode_body(instruction, episode_id, scene_objects, observation),
                                       headers={"Content-Type": MSGPACK}))
 
     def act(self, episode_id: str, step: int, observation: dict, sampler: str | None = None,
@@ -94,9 +102,8 @@ class AsyncFocusClient:
         self.http = httpx.AsyncClient(base_url=base_url, headers=_headers(token), timeout=timeout)
 
     async def new_episode(self, instruction: str, episode_id: str | None = None,
-                          scene_objects: list[str] | None = None) -> dict:
-        body = {"instruction": instruction, "episode_id": episode_id, "scene_objects": scene_objects}
-        r = await self.http.post("/episodes", content=wire.packb({k: v for k, v in body.items() if v is not None}),
+                          scene_objects: list[str] | None = None, observation: dict | None = None) -> dict:
+        r = await self.http.post("/episodes", content=_episode_body(instruction, episode_id, scene_objects, observation),
                                  headers={"Content-Type": MSGPACK})
         return _result(r)
 

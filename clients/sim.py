@@ -3,12 +3,13 @@
     python -m clients.sim --url http://127.0.0.1:8000 --env CBF-CubeOutAndIn-v1 --seeds 0 1 2 [--video out/]
 
 Per episode: reset the scene with the seed, start a planner episode with the scene's
-instruction and object names, then each control step take one action from the action-chunk
-broker (a new ``/act`` request, with the camera's RGB-D + segmentation, intrinsics,
-extrinsics, joint state and gripper state, only when the chunk is used up), step the
-simulator, and stop when the planner says the episode is done or the scene's step limit or
-sub-skill budget ends it. Prints one JSON line per episode: the scene's score (fraction of
-sub-skills done), each sub-skill predicate, the planner's sub-goal results, steps and requests.
+instruction and its first observation (the planner plans from that scene), then request a
+chunk (``/act`` with the camera's RGB-D + segmentation, intrinsics, extrinsics, joint state and
+gripper state; the camera renders only then) and execute all of its actions, until the planner
+says the episode is done or the scene's step limit or sub-skill budget ends it
+(:func:`cbfocus.sim.episodes.drive`). Prints one JSON line per episode: the scene's score
+(fraction of sub-skills done), each sub-skill predicate, the plan beside the scene's own, the
+planner's sub-goal results and their agreement with the env, steps and requests.
 
 It needs the ``sim`` extra (ManiSkill, hence torch, in this process only); the planner and the
 other services may run anywhere.
@@ -24,7 +25,6 @@ from typing import Any
 
 import numpy as np
 
-from clients.broker import ActionChunkBroker
 from clients.client import FocusClient, FocusClientError
 
 
@@ -42,64 +42,37 @@ def observation(env, obs: dict) -> dict:
 
 
 def run_episode(client: FocusClient, env_id: str, seed: int, max_steps: int | None = None,
-                video: str | Path | None = None, env_kwargs: dict | None = None, **act_kwargs: Any) -> dict:
-    """One episode of ``env_id`` driven by the stack behind ``client``; returns its record."""
-    import gymnasium as gym
+                video: str | Path | None = None, env_kwargs: dict | None = None, expert: bool = False,
+                **act_kwargs: Any) -> dict:
+    """One episode of ``env_id`` driven by the stack behind ``client``; returns its record.
+    ``expert``: execute the scripted expert's recorded actions, chunk by chunk, in place of the
+    returned chunks (a stand-in for a trained policy: the planning, focus and completion are the
+    stack's)."""
+    from cbfocus.sim.episodes import Chunk, agreement, drive, expert_actions, make_env
 
-    import cbfocus.sim.tasks  # noqa: F401  (registers the scenes)
+    env = make_env(env_id, env_kwargs, render=bool(video))
+    recorded = expert_actions(env_id, seed, env_kwargs)[0] if expert else None
+    ep: dict = {}
 
-    kw = dict(env_kwargs or {})
-    kw["obs_mode"] = "rgb+depth+segmentation"
-    if video:
-        kw["render_mode"] = "rgb_array"
-    env = gym.make(env_id, **kw)
-    frames: list[np.ndarray] = []
+    def start(obs):
+        ep.update(client.new_episode(env.unwrapped.instruction, observation=observation(env, obs)))
+        return ep["plan"]
+
+    def act(step, obs):
+        r = client.act(ep["episode_id"], step, observation(env, obs), **act_kwargs)
+        actions = r.actions
+        if recorded is not None and len(actions):
+            actions = recorded[np.minimum(np.arange(step, step + len(actions)), len(recorded) - 1)]
+        return Chunk(actions, r.sub_goal)
+
     try:
-        obs, _ = env.reset(seed=seed)
-        u = env.unwrapped
-        ep = client.new_episode(u.instruction, scene_objects=list(u.objects))
-        eid = ep["episode_id"]
-        broker = ActionChunkBroker(client, eid, **act_kwargs)
-        limit = max_steps or env.spec.max_episode_steps or 1000
-        steps, ended = 0, "planner done"
-        for step in range(limit):
-            a = broker.action(step, lambda: observation(env, obs))
-            if a is None:
-                break
-            obs, _, terminated, truncated, info = env.step(np.asarray(a, np.float32))
-            steps += 1
-            if video:
-                frames.append(_frame(env.render()))
-            if bool(terminated) or bool(truncated):
-                ended = "sub-skill budget" if bool(info.get("fail", [False])[0]) else \
-                    ("all sub-skills done" if bool(info["success"][0]) else "scene step limit")
-                break
-        else:
-            ended = "max steps"
-        ev = u.evaluate()
-        record = {"env_id": env_id, "seed": seed, "episode_id": eid, "instruction": u.instruction,
-                  "score": float(ev["score"][0]), "success": bool(ev["success"][0]),
-                  "sub_skills": {s: bool(ev[s][0]) for s in u.episode_skills()}, "steps": steps,
-                  "requests": broker.requests, "ended": ended,
-                  "plan": [g["skill"] for g in ep["plan"]["sub_goals"]],
-                  "planner": client.episode(eid).get("results", [])}
+        record = drive(env, seed, start, act, max_steps, video)
     finally:
         env.close()
-    if video and frames:
-        import imageio.v2 as imageio
-
-        path = Path(video) / f"{env_id}.seed{seed}.mp4"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with imageio.get_writer(path, fps=20, quality=6, macro_block_size=16) as w:
-            for f in frames:
-                w.append_data(f)
-        record["video"] = str(path)
+    record["episode_id"] = ep.get("episode_id")
+    record["planner"] = client.episode(ep["episode_id"]).get("results", []) if ep else []
+    record["agreement"] = agreement(record, record["planner"])
     return record
-
-
-def _frame(img) -> np.ndarray:
-    a = np.asarray(img.cpu().numpy() if hasattr(img, "cpu") else img)
-    return (a[0] if a.ndim == 4 else a)[..., :3].astype(np.uint8)
 
 
 def main(argv=None) -> int:
@@ -111,13 +84,15 @@ def main(argv=None) -> int:
     ap.add_argument("--max-steps", type=int, default=None)
     ap.add_argument("--plain", action="store_true", help="no distractors or other scene variation")
     ap.add_argument("--video", default=None, help="folder for one mp4 per episode")
+    ap.add_argument("--expert", action="store_true",
+                    help="execute the scripted expert's actions in place of the policy's (checks planning and completion)")
     args = ap.parse_args(argv)
     scores = []
     with FocusClient(args.url, args.token, timeout=120) as c:
         for seed in args.seeds:
             try:
                 rec = run_episode(c, args.env, seed, args.max_steps, args.video,
-                                  {"variation": {}} if args.plain else None)
+                                  {"variation": {}} if args.plain else None, expert=args.expert)
             except FocusClientError as exc:
                 print(f"error: {exc}", file=sys.stderr)
                 return 1

@@ -29,11 +29,13 @@ def test_observation_is_what_act_takes():
 def test_episode_over_http(stack, tmp_path, capsys):
     with FocusClient(stack.s.url("planner"), timeout=120) as c:
         rec = run_episode(c, "CBF-CubeOutAndIn-v1", seed=1, max_steps=20, video=tmp_path, env_kwargs={"variation": {}})
-    assert rec["plan"] == ["take_out_of_bin", "put_into_bin"]           # the scene's instruction, decomposed
-    assert rec["steps"] == 20 and rec["requests"] == 3 and rec["ended"] == "max steps"
+    assert rec["plan"] == rec["expected_plan"] == [["take_out_of_bin", ["red cube", "bin"]],
+                                                   ["put_into_bin", ["blue cube", "bin"]]]   # planned from the scene
+    # chunks at steps 0, 8, 16, then one last look at the final state
+    assert rec["steps"] == 20 and rec["requests"] == 4 and rec["ended"] == "step limit"
     assert rec["sub_skills"] == {"take_out_of_bin": False, "put_into_bin": False} and rec["score"] == 0.0
     assert rec["video"].endswith(".mp4") and (tmp_path / "CBF-CubeOutAndIn-v1.seed1.mp4").stat().st_size > 1000
     assert sim_main(["--url", stack.s.url("planner"), "--env", "CBF-PutIntoBin-v1", "--seeds", "0",
                      "--max-steps", "8"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
-    assert json.loads(lines[0])["requests"] == 1 and lines[-1].startswith("mean_score: ")
+    assert json.loads(lines[0])["requests"] == 2 and lines[-1].startswith("mean_score: ")

@@ -77,7 +77,8 @@ SKILLS: dict[str, AtomicSkill] = {s.name: s for s in [
        lambda obj, top: AllOf(of=[RegionPredicate(node=obj, center=TABLE_CENTER, radius=0.05), rel(top, "on", obj)])),
     _s("lift_cube_to_center", "stacking", "lift the {obj} over the {obstacle} and move it to the center",
        [("obj", Role.OBJECT), ("obstacle", Role.OBSTACLE)],
-       lambda obj, obstacle: AllOf(of=[RegionPredicate(node=obj, center=TABLE_CENTER, radius=0.05), _released(obj)])),
+       lambda obj, obstacle: AllOf(of=[RegionPredicate(node=obj, center=TABLE_CENTER, radius=0.05), _released(obj),
+                                       StillPredicate(node=obstacle, tolerance=STILL)])),   # the env's "avoiding"
     _s("stack_cube", "stacking", "stack the {obj} on the {target}",
        [("obj", Role.OBJECT), ("target", Role.TARGET)],
        lambda obj, target: AllOf(of=[rel(obj, "on", target), _released(obj)])),

@@ -10,7 +10,9 @@ z up. Thresholds (metres) are fields of :class:`GeometricThresholds`:
   bottom is no lower than ``contact_tol`` below b's bottom, a's centroid is below b's top,
   and b's footprint is larger than a's.
 * ``on(a, b)``: a's centroid is over b's footprint grown by ``on_margin`` and a's bottom
-  is within ``contact_tol`` of b's top (not inside).
+  is within ``contact_tol`` plus ``contact_rel_tol`` of a's visible height of b's top (not
+  inside). The relative part is for round objects seen from above: a camera does not see the
+  lower part of a resting sphere, so its lowest visible point lies above the surface.
 * ``above(a, b)``: a's centroid is over b's footprint grown by ``on_margin`` and a's bottom
   is more than ``contact_tol`` above b's top.
 * ``next_to(a, b)`` (both directions): the horizontal gap between the AABBs is below
@@ -40,6 +42,7 @@ class GeometricThresholds:
     inside_margin: float = 0.005
     on_margin: float = 0.005
     contact_tol: float = 0.012
+    contact_rel_tol: float = 0.25
     next_to_gap: float = 0.05
     block_clearance: float = 0.01
     reach_blocking: bool = False
@@ -87,9 +90,10 @@ class GeometricRelations:
                 and a.c[2] < b.hi[2] and b.area > a.area):
             return Relation.INSIDE
         if b.over(a.c[:2], th.on_margin):
-            if abs(a.lo[2] - b.hi[2]) <= th.contact_tol:
+            tol = th.contact_tol + th.contact_rel_tol * float(a.hi[2] - a.lo[2])
+            if abs(a.lo[2] - b.hi[2]) <= tol:
                 return Relation.ON
-            if a.lo[2] > b.hi[2] + th.contact_tol:
+            if a.lo[2] > b.hi[2] + tol:
                 return Relation.ABOVE
         return None
 

@@ -44,7 +44,7 @@ def step_physics(env, action) -> tuple[dict, bool]:
     """One control step without rendering any camera: ``(info, terminated)``. ManiSkill's own
     ``step`` renders every sensor on every step; a chunked policy looks only at the first."""
     u = env.unwrapped
-    u._step_action(np.asarray(action, np.float32))
+    u._step_action(None if action is None else np.asarray(action, np.float32))
     u._elapsed_steps += 1
     info = u.get_info()
     return info, bool(info["success"][0]) or bool(info["fail"][0])
@@ -100,7 +100,7 @@ class Chunk:
 
 def drive(env, seed: int, start: Callable[[dict], dict], act: Callable[[int, dict], Chunk],
           max_steps: int | None = None, video: str | Path | None = None, video_name: str | None = None,
-          grace_steps: int = 48) -> dict:
+          grace_steps: int = 48, settle_steps: int = 10) -> dict:
     """Reset ``env`` with ``seed``; ``start(obs)`` begins the episode (returns its plan as
     ``{"sub_goals": [{"skill", "objects": [{"name"}]}]}``), then ``act(step, obs)`` gives each
     chunk, whose every action is executed before the next request. Ends when the source says
@@ -109,7 +109,9 @@ def drive(env, seed: int, start: Callable[[dict], dict], act: Callable[[int, dic
     The score is the env's: its predicates when every sub-skill first holds, else at the end.
     Once they all hold, the source gets up to ``grace_steps`` more steps to see it too (its
     completion detector may judge a few steps later, e.g. once the hand has let go); an episode
-    the scene ended otherwise gets one last look. Returns the episode's record."""
+    the scene ended otherwise gets one last look. When the source ends the episode first, the
+    robot holds its last targets for up to ``settle_steps`` while the objects come to rest.
+    Returns the episode's record."""
     obs, _ = env.reset(seed=seed)
     u = env.unwrapped
     plan = start(obs)
@@ -145,6 +147,12 @@ def drive(env, seed: int, start: Callable[[dict], dict], act: Callable[[int, dic
     if not source_done:
         act(steps, u.get_obs(u.get_info()))   # one last look lets the source judge the final state
         requests += 1
+    elif final is None:   # the source stopped: the robot holds its last targets while the scene settles
+        for _ in range(settle_steps):
+            info, _ = step_physics(env, None)
+            if bool(info["success"][0]):
+                final = u.evaluate()
+                break
     ev = final if final is not None else u.evaluate()
     record: dict[str, Any] = {
         "env_id": env.spec.id, "seed": seed, "instruction": u.instruction, "score": float(ev["score"][0]),

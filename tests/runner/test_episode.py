@@ -1,0 +1,104 @@
+"""The episode runner: the policy sees its history at the training sampler's spacing, hidden
+objects are carried by the episode's node memory, and its state survives a round trip
+through msgpack (the planner keeps it in Redis)."""
+
+import numpy as np
+import pytest
+
+from cbfocus import wire
+from cbfocus.config import preset
+from cbfocus.graph.builder import FocusError
+from cbfocus.graph.scene_graph import Node, Role
+from cbfocus.planner.completion import CompletionResult
+from cbfocus.planner.decompose import make_sub_goal
+from cbfocus.planner.plan import Plan
+from cbfocus.runner import Encoded, EpisodeRunner, EpisodeState, Observation, PolicyInfo, new_episode
+from cbfocus.training.dataset import SequenceSampler
+
+CFG = preset("tiny", state_dim=1, action_dim=1)
+
+
+class RecordingStages:
+    """Stages over a scripted scene: the robot state is the step, the cube hides on request."""
+
+    def __init__(self, cfg=CFG, hidden_at=()):
+        self.cfg, self.hidden_at, self.seen, self.step = cfg, set(hidden_at), [], 0
+
+    def info(self):
+        return PolicyInfo.of(self.cfg, "test")
+
+    def perceive(self, obs, objects):
+        nodes = [Node("gripper", Role.GRIPPER, np.zeros((4, 3)))]
+        for o in objects:
+            hidden = o.name == "red cube" and int(obs.robot_state[0]) in self.hidden_at
+            nodes.append(Node(o.name, o.role, np.zeros((0, 3)) if hidden else np.full((4, 3), obs.robot_state[0]),
+                              mask_area=0 if hidden else 10))
+        return nodes
+
+    def relate(self, nodes, obs):
+        return []
+
+    def encode(self, graph):
+        return Encoded(np.full(CFG.gat.out_dim, graph.robot_state[0], np.float32))
+
+    def predict(self, features, states, text, options):
+        self.seen.append(states[:, 0].astype(int).tolist())
+        return np.zeros((self.cfg.n_action_steps, self.cfg.action_dim), np.float32)
+
+    def complete(self, ctx):
+        return CompletionResult(False, False, "not yet", "test")
+
+
+def one_skill_episode() -> EpisodeState:
+    return new_episode("test", Plan(instruction="test", sub_goals=[make_sub_goal("put_into_bin", obj="red cube", bin="bin")]))
+
+
+def serve(stages, steps, st=None):
+    runner, st = EpisodeRunner(stages, decomposer=None), st or one_skill_episode()
+    for t in steps:
+        st = EpisodeState.model_validate(wire.unpackb(wire.packb(st.model_dump())))   # through Redis and back
+        runner.act(st, t, Observation([], np.array([t], np.float32)))
+    return st
+
+
+def test_history_has_the_training_sampler_spacing():
+    """Train as you serve: the frames the policy sees at each request are the frames the
+    training sampler pairs at that step of an episode (offsets and padding at the start)."""
+    n = CFG.n_action_steps
+    stages = RecordingStages()
+    serve(stages, range(0, 6 * n, n))                 # one request per chunk, as every client does
+    L = 6 * n
+    data = {"points": np.zeros((L, 1, 1, 3), np.float32), "node_mask": np.ones((L, 1), bool),
+            "roles": np.zeros((L, 1), np.int8), "edge_bits": np.zeros((L, 1, 1), np.uint32),
+            "state": np.arange(L, dtype=np.float32)[:, None], "action": np.zeros((L, 1), np.float32),
+            "text_id": np.zeros(L, np.int32)}
+    sampler = SequenceSampler.for_policy(data, np.array([L]), CFG)
+    current = sampler.indices[:, CFG.n_obs_steps - 1]
+    trained = {int(c): sampler.batch(np.array([i]))["state"][0, :, 0].astype(int).tolist()
+               for i, c in enumerate(current)}
+    served = {steps[-1]: steps for steps in stages.seen}
+    assert served == {t: trained[t] for t in served}
+    assert served[2 * n] == [n, 2 * n] and served[0] == [0, 0]   # one chunk apart; padded at the start
+
+
+def test_history_spacing_mismatch_is_caught():
+    """The comparison above fails when training pairs consecutive frames but serving sees one
+    frame per chunk (the defect this guards against)."""
+    n = CFG.n_action_steps
+    stages = RecordingStages()
+    serve(stages, range(0, 3 * n, n))
+    consecutive = SequenceSampler({"state": np.arange(3 * n, dtype=np.float32)[:, None]}, np.array([3 * n]),
+                                  CFG.horizon, CFG.n_obs_steps, CFG.n_action_steps)
+    i = int(np.flatnonzero(consecutive.indices[:, CFG.n_obs_steps - 1] == 2 * n)[0])
+    assert consecutive.obs_indices[i].tolist() != stages.seen[-1]
+
+
+def test_hidden_object_carried_by_the_episode_memory():
+    """A cube the camera loses keeps its last points, across requests stored as msgpack; one
+    never seen is an error naming it."""
+    n = CFG.n_action_steps
+    stages = RecordingStages(hidden_at={n, 2 * n})
+    st = serve(stages, [0, n, 2 * n])
+    assert "red cube" in st.memory["objects"] and st.memory["objects"]["red cube"]["age"] == 2
+    with pytest.raises(FocusError, match="red cube"):
+        serve(RecordingStages(hidden_at={0}), [0])

@@ -1,0 +1,69 @@
+"""Composition episodes in closed loop, before any policy is trained: the plan made over HTTP
+from each composition scene's first observation is the scene's own sub-skill sequence, and
+with the scripted experts' actions served in place of a policy the episode runner completes
+the scenes in process and over HTTP with the same results, its verdicts agreeing with the env."""
+
+import numpy as np
+import pytest
+import torch
+
+from clients import FocusClient
+from clients.sim import observation as http_observation
+from clients.sim import run_episode as run_http
+from cbfocus.planner.decompose import RuleBasedDecomposer
+from cbfocus.policy.policy import FocusPolicy
+from cbfocus.runner import EpisodeRunner, LocalStages
+from cbfocus.sim.convert import default_builder
+from cbfocus.sim.episodes import ExpertChunks, expert_actions, make_env, run_episode
+from cbfocus.sim.registry import COMPOSITIONS
+from tests.stack import stack  # noqa: F401
+
+PLAN_SEEDS = range(20)
+EVAL_SEED = 1000      # beyond the demonstrations' seeds
+
+
+def test_plan_from_the_scene_over_http(stack):  # noqa: F811
+    with FocusClient(stack.s.url("planner"), timeout=120) as c:
+        for env_id in COMPOSITIONS:
+            env = make_env(env_id)
+            try:
+                for seed in PLAN_SEEDS:
+                    obs, _ = env.reset(seed=seed)
+                    u = env.unwrapped
+                    plan = c.new_episode(u.instruction, observation=http_observation(env, obs))["plan"]
+                    got = [[g["skill"], [o["name"] for o in g["objects"]]] for g in plan["sub_goals"]]
+                    want = [[s, [u.episode_bindings()[s][slot] for slot, _ in _roles(s)]] for s in u.episode_skills()]
+                    assert got == want, f"{env_id} seed {seed}"
+            finally:
+                env.close()
+
+
+def _roles(skill):
+    from cbfocus.planner.skills import SKILLS
+
+    return SKILLS[skill].roles
+
+
+@pytest.mark.parametrize("env_id", list(COMPOSITIONS))
+def test_expert_episode_in_process_and_over_http(env_id, stack):  # noqa: F811
+    torch.set_num_threads(1)
+    actions, ok = expert_actions(env_id, EVAL_SEED)
+    assert all(ok.values())
+    policy = FocusPolicy.fresh("tiny")          # the stack's stand-in: the same seeded weights
+    stages = ExpertChunks(LocalStages(default_builder(policy.cfg.points_per_node), policy), actions)
+    env = make_env(env_id)
+    try:
+        local = run_episode(EpisodeRunner(stages, RuleBasedDecomposer()), env, EVAL_SEED)
+    finally:
+        env.close()
+    with FocusClient(stack.s.url("planner"), timeout=120) as c:
+        remote = run_http(c, env_id, EVAL_SEED, expert=True)
+    assert local["plan"] == local["expected_plan"] == remote["plan"]
+    assert local["score"] == remote["score"] == 1.0
+    # the planner's verdicts are the same in both paths; where they miss the env's (a stack the arm
+    # hides from the one camera), they miss in both: bench/composition_expert.py measures the rate
+    assert local["agreement"] == remote["agreement"], (remote["agreement"], remote["planner"])
+    assert any(a["agree"] for a in local["agreement"])
+    assert [(r["skill"], r["success"], r["end_step"]) for r in local["planner"]] == \
+        [(r["skill"], r["success"], r["end_step"]) for r in remote["planner"]]
+    assert np.isclose(local["steps"], remote["steps"])
