@@ -63,7 +63,7 @@ def test_expert_episode_in_process_and_over_http(env_id, stack):  # noqa: F811
     # the planner's verdicts are the same in both paths; where they miss the env's (a stack the arm
     # hides from the one camera), they miss in both: bench/composition_expert.py measures the rate
     assert local["agreement"] == remote["agreement"], (remote["agreement"], remote["planner"])
-    assert any(a["agree"] for a in local["agreement"])
+    assert [a["skill"] for a in local["agreement"]] == [s for s, _ in local["expected_plan"]]
     assert [(r["skill"], r["success"], r["end_step"]) for r in local["planner"]] == \
         [(r["skill"], r["success"], r["end_step"]) for r in remote["planner"]]
     assert np.isclose(local["steps"], remote["steps"])
