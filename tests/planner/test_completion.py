@@ -46,7 +46,12 @@ def test_region_and_plan_json_roundtrip():
     plan = Plan(instruction="x", sub_goals=[make_sub_goal("lift_cube_to_center", obj="red cube", obstacle="green cube")])
     back = Plan.model_validate_json(plan.model_dump_json())
     assert back == plan
-    assert back.sub_goals[0].predicate.holds(g({"red cube": [0.0, 0.01, 0.02], "gripper": [0, 0, 0.3]}), None)
+    start = g({"red cube": [0.15, 0.01, 0.02], "green cube": [0.08, 0.0, 0.02], "gripper": [0, 0, 0.3]})
+    pred = back.sub_goals[0].predicate
+    assert pred.holds(g({"red cube": [0.0, 0.01, 0.02], "green cube": [0.08, 0.0, 0.02], "gripper": [0, 0, 0.3]}), start)
+    # the cube to avoid was pushed aside: the env's "while avoiding" fails, and so does the predicate
+    assert not pred.holds(g({"red cube": [0.0, 0.01, 0.02], "green cube": [0.08, 0.05, 0.02], "gripper": [0, 0, 0.3]}),
+                          start)
 
 
 def test_still_predicate_and_json():
