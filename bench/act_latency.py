@@ -3,14 +3,17 @@
 Rows, all from this one run:
 * the HTTP stack (five services) and the embedded planner (every stage in its process);
 * msgpack vs JSON bodies;
-* warm graph cache (the same frame again: its GAT feature is a cache hit) vs cold (the scene
-  moves a little each request);
+* a new frame every request, as a real robot loop sends (the focused red cube and the robot
+  move a little, so the focused graph and its digest change and the GAT runs), vs the same frame
+  again (its GAT feature is a cache hit: a figure no real loop sees, shown beside it); the
+  feature-cache hit rate of each row is reported from the planner's ``feature_cached``;
 * 1, 4 and 16 concurrent episodes (threads, one client each).
 
 Defaults of the stack: oracle segmentation, geometric relations, ``cpu`` preset, ONNX
 Runtime. Per-stage medians come from the planner's ``timing_ms``. Writes
 ``bench/results/act_latency.md``; the last line is
-``act_p50_ms: <p50> act_p99_ms: <p99>`` for 1 episode, warm cache, msgpack, embedded.
+``act_p50_ms: <p50> act_p99_ms: <p99>`` for 1 episode, a new frame every request, msgpack,
+embedded (then the same for the repeated frame, ``warm_p50_ms``).
 """
 
 from __future__ import annotations
@@ -42,16 +45,19 @@ def pct(xs, q):
     return float(np.percentile(np.asarray(xs), q)) if xs else float("nan")
 
 
-def run_episode(url: str, n: int, fmt: str, warm: bool, size: int, out: list, stages: list) -> None:
+def run_episode(url: str, n: int, fmt: str, warm: bool, size: int, out: list, stages: list, hits: list) -> None:
     c = httpx.Client(base_url=url, timeout=120)
-    eid = c.post("/episodes", json={"instruction": INSTRUCTION}).json()["episode_id"]
     scene, cams = bin_scene(), default_cameras(size)
     obs = observation(scene, cams, size)
+    eid = c.post("/episodes", content=wire.packb({"instruction": INSTRUCTION, "observation": obs}),
+                 headers=MP).json()["episode_id"]
     enc, dec, hdr = (wire.packb, wire.unpackb, MP) if fmt == "msgpack" else (wire.dumps_json, wire.loads_json, JS)
+    rng = np.random.default_rng(0)
     for i in range(n + 2):
-        if not warm:
-            scene.move("blue cube", [0.0005, 0.0, 0.0])
-            obs = observation(scene, cams, size)
+        if not warm:   # the first sub-goal focuses the red cube and the bin: move the cube, the hand and the arm
+            scene.move("red cube", [0.0005 * (-1) ** i, 0.0003, 0.0])
+            obs = observation(scene, cams, size, tcp=(0.001 * i, 0.0, 0.25 - 0.0005 * i),
+                              robot_state=rng.normal(0, 0.01, 9).astype(np.float32))
         body = enc({"episode_id": eid, "step": i, "observation": obs, "seed": 0})
         t = time.perf_counter()
         r = c.post("/act", content=body, headers=hdr)
@@ -62,19 +68,20 @@ def run_episode(url: str, n: int, fmt: str, warm: bool, size: int, out: list, st
         if i >= 2:  # the first two: cold caches, connection set-up
             out.append(dt)
             stages.append(d["timing_ms"])
+            hits.append(bool(d.get("feature_cached")))
     c.close()
 
 
 def measure(url, episodes, n, fmt, warm, size):
-    out, stages, threads = [], [], []
+    out, stages, hits, threads = [], [], [], []
     for _ in range(episodes):
-        th = threading.Thread(target=run_episode, args=(url, n, fmt, warm, size, out, stages))
+        th = threading.Thread(target=run_episode, args=(url, n, fmt, warm, size, out, stages, hits))
         threads.append(th)
         th.start()
     for th in threads:
         th.join()
     per_stage = {s: statistics.median([t.get(s, 0.0) for t in stages]) for s in STAGES}
-    return pct(out, 50), pct(out, 99), per_stage
+    return pct(out, 50), pct(out, 99), per_stage, sum(hits) / max(1, len(hits))
 
 
 def start(mode: str, log) -> Stack:
@@ -129,21 +136,22 @@ def main(argv=None) -> int:
         st = start(mode, log)
         url = st.s.url("planner")
         try:
-            configs = [("msgpack", True, 1), ("json", True, 1), ("msgpack", False, 1), ("msgpack", True, 4),
-                       ("msgpack", True, 16)]
+            configs = [("msgpack", False, 1), ("json", False, 1), ("msgpack", True, 1), ("msgpack", False, 4),
+                       ("msgpack", False, 16)]
             for fmt, warm, eps in configs:
                 n = max(8, args.requests // max(1, eps // 4))
-                p50, p99, stages = measure(url, eps, n, fmt, warm, args.size)
-                rows.append((mode, fmt, "warm" if warm else "cold", eps, p50, p99, stages))
-                print(f"  {mode:8s} {fmt:7s} {'warm' if warm else 'cold'} x{eps:<2d} p50 {p50:7.1f} ms  p99 {p99:7.1f} ms",
-                      file=sys.stderr, flush=True)
+                p50, p99, stages, hit = measure(url, eps, n, fmt, warm, args.size)
+                frame = "same frame" if warm else "new frame"
+                rows.append((mode, fmt, frame, eps, p50, p99, stages, hit))
+                print(f"  {mode:8s} {fmt:7s} {frame} x{eps:<2d} p50 {p50:7.1f} ms  p99 {p99:7.1f} ms  "
+                      f"feature cache hits {hit:.0%}", file=sys.stderr, flush=True)
         finally:
             st.stop()
     ref = rows[0][4]
-    head = ["| planner | body | graph cache | episodes | p50 ms | p99 ms | p50 vs http/msgpack/warm/1 | "
-            + " | ".join(f"{s} ms" for s in STAGES) + " |", "|" + "---|" * (7 + len(STAGES))]
-    lines = [f"| {m} | {f} | {w} | {e} | {p50:.1f} | {p99:.1f} | {p50 / ref:.2f}x | "
-             + " | ".join(f"{st[s]:.1f}" for s in STAGES) + " |" for m, f, w, e, p50, p99, st in rows]
+    head = ["| planner | body | frames | episodes | p50 ms | p99 ms | p50 vs http/msgpack/new/1 | feature cache hits | "
+            + " | ".join(f"{s} ms" for s in STAGES) + " |", "|" + "---|" * (8 + len(STAGES))]
+    lines = [f"| {m} | {f} | {w} | {e} | {p50:.1f} | {p99:.1f} | {p50 / ref:.2f}x | {hit:.0%} | "
+             + " | ".join(f"{st[s]:.1f}" for s in STAGES) + " |" for m, f, w, e, p50, p99, st, hit in rows]
     header = (f"`POST /act` over loopback, {args.size}x{args.size} RGB-D from 2 cameras, {os.cpu_count()} CPUs, "
               f"{args.requests} requests per single episode; per-stage columns are medians of the planner's timings.\n\n")
     table = header + "\n".join(head + lines) + "\n"
@@ -151,8 +159,10 @@ def main(argv=None) -> int:
     Path(args.out).write_text(table)
     plot(rows, Path(args.out).with_suffix(".png"))
     print(table)
-    best = next(r for r in rows if r[:4] == ("embedded", "msgpack", "warm", 1))
-    print(f"act_p50_ms: {best[4]:.1f} act_p99_ms: {best[5]:.1f}")
+    new = next(r for r in rows if r[:4] == ("embedded", "msgpack", "new frame", 1))
+    same = next(r for r in rows if r[:4] == ("embedded", "msgpack", "same frame", 1))
+    print(f"act_p50_ms: {new[4]:.1f} act_p99_ms: {new[5]:.1f} warm_p50_ms: {same[4]:.1f} "
+          f"new_frame_cache_hits: {new[7]:.2f}")
     return 0
 
 

@@ -114,12 +114,13 @@ def main(argv=None) -> int:
                 rows.append((name, bname, sampler, steps, ms))
                 print(f"  {name:6s} {bname:5s} {sampler}-{steps:<3d} {ms:9.1f} ms", file=sys.stderr, flush=True)
     ref = next(r[4] for r in rows if r[:4] == ("paper", "torch", "ddpm", 100))
-    default = next(r[4] for r in rows if (r[0], r[1]) == DEFAULT and r[2:4] == ("ddim", preset("cpu").diffusion.num_inference_steps))
+    cpu_steps = preset("cpu").diffusion.num_inference_steps
+    default = next(r[4] for r in rows if (r[0], r[1]) == DEFAULT and r[2:4] == ("ddim", cpu_steps))
     lines = ["| preset | predicts | backend | sampler | steps | median ms / chunk | speedup vs paper |",
              "|---|---|---|---|---|---|---|"]
     for name, bname, sampler, steps, ms in rows:
         tag = " (paper config)" if (name, bname, sampler, steps) == ("paper", "torch", "ddpm", 100) else (
-            " (our default)" if (name, bname) == DEFAULT and sampler == "ddim" and steps == preset("cpu").diffusion.num_inference_steps else "")
+            " (our default)" if (name, bname) == DEFAULT and sampler == "ddim" and steps == cpu_steps else "")
         lines.append(f"| {name}{tag} | {preset(name).diffusion.prediction_type} | {bname} | {sampler} | {steps} | "
                      f"{ms:.1f} | {ref / ms:.1f}x |")
     table = "\n".join(lines)

@@ -221,7 +221,8 @@ class Stack:
         print(f"  {'redis':<11} {self.s.redis()}", flush=True)
         if not self.s.checkpoint:
             print("\n  !! No CBF_CHECKPOINT configured and no trained checkpoint ships yet: the graph and policy"
-                  f"\n  !! services run a freshly initialised, UNTRAINED {self.s.policy_preset!r} policy. Actions are meaningless.")
+                  f"\n  !! services run a freshly initialised, UNTRAINED {self.s.policy_preset!r} policy. "
+                  "Actions are meaningless.")
         print("Press Ctrl-C to stop.\n", flush=True)
 
     # supervising

@@ -17,5 +17,5 @@ def embedded_stages(settings: StackSettings, detector) -> tuple[LocalStages, boo
     policy, fresh = load_policy(settings)
     seg = make_builder(settings).segmenter
     builder = GraphBuilder(seg, make_backend(settings), points_per_node=policy.cfg.points_per_node)
-    policy.text_encoder  # load the text encoder now, not on the first request
+    policy.text_encoder  # noqa: B018 - load the text encoder now, not on the first request
     return LocalStages(builder, policy, detector), fresh

@@ -16,7 +16,8 @@ import cv2
 import numpy as np
 
 from cbfocus.planner.completion import CompletionContext, CompletionResult
-from cbfocus.planner.decompose import DecompositionError, RuleBasedDecomposer, make_sub_goal
+from cbfocus.graph.scene_graph import SceneGraph
+from cbfocus.planner.decompose import DecompositionError, RuleBasedDecomposer, make_sub_goal, scene_text
 from cbfocus.planner.plan import Plan
 from cbfocus.planner.skills import SKILLS
 from services.common.openai_compat import ChatJSON, LLMError
@@ -37,17 +38,19 @@ class LLMDecomposer:
     def __init__(self, chat: ChatJSON, fallback: RuleBasedDecomposer | None = None) -> None:
         self.chat, self.fallback = chat, fallback or RuleBasedDecomposer()
 
-    def _prompt(self, instruction: str, scene: list[str] | None) -> str:
+    def _prompt(self, instruction: str, scene: SceneGraph | list[str] | None) -> str:
         skills = "\n".join(f"- {s.name}: {s.description} (slots: {', '.join(k for k, _ in s.roles)})"
                            for s in SKILLS.values())
-        objs = f"Objects in the scene: {', '.join(scene)}.\n" if scene else ""
+        if isinstance(scene, SceneGraph):   # the same scene description the rules plan from
+            objs = "The scene (x away from the robot, y to its left):\n" + scene_text(scene) + "\n"
+        else:
+            objs = f"Objects in the scene: {', '.join(scene)}.\n" if scene else ""
         return (f"Split the robot instruction into a sequence of atomic skills.\nSkills:\n{skills}\n{objs}"
                 f"Instruction: {instruction}\nAnswer with the skills in order and every slot filled with an object name.")
 
     def decompose(self, instruction: str, scene=None) -> Plan:
-        names = scene if isinstance(scene, list) else None
         try:
-            doc = self.chat.ask(self._prompt(instruction, names), "plan", PLAN_SCHEMA)
+            doc = self.chat.ask(self._prompt(instruction, scene), "plan", PLAN_SCHEMA)
             goals = []
             for i, g in enumerate(doc["sub_goals"]):
                 skill = SKILLS.get(g.get("skill"))

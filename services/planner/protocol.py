@@ -54,6 +54,7 @@ class ActResponse(_M):
     graph_key: str | None = None
     completion: str | None = None    # why the last sub-goal ended
     history_steps: list[int] = []    # the steps of the frames the policy saw (oldest first)
+    feature_cached: bool | None = None   # the focused graph's GAT feature was a cache hit
     timing_ms: dict[str, float] = {}
 
 

@@ -136,6 +136,7 @@ class PlannerServing:
         return ActResponse(episode_id=st.episode_id, step=req.step, actions=out.actions, sub_goal_index=out.sub_goal_index,
                            sub_goal=out.sub_goal, sub_goal_done=out.sub_goal_done, episode_done=out.episode_done,
                            graph_key=key, completion=out.completion, history_steps=out.history_steps,
+                           feature_cached=out.feature_cached,
                            timing_ms=out.timings_ms)
 
     async def close(self) -> None:

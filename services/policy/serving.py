@@ -13,7 +13,7 @@ class PolicyServing:
     def __init__(self, settings: StackSettings, policy=None) -> None:
         self.settings = settings
         self.policy, self.fresh = policy or load_policy(settings)
-        self.policy.text_encoder  # load the text encoder now, not on the first request
+        self.policy.text_encoder  # noqa: B018 - load the text encoder now, not on the first request
 
     def metadata(self) -> Metadata:
         c = self.policy.cfg
@@ -22,7 +22,8 @@ class PolicyServing:
                         steps=c.diffusion.num_inference_steps, prediction_type=c.diffusion.prediction_type,
                         state_dim=c.state_dim, action_dim=c.action_dim,
                         graph_feature_dim=c.gat.out_dim, horizon=c.horizon, n_obs_steps=c.n_obs_steps,
-                        n_action_steps=c.n_action_steps, obs_stride=c.obs_stride, max_nodes=c.gat.max_nodes, points_per_node=c.points_per_node,
+                        n_action_steps=c.n_action_steps, obs_stride=c.obs_stride, max_nodes=c.gat.max_nodes,
+                        points_per_node=c.points_per_node,
                         text_encoder=c.text.encoder)
 
     def predict(self, req: PredictRequest) -> PredictResponse:

@@ -25,37 +25,31 @@ from cbfocus.config import TrainConfig
 from cbfocus.graph.render import topdown_image
 from cbfocus.models.text import make_text_encoder
 from cbfocus.policy.policy import FocusPolicy
-from cbfocus.training.synthetic import COLORS, MAX_STEPS, SPEED, ReachScene, evaluate, make_dataset, task_config
+from cbfocus.training.synthetic import COLORS, ReachScene, evaluate, make_dataset, rollout, task_config
 from cbfocus.training.trainer import Trainer
 
 
 def rollout_video(policy: FocusPolicy, focus: bool, path: Path, seed: int = 7) -> float:
+    """One evaluation episode (through the episode runner) drawn top-down, every object shown."""
     rng = np.random.default_rng(seed)
     scene = ReachScene.sample(rng)
     order = list(COLORS)
-    cfg = policy.cfg
     frames = []
-    hist = [scene.graph(focus, cfg.points_per_node, rng, order)]
-    t = 0
-    while t < MAX_STEPS + 8:
-        chunk = policy.predict(hist[-cfg.n_obs_steps:], scene.text, seed=t)
-        for a in chunk.executable:
-            d = np.asarray(a, np.float64) - scene.gripper
-            n = np.linalg.norm(d)
-            scene.gripper = scene.gripper + (d if n <= 2 * SPEED else d / n * 2 * SPEED)
-            t += 1
-            full = scene.graph(False, cfg.points_per_node, rng, order)  # draw every object
-            full.meta.sub_goal = scene.text
-            img = topdown_image(full, size=384, extent=0.5)
-            cv2.putText(img, f"{'focus' if focus else 'no focus'}: {scene.text}", (8, 18),
-                        cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
-            frames.append(img)
-        hist = hist[-1:] + [scene.graph(focus, cfg.points_per_node, rng, order)]
+
+    def draw(s: ReachScene) -> None:
+        full = s.graph(False, policy.cfg.points_per_node, rng, order)  # draw every object
+        full.meta.sub_goal = s.text
+        img = topdown_image(full, size=384, extent=0.5)
+        cv2.putText(img, f"{'focus' if focus else 'no focus'}: {s.text}", (8, 18),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        frames.append(img)
+
+    dist = rollout(policy, scene, focus, rng, order, on_step=draw)
     w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 8, (384, 384))
     for f in frames:
         w.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
     w.release()
-    return scene.distance()
+    return dist
 
 
 def main(argv=None) -> int:

@@ -47,7 +47,7 @@ def test_unet_precomputed_conditioning_matches_forward():
             assert (cache + net.step_film(t) - whole).abs().max() < 1e-5
         # and every block, called as an ordinary module, gets its own part of it
         got = {}
-        hooks = [b.register_forward_hook(lambda m, args, out: got.__setitem__(m, args[1])) for b in net.blocks]
+        hooks = [b.register_forward_hook(lambda m, args, out, got=got: got.__setitem__(m, args[1])) for b in net.blocks]
         with torch.no_grad():
             net(x, t, g)
             for b in net.blocks:

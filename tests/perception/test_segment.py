@@ -52,8 +52,8 @@ def _tiny_sam(tmp_path, size=32):
     enc_m = helper.make_model(enc, opset_imports=[helper.make_opsetid("", 13)])
     ys, xs = np.mgrid[0:size, 0:size].astype(np.float32) + 0.5
     nodes = [
-        helper.make_node("Constant", [], ["xs"], value=helper.make_tensor("xs", TensorProto.FLOAT, [1, 1, size, size], xs.ravel())),
-        helper.make_node("Constant", [], ["ys"], value=helper.make_tensor("ys", TensorProto.FLOAT, [1, 1, size, size], ys.ravel())),
+        *[helper.make_node("Constant", [], [n], value=helper.make_tensor(n, TensorProto.FLOAT, [1, 1, size, size], v.ravel()))
+          for n, v in (("xs", xs), ("ys", ys))],
         helper.make_node("Reshape", ["point_coords", "shape4"], ["pc"]),
         helper.make_node("Split", ["pc"], ["x0", "y0", "x1", "y1"], axis=1, num_outputs=4),
         helper.make_node("Greater", ["xs", "x0"], ["gx0"]), helper.make_node("Less", ["xs", "x1"], ["lx1"]),

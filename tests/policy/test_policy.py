@@ -30,7 +30,7 @@ def tiny():
 
 def graphs(cfg, rng, n=2, nodes=3):
     out = []
-    for t in range(n):
+    for _ in range(n):
         ns = [Node("gripper", Role.GRIPPER, rng.normal(size=(cfg.points_per_node, 3)))]
         ns += [Node(f"obj{i}", Role.OBJECT if i else Role.TARGET, rng.normal(size=(cfg.points_per_node, 3)))
                for i in range(nodes - 1)]

@@ -64,6 +64,12 @@ def test_llm_decomposer(fake):
     for model in ("invalid", "offschema", "slow"):
         p = LLMDecomposer(ChatJSON(fake, model, None, 0.5)).decompose(instr)
         assert p.decomposer.startswith("rule (llm fallback") and len(p.sub_goals) == 2
+    # with a scene description (what POST /episodes makes from an observation), the model reads it
+    scene = SceneGraph([Node("red cube", Role.OBJECT, np.full((4, 3), 0.02), color="red"),
+                        Node("bin", Role.OBJECT, np.zeros((4, 3)))])
+    LLMDecomposer(ChatJSON(fake, "good", None, 2.0)).decompose(instr, scene)
+    prompt = str(httpx.get(fake + "/seen").json()[-1]["messages"])
+    assert "red cube (red) at x=+0.02" in prompt and "- bin at" in prompt
 
 
 def test_llm_completion(fake):
@@ -99,5 +105,38 @@ def test_relations_service_reports_the_fallback(fake, tmp_path, monkeypatch):
                        headers={"Content-Type": "application/json"})
         d = r.json()
         assert r.status_code == 200 and d["backend"] == "geometric" and "not valid JSON" in d["fallback_reason"]
+    finally:
+        st.stop()
+
+
+def test_planner_sends_the_image_to_a_vlm_relations_service(fake, tmp_path, monkeypatch):
+    """With the VLM backend the planner's relations stage sends the camera image, so the VLM
+    judges from what it sees, not from names only."""
+    from cbfocus.graph.builder import CameraFrame
+    from cbfocus.perception.camera import Camera
+    from cbfocus.relations.base import GripperState
+    from cbfocus.runner import Observation
+    from services.common.settings import StackSettings
+    from services.launch import Stack
+    from services.planner.downstream import Downstream, HttpStages, PolicyMeta
+
+    port = free_ports(1)[0]
+    for k, v in {"CBF_RELATIONS_PORT": str(port), "CBF_RELATIONS_BACKEND": "vlm", "CBF_VLM_BASE_URL": fake,
+                 "CBF_VLM_MODEL": "good"}.items():
+        monkeypatch.setenv(k, v)
+    s = StackSettings()
+    st = Stack(s, with_redis=False, log=open(tmp_path / "log", "w"))
+    st.start_service("relations")
+    try:
+        q = query()
+        nodes = [Node(o.name, Role.OBJECT, o.points) for o in q.objects]
+        rgb = np.full((16, 16, 3), 7, np.uint8)
+        frame = CameraFrame(np.ones((16, 16), np.float32), Camera(np.array([[8.0, 0, 8], [0, 8, 8], [0, 0, 1]]), np.eye(4)), rgb)
+        obs = Observation([frame], np.zeros(9, np.float32), GripperState(np.array([0.3, 0, 0.3]), 0.08, False))
+        stages = HttpStages(Downstream(s), None, s, PolicyMeta())
+        edges = stages.relate(nodes, obs)
+        assert [(e.src, e.relation.value, e.dst) for e in edges] == [("red cube", "on", "pad")]
+        seen = httpx.get(fake + "/seen").json()[-1]
+        assert seen["messages"][0]["content"][1]["image_url"]["url"].startswith("data:image/png;base64,")
     finally:
         st.stop()

@@ -65,8 +65,8 @@ class NodeMemory:
     """Object permanence over the frames of one episode.
 
     An object that no camera sees in a frame (under the hand, behind a wall) keeps the points
-    it had when last seen; while the gripper grasped it in that last graph, the points follow
-    the hand's motion rigidly (TCP pose then -> now). Such a node has ``mask_area == 0``.
+    it had when last seen; while the gripper held it in that last graph (grasping, with the TCP
+    over its footprint), the points follow the hand's motion rigidly (TCP pose then -> now). Such a node has ``mask_area == 0``.
     After ``max_age`` frames unseen the memory gives up and the builder raises
     :class:`FocusError` as it does without memory. One memory per episode (or session).
     """
@@ -81,7 +81,17 @@ class NodeMemory:
                 continue
             age = 0 if n.mask_area > 0 else self._last.get(n.name, (None, None, False, 0))[3] + 1
             self._last[n.name] = (n.points, None if tcp_pose is None else np.asarray(tcp_pose, np.float64),
-                                  graph.has(GRIPPER, "grasping", n.name), age)
+                                  self._held(graph, n, tcp_pose), age)
+
+    @staticmethod
+    def _held(graph: SceneGraph, node: Node, tcp_pose: np.ndarray | None) -> bool:
+        """Grasped and between the fingers: the TCP over the object's footprint (a closed hand
+        pushing next to an object also reads as ``grasping``, but the object does not follow it)."""
+        if tcp_pose is None or not graph.has(GRIPPER, "grasping", node.name) or len(node.points) == 0:
+            return False
+        xy = np.asarray(tcp_pose, np.float64)[:2, 3]
+        lo, hi = node.points[:, :2].min(axis=0) - 0.005, node.points[:, :2].max(axis=0) + 0.005
+        return bool(np.all(xy >= lo) and np.all(xy <= hi))
 
     def recall(self, name: str, tcp_pose: np.ndarray | None) -> np.ndarray | None:
         if name not in self._last:

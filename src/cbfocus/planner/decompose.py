@@ -61,6 +61,19 @@ def _kind(name: str) -> str | None:
     return next((k for k in SORT_KINDS if k in name.split()), None)
 
 
+def scene_text(scene: SceneGraph) -> str:
+    """The scene description a language model plans from: every object with its colour and
+    where it is (table frame, metres; the robot stands at -x), then the relations."""
+    lines = []
+    for n in scene.nodes:
+        if n.name == "gripper":
+            continue
+        c = n.centroid
+        lines.append(f"- {n.name}" + (f" ({n.color})" if n.color else "") + f" at x={c[0]:+.2f} y={c[1]:+.2f} z={c[2]:.2f}")
+    rels = [f"- {e.src} {e.relation.value.replace('_', ' ')} {e.dst}" for e in scene.edges]
+    return "Objects:\n" + "\n".join(lines) + ("\nRelations:\n" + "\n".join(rels) if rels else "")
+
+
 class RuleBasedDecomposer:
     name = "rule"
 
@@ -146,12 +159,14 @@ class RuleBasedDecomposer:
             top, base = s.group(1), s.group(2)
             pre = None
             if s.group(3):
-                others = [o for o in (objs or ["green cube", "purple cube", "red cube"]) if o.endswith("cube") and o not in (top, base)]
+                others = [o for o in (objs or ["green cube", "purple cube", "red cube"])
+                          if o.endswith("cube") and o not in (top, base)]
                 pre = AllOf(of=[rel(o, "on", base, negate=True) for o in others])
             goals.append(make_sub_goal("stack_cube", precondition=pre, obj=top, target=base))
         return goals
 
-    _TOOL = r"(pull|push) (?:back |away )?(?:the )?(\w+ cube|one cube|another cube|the other cube)(?: back| away)? with (?:the )?(\w+ (?:tool|stick))"
+    _TOOL = (r"(pull|push) (?:back |away )?(?:the )?(\w+ cube|one cube|another cube|the other cube)(?: back| away)? "
+             r"with (?:the )?(\w+ (?:tool|stick))")
 
     def _tool_clauses(self, text):
         return re.findall(self._TOOL, text)

@@ -128,6 +128,11 @@ class FocusPolicy:
             found.update(new)
         return np.stack([found[k] for k in keys])
 
+    def graph_feature(self, graph: SceneGraph) -> tuple[np.ndarray, bool]:
+        """One graph's GAT feature, and whether the feature cache held it."""
+        hit = bool(self.feature_cache) and bool(self._features.get_many([graph.digest()]))
+        return self.graph_features([graph])[0], hit
+
     def _encode(self, graphs: Sequence[SceneGraph]) -> np.ndarray:
         try:
             b = stack_graphs(graphs, self.cfg)

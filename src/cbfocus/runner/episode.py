@@ -89,6 +89,7 @@ class ActOutcome:
     graph: SceneGraph | None = None       # the focused graph the chunk was predicted from
     graph_key: str | None = None
     history_steps: list[int] = field(default_factory=list)   # the steps of the frames the policy saw
+    feature_cached: bool | None = None    # the graph's feature came from a cache (the same graph seen before)
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -209,7 +210,7 @@ class EpisodeRunner:
         st.history = older[-1:] + keep   # the frame at the window's edge may still be needed next time
         timings["total"] = round((time.perf_counter() - t0) * 1e3, 3)
         return ActOutcome(np.asarray(actions, np.float32), st.index, sg.text, sub_goal_done, False, completion, graph,
-                          enc.key, [int(h["step"]) for h in window], timings)
+                          enc.key, [int(h["step"]) for h in window], enc.cached, timings)
 
     @staticmethod
     def _finish(st: EpisodeState, step: int, success: bool, reason: str) -> str:

@@ -115,7 +115,8 @@ class LocalStages:
         return infer_edges(self.builder.relations, nodes, gripper, obs.goals, obs.rgb).edges
 
     def encode(self, graph: SceneGraph) -> Encoded:
-        return Encoded(self.policy.graph_features([graph])[0])
+        feature, cached = self.policy.graph_feature(graph)
+        return Encoded(feature, cached=cached)
 
     def predict(self, features: np.ndarray, states: np.ndarray, text: str, options: PredictOptions) -> np.ndarray:
         return self.policy.predict_from_features(features, states, text, options.sampler, options.steps,

@@ -38,7 +38,8 @@ def _worker(skill: str, out: str, seeds: list[int], need: int, run: str, k: int,
     from cbfocus.sim.experts import solve
 
     env_id = SKILL_ENVS[skill]
-    env = RecordEpisode(gym.make(env_id, obs_mode="state", control_mode="pd_joint_pos"), out, save_trajectory=True, save_video=False,
+    env = RecordEpisode(gym.make(env_id, obs_mode="state", control_mode="pd_joint_pos"), out, save_trajectory=True,
+                        save_video=False,
                         trajectory_name=f"{env_id}.{skill}.w{k}.{run}", source_type="motion_planning",
                         source_desc="cbfocus scripted expert (mplib)")
     made, last_ok = 0, False

@@ -45,7 +45,7 @@ def chunk_error(policy: FocusPolicy, store: EpisodeStore, episodes: Sequence[int
         b = seqs.batch(rows[i:i + batch_size])
         B = len(b["state"])
         state_n = policy.normalizer.state.normalize(b["state"]).astype(np.float32)
-        flat = lambda x: x.reshape(B * To, *x.shape[2:])  # noqa: E731
+        flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731 - (B, To, ...) -> (B * To, ...)
         feats = policy.backend.encode_graphs(flat(b["points"]), flat(b["node_mask"]), flat(b["roles"]),
                                              flat(b["edges"]), flat(state_n)).reshape(B, To, -1)
         cache = policy.backend.cond_cache(feats, state_n, text_table[b["text_id"]])  # text part per sequence

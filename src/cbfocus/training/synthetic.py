@@ -4,7 +4,8 @@
 Point clouds carry geometry only, so the two cubes look alike to the network: only the
 focused graph (gripper + the named cube) tells them apart. The unfocused graph has the
 gripper and both cubes with the neutral role ``object``, and must rely on the text.
-State is the gripper position (3-d) and the action is the next commanded position.
+State is the gripper position (3-d) and the action is the next commanded position. Episodes
+run through the library's episode runner (:class:`ReachStages`), as the benchmark's do.
 """
 
 from __future__ import annotations
@@ -17,6 +18,10 @@ from cbfocus.config import PolicyConfig, preset
 from cbfocus.graph.scene_graph import Node, Role, SceneGraph
 from cbfocus.perception.fps import farthest_point_sample
 from cbfocus.perception.gripper import gripper_model_points
+from cbfocus.planner.completion import CompletionResult
+from cbfocus.planner.plan import FocusObjectSpec, Plan, SubGoal
+from cbfocus.planner.predicates import RegionPredicate
+from cbfocus.runner import Encoded, EpisodeRunner, Observation, PolicyInfo, PredictOptions, new_episode
 from cbfocus.training.dataset import EpisodeInfo, EpisodeStore, Frame
 
 COLORS = ("red", "blue")
@@ -100,26 +105,70 @@ def make_dataset(path: str, n_episodes: int, focus: bool, cfg: PolicyConfig, see
     return store
 
 
+class ReachStages:
+    """The reach task's stages for the episode runner: nodes straight from the scene (no camera,
+    no edges), the policy for features and chunks; the episode runs its fixed length."""
+
+    def __init__(self, scene: ReachScene, policy, focus: bool, rng: np.random.Generator,
+                 order: list[str] | None = None) -> None:
+        self.scene, self.policy, self.focus, self.rng, self.order = scene, policy, focus, rng, order
+
+    def info(self) -> PolicyInfo:
+        return PolicyInfo.of(self.policy.cfg, self.policy.checkpoint_id)
+
+    def perceive(self, obs: Observation, objects) -> list[Node]:
+        return self.scene.graph(self.focus, self.policy.cfg.points_per_node, self.rng, self.order).nodes
+
+    def relate(self, nodes, obs) -> list:
+        return []
+
+    def encode(self, graph: SceneGraph) -> Encoded:
+        feature, cached = self.policy.graph_feature(graph)
+        return Encoded(feature, cached=cached)
+
+    def predict(self, features, states, text, options: PredictOptions) -> np.ndarray:
+        return self.policy.predict_from_features(features, states, text, options.sampler, options.steps,
+                                                 options.seed).executable
+
+    def complete(self, ctx) -> CompletionResult:
+        return CompletionResult(False, False, "runs its fixed length", "reach")
+
+
+def reach_plan(scene: ReachScene) -> Plan:
+    target = f"{scene.target} cube"
+    return Plan(instruction=scene.text, decomposer="synthetic", sub_goals=[SubGoal(
+        text=scene.text, skill="reach", objects=[FocusObjectSpec(name=target, role=Role.TARGET)],
+        predicate=RegionPredicate(node=target, center=tuple(scene.cubes[scene.target][:2]), radius=SUCCESS_DIST))])
+
+
+def rollout(policy, scene: ReachScene, focus: bool, rng: np.random.Generator, order: list[str] | None = None,
+            steps: int | None = None, on_step=None) -> float:
+    """One closed-loop episode through the episode runner (one request per chunk, the history at
+    the training spacing); the commanded position is tracked within twice the expert's speed.
+    ``on_step(scene)`` sees every step. Returns the final distance to the named cube."""
+    runner = EpisodeRunner(ReachStages(scene, policy, focus, rng, order), decomposer=None)
+    st = new_episode(scene.text, reach_plan(scene))
+    t = 0
+    while t < MAX_STEPS + 8:
+        out = runner.act(st, t, Observation([], scene.gripper.astype(np.float32)),
+                         PredictOptions(steps=steps, seed=int(rng.integers(1 << 30))))
+        for a in out.actions:
+            d = np.asarray(a, np.float64) - scene.gripper
+            n = np.linalg.norm(d)
+            scene.gripper = scene.gripper + (d if n <= 2 * SPEED else d / n * 2 * SPEED)
+            t += 1
+            if on_step is not None:
+                on_step(scene)
+    return scene.distance()
+
+
 def evaluate(policy, n_episodes: int, focus: bool, seed: int = 1000, steps: int | None = None) -> dict[str, float]:
     """Closed-loop success rate: the gripper ends within SUCCESS_DIST of the named cube."""
     rng = np.random.default_rng(seed)
-    cfg = policy.cfg
-    succ, dists = 0, []
+    dists = []
     for _ in range(n_episodes):
         scene = ReachScene.sample(rng)
         order = list(rng.permutation(COLORS))
-        history = [scene.graph(focus, cfg.points_per_node, rng, order)]
-        t = 0
-        while t < MAX_STEPS + 8:
-            chunk = policy.predict(history[-cfg.n_obs_steps:], scene.text, steps=steps, seed=int(rng.integers(1 << 30)))
-            for a in chunk.executable:
-                # the commanded position is tracked within twice the expert's speed
-                d = np.asarray(a, np.float64) - scene.gripper
-                n = np.linalg.norm(d)
-                scene.gripper = scene.gripper + (d if n <= 2 * SPEED else d / n * 2 * SPEED)
-                t += 1
-            history = history[-1:] + [scene.graph(focus, cfg.points_per_node, rng, order)]
-        dist = scene.distance()
-        dists.append(dist)
-        succ += dist < SUCCESS_DIST
-    return {"success_rate": succ / n_episodes, "median_final_distance": float(np.median(dists))}
+        dists.append(rollout(policy, scene, focus, rng, order, steps))
+    return {"success_rate": float(np.mean(np.asarray(dists) < SUCCESS_DIST)),
+            "median_final_distance": float(np.median(dists))}

@@ -184,7 +184,8 @@ class Trainer:
                 self.step += 1
                 running.append(loss.item())
                 if self.step % tc.log_every == 0 or self.step == tc.num_steps:
-                    writer.writerow([self.step, float(np.mean(running)), self.lr_sched.get_last_lr()[0], round(time.time() - t0, 2)])
+                    writer.writerow([self.step, float(np.mean(running)), self.lr_sched.get_last_lr()[0],
+                                     round(time.time() - t0, 2)])
                     logf.flush()
                     bar.set_postfix(loss=f"{np.mean(running):.4f}")
                     running = []

@@ -85,7 +85,9 @@ def test_sub_skill_step_limit_fails_the_episode():
         assert limit == sum(budgets.values())
         hold = env.unwrapped.agent.robot.get_qpos()[0, :8].clone()
         hold[-1] = 0.04
-        for t in range(1, limit + 1):
+        t = 0
+        while t < limit:
+            t += 1
             _, _, terminated, truncated, info = env.step(hold.numpy())
             if terminated or truncated:
                 break
