@@ -59,7 +59,12 @@ def run_episode(client: FocusClient, env_id: str, seed: int, max_steps: int | No
         return ep["plan"]
 
     def act(step, obs):
-        r = client.act(ep["episode_id"], step, observation(env, obs), **act_kwargs)
+        try:
+            r = client.act(ep["episode_id"], step, observation(env, obs), **act_kwargs)
+        except FocusClientError as exc:
+            if exc.status != 422:   # the stack is down or refuses the client: not the episode's fault
+                raise
+            return Chunk(np.zeros((0, 0), np.float32), error=str(exc))
         actions = r.actions
         if recorded is not None and len(actions):
             actions = recorded[np.minimum(np.arange(step, step + len(actions)), len(recorded) - 1)]

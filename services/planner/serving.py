@@ -98,7 +98,7 @@ class PlannerServing:
             raise ServiceError(409, f"episode {req.episode_id!r} exists", "episode_id")
         obs = to_observation(req.observation) if req.observation is not None else None
         plan, scene = await self._run(self.runner(rid).plan, req.instruction, obs, req.scene_objects)
-        st = new_episode(req.instruction, plan, req.episode_id)
+        st = new_episode(req.instruction, plan, req.episode_id, scene, obs.tcp_pose if obs is not None else None)
         await self.episodes.put(st)
         described = None if scene is None else [
             {"name": n.name, "color": n.color, "centroid": n.centroid.round(4).tolist()} for n in scene.nodes] + [

@@ -128,8 +128,8 @@ class EpisodeRunner:
     def start(self, instruction: str, observation: Observation | None = None, scene_objects: list[str] | None = None,
               episode_id: str | None = None) -> EpisodeState:
         """A new episode, planned by :meth:`plan`."""
-        plan, _ = self.plan(instruction, observation, scene_objects)
-        return new_episode(instruction, plan, episode_id)
+        plan, scene = self.plan(instruction, observation, scene_objects)
+        return new_episode(instruction, plan, episode_id, scene, observation.tcp_pose if observation else None)
 
     # ---- one step ----------------------------------------------------------------------------
     def observe(self, st: EpisodeState, step: int, obs: Observation, objects: list[FocusObject],
@@ -223,8 +223,17 @@ class EpisodeRunner:
         return reason
 
 
-def new_episode(instruction: str, plan: Plan, episode_id: str | None = None) -> EpisodeState:
-    return EpisodeState(episode_id=episode_id or uuid.uuid4().hex[:12], instruction=instruction, plan=plan)
+def new_episode(instruction: str, plan: Plan, episode_id: str | None = None, scene: SceneGraph | None = None,
+                tcp_pose: np.ndarray | None = None) -> EpisodeState:
+    """A new episode's state; the node memory starts from the ``scene`` the plan was made from, so
+    an object the camera has lost by the time its sub-goal starts (behind the arm) keeps the
+    points it was first seen with."""
+    memory = None
+    if scene is not None:
+        m = NodeMemory()
+        m.remember(scene, tcp_pose)
+        memory = m.to_dict()
+    return EpisodeState(episode_id=episode_id or uuid.uuid4().hex[:12], instruction=instruction, plan=plan, memory=memory)
 
 
 def history_window(history: list[dict[str, Any]], step: int, info: PolicyInfo) -> list[dict[str, Any]]:

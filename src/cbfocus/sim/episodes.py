@@ -96,6 +96,7 @@ class ExpertChunks:
 class Chunk:
     actions: np.ndarray        # (n, action_dim); empty: the episode is over
     sub_goal: str | None = None
+    error: str | None = None   # why the source could not go on (e.g. an object it cannot find)
 
 
 def drive(env, seed: int, start: Callable[[dict], dict], act: Callable[[int, dict], Chunk],
@@ -123,6 +124,8 @@ def drive(env, seed: int, start: Callable[[dict], dict], act: Callable[[int, dic
         requests += 1
         if len(chunk.actions) == 0:
             ended, source_done = "planner done" if final is None else "all sub-skills done", True
+            if chunk.error:
+                ended = f"error: {chunk.error}"
             break
         failed = False
         for a in chunk.actions:
@@ -207,7 +210,10 @@ def run_episode(runner, env, seed: int, max_steps: int | None = None, video: str
         return st.plan.model_dump(mode="json")
 
     def act(step, obs):
-        out = runner.act(state["st"], step, observation(env, obs), options)
+        try:
+            out = runner.act(state["st"], step, observation(env, obs), options)
+        except ValueError as exc:   # FocusError, SegmentationError, RunnerError: the episode cannot go on
+            return Chunk(np.zeros((0, 0), np.float32), error=str(exc))
         return Chunk(out.actions, out.sub_goal)
 
     record = drive(env, seed, start, act, max_steps, video)
