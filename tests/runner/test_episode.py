@@ -102,3 +102,15 @@ def test_hidden_object_carried_by_the_episode_memory():
     assert "red cube" in st.memory["objects"] and st.memory["objects"]["red cube"]["age"] == 2
     with pytest.raises(FocusError, match="red cube"):
         serve(RecordingStages(hidden_at={0}), [0])
+
+
+def test_memory_starts_from_the_planning_scene():
+    """An object behind the arm when its sub-goal starts keeps the points the planning scene saw."""
+    from cbfocus.graph.scene_graph import SceneGraph
+
+    scene = SceneGraph([Node("red cube", Role.OBJECT, np.full((4, 3), 0.5), mask_area=9),
+                        Node("bin", Role.OBJECT, np.ones((4, 3)), mask_area=30)])
+    plan = one_skill_episode().plan
+    st = serve(RecordingStages(hidden_at={0}), [0], new_episode("test", plan, scene=scene))
+    assert st.memory["objects"]["red cube"]["age"] == 1
+    assert np.allclose(SceneGraph.from_dict(st.start_graph).node("red cube").points, 0.5)
