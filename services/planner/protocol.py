@@ -24,7 +24,8 @@ class EpisodeRequest(_M):
 class EpisodeResponse(_M):
     episode_id: str
     plan: Plan
-    scene: list[dict] | None = Field(None, description="the scene the plan was made from: objects, colours, relations")
+    scene: dict | None = Field(None, description=(
+        "the scene the plan was made from: {objects: [{name, color, centroid}], edges: [[src, relation, dst]]}"))
 
 
 class ObservationIn(_M):

@@ -100,9 +100,9 @@ class PlannerServing:
         plan, scene = await self._run(self.runner(rid).plan, req.instruction, obs, req.scene_objects)
         st = new_episode(req.instruction, plan, req.episode_id, scene, obs.tcp_pose if obs is not None else None)
         await self.episodes.put(st)
-        described = None if scene is None else [
-            {"name": n.name, "color": n.color, "centroid": n.centroid.round(4).tolist()} for n in scene.nodes] + [
-            {"edge": [e.src, e.relation.value, e.dst]} for e in scene.edges]
+        described = None if scene is None else {
+            "objects": [{"name": n.name, "color": n.color, "centroid": n.centroid.round(4).tolist()} for n in scene.nodes],
+            "edges": [[e.src, e.relation.value, e.dst] for e in scene.edges]}
         return EpisodeResponse(episode_id=st.episode_id, plan=st.plan, scene=described)
 
     async def _state(self, eid: str) -> EpisodeState:

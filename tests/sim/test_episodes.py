@@ -30,10 +30,12 @@ def test_plan_from_the_scene_over_http(stack):  # noqa: F811
                 for seed in PLAN_SEEDS:
                     obs, _ = env.reset(seed=seed)
                     u = env.unwrapped
-                    plan = c.new_episode(u.instruction, observation=http_observation(env, obs))["plan"]
-                    got = [[g["skill"], [o["name"] for o in g["objects"]]] for g in plan["sub_goals"]]
+                    resp = c.new_episode(u.instruction, observation=http_observation(env, obs))
+                    got = [[g["skill"], [o["name"] for o in g["objects"]]] for g in resp["plan"]["sub_goals"]]
                     want = [[s, [u.episode_bindings()[s][slot] for slot, _ in _roles(s)]] for s in u.episode_skills()]
                     assert got == want, f"{env_id} seed {seed}"
+                    seen = {o["name"] for o in resp["scene"]["objects"]}   # the scene it was planned from
+                    assert {n for _, objs in want for n in objs} <= seen
             finally:
                 env.close()
 
