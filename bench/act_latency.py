@@ -49,14 +49,14 @@ def run_episode(url: str, n: int, fmt: str, warm: bool, size: int, out: list, st
     c = httpx.Client(base_url=url, timeout=120)
     scene, cams = bin_scene(), default_cameras(size)
     obs = observation(scene, cams, size)
-    eid = c.post("/episodes", content=wire.packb({"instruction": INSTRUCTION, "observation": obs}),
-                 headers=MP).json()["episode_id"]
+    eid = wire.unpackb(c.post("/episodes", content=wire.packb({"instruction": INSTRUCTION, "observation": obs}),
+                              headers=MP).content)["episode_id"]
     enc, dec, hdr = (wire.packb, wire.unpackb, MP) if fmt == "msgpack" else (wire.dumps_json, wire.loads_json, JS)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng()   # fresh per episode: no row or episode replays another's frames
     for i in range(n + 2):
         if not warm:   # the first sub-goal focuses the red cube and the bin: move the cube, the hand and the arm
-            scene.move("red cube", [0.0005 * (-1) ** i, 0.0003, 0.0])
-            obs = observation(scene, cams, size, tcp=(0.001 * i, 0.0, 0.25 - 0.0005 * i),
+            scene.move("red cube", [*rng.uniform(-0.001, 0.001, 2), 0.0])
+            obs = observation(scene, cams, size, tcp=(*rng.uniform(-0.02, 0.02, 2), 0.25),
                               robot_state=rng.normal(0, 0.01, 9).astype(np.float32))
         body = enc({"episode_id": eid, "step": i, "observation": obs, "seed": 0})
         t = time.perf_counter()
