@@ -8,6 +8,21 @@ from typing import Any
 import httpx
 
 
+def image_part(rgb) -> list[dict]:
+    """An (H, W, 3) uint8 RGB image as a chat message part (PNG data URL); none when absent."""
+    if rgb is None:
+        return []
+    import base64
+
+    import cv2
+    import numpy as np
+
+    ok, png = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
+    if not ok:
+        return []
+    return [{"type": "image_url", "image_url": {"url": "data:image/png;base64," + base64.b64encode(png.tobytes()).decode()}}]
+
+
 class LLMError(RuntimeError):
     """Timeout, HTTP failure or an answer that is not the demanded JSON."""
 

@@ -10,17 +10,14 @@
 
 from __future__ import annotations
 
-import base64
 
-import cv2
-import numpy as np
 
 from cbfocus.planner.completion import CompletionContext, CompletionResult
 from cbfocus.graph.scene_graph import SceneGraph
 from cbfocus.planner.decompose import DecompositionError, RuleBasedDecomposer, make_sub_goal, scene_text
 from cbfocus.planner.plan import Plan
 from cbfocus.planner.skills import SKILLS
-from services.common.openai_compat import ChatJSON, LLMError
+from services.common.openai_compat import ChatJSON, LLMError, image_part
 
 PLAN_SCHEMA = {
     "type": "object", "additionalProperties": False, "required": ["sub_goals"],
@@ -48,9 +45,11 @@ class LLMDecomposer:
         return (f"Split the robot instruction into a sequence of atomic skills.\nSkills:\n{skills}\n{objs}"
                 f"Instruction: {instruction}\nAnswer with the skills in order and every slot filled with an object name.")
 
-    def decompose(self, instruction: str, scene=None) -> Plan:
+    def decompose(self, instruction: str, scene=None, image=None) -> Plan:
+        """``image``: the first camera image, for a vision-language model (sent as a PNG)."""
         try:
-            doc = self.chat.ask(self._prompt(instruction, scene), "plan", PLAN_SCHEMA)
+            content = [{"type": "text", "text": self._prompt(instruction, scene)}, *image_part(image)]
+            doc = self.chat.ask(content, "plan", PLAN_SCHEMA)
             goals = []
             for i, g in enumerate(doc["sub_goals"]):
                 skill = SKILLS.get(g.get("skill"))
@@ -85,12 +84,7 @@ class LLMCompletion:
         facts = "; ".join(f"{e.src} {e.relation.value} {e.dst}" for e in g.edges) or "none"
         text = (f"Sub-goal: {ctx.sub_goal.text}. Objects: {', '.join(g.names)}. Relations now: {facts}. "
                 "Is the sub-goal achieved?")
-        content: list[dict] = [{"type": "text", "text": text}]
-        if ctx.rgb is not None:
-            ok, png = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(ctx.rgb), cv2.COLOR_RGB2BGR))
-            if ok:
-                content.append({"type": "image_url", "image_url": {
-                    "url": "data:image/png;base64," + base64.b64encode(png.tobytes()).decode()}})
+        content: list[dict] = [{"type": "text", "text": text}, *image_part(ctx.rgb)]
         try:
             doc = self.chat.ask(content, "completion", DONE_SCHEMA)
             if not isinstance(doc, dict) or not isinstance(doc.get("achieved"), bool):

@@ -8,15 +8,12 @@ the geometric backend answers instead, and the result says why.
 
 from __future__ import annotations
 
-import base64
 
-import cv2
-import numpy as np
 
 from cbfocus.graph.scene_graph import Edge
 from cbfocus.relations.base import RelationBackend, RelationQuery, RelationResult
 from cbfocus.relations.vocab import RELATIONS, Relation
-from services.common.openai_compat import ChatJSON, LLMError
+from services.common.openai_compat import ChatJSON, LLMError, image_part
 
 
 def relation_schema(names: list[str]) -> dict:
@@ -58,11 +55,7 @@ class VLMRelations:
         content: list[dict] = [{"type": "text", "text": (
             "Objects in the scene: " + ", ".join(names) + ". List every relation that holds, as directed "
             "triples (src relation dst) with relations from: " + ", ".join(r.value for r in RELATIONS) + ".")}]
-        if query.rgb is not None:
-            ok, png = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(query.rgb), cv2.COLOR_RGB2BGR))
-            if ok:
-                content.append({"type": "image_url", "image_url": {
-                    "url": "data:image/png;base64," + base64.b64encode(png.tobytes()).decode()}})
+        content += image_part(query.rgb)
         return parse_relations(self.chat.ask(content, "scene_relations", relation_schema(names)), names)
 
     def infer(self, query: RelationQuery) -> RelationResult:

@@ -67,9 +67,10 @@ def test_llm_decomposer(fake):
     # with a scene description (what POST /episodes makes from an observation), the model reads it
     scene = SceneGraph([Node("red cube", Role.OBJECT, np.full((4, 3), 0.02), color="red"),
                         Node("bin", Role.OBJECT, np.zeros((4, 3)))])
-    LLMDecomposer(ChatJSON(fake, "good", None, 2.0)).decompose(instr, scene)
-    prompt = str(httpx.get(fake + "/seen").json()[-1]["messages"])
-    assert "red cube (red) at x=+0.02" in prompt and "- bin at" in prompt
+    LLMDecomposer(ChatJSON(fake, "good", None, 2.0)).decompose(instr, scene, image=np.zeros((8, 8, 3), np.uint8))
+    content = httpx.get(fake + "/seen").json()[-1]["messages"][0]["content"]
+    assert "red cube (red) at x=+0.02" in content[0]["text"] and "- bin at" in content[0]["text"]
+    assert content[1]["image_url"]["url"].startswith("data:image/png;base64,")   # a VLM sees the first image
 
 
 def test_llm_completion(fake):

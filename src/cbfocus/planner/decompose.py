@@ -35,7 +35,9 @@ class DecompositionError(ValueError):
 class Decomposer(Protocol):
     name: str
 
-    def decompose(self, instruction: str, scene: SceneGraph | list[str] | None = None) -> Plan: ...
+    def decompose(self, instruction: str, scene: SceneGraph | list[str] | None = None, image=None) -> Plan:
+        """``scene``: a scene graph of the whole scene, or its object names; ``image``: the first
+        camera image (H, W, 3) for decomposers that look at it."""
 
 
 def make_sub_goal(skill: str, precondition=None, **names: str) -> SubGoal:
@@ -80,8 +82,8 @@ class RuleBasedDecomposer:
     def __init__(self, bin_name: str = "bin") -> None:
         self.bin = bin_name
 
-    def decompose(self, instruction: str, scene: SceneGraph | list[str] | None = None) -> Plan:
-        """``scene``: a graph of the whole scene, or just the names of its objects."""
+    def decompose(self, instruction: str, scene: SceneGraph | list[str] | None = None, image=None) -> Plan:
+        """``scene``: a graph of the whole scene, or just the names of its objects (rules read no image)."""
         if not isinstance(instruction, str) or not instruction.strip():
             raise DecompositionError("the instruction is empty")
         text = _norm(instruction)

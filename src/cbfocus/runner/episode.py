@@ -123,7 +123,8 @@ class EpisodeRunner:
         colour and the geometric relations: :meth:`describe`), else from the object names only;
         and the scene graph it was made from."""
         scene = self.describe(observation) if observation is not None else None
-        return self.decomposer.decompose(instruction, scene if scene is not None else scene_objects), scene
+        image = observation.rgb if observation is not None else None
+        return self.decomposer.decompose(instruction, scene if scene is not None else scene_objects, image=image), scene
 
     def start(self, instruction: str, observation: Observation | None = None, scene_objects: list[str] | None = None,
               episode_id: str | None = None) -> EpisodeState:
