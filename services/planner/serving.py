@@ -4,8 +4,6 @@
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
 
 from cbfocus.graph.builder import FocusError
@@ -26,9 +24,6 @@ from services.planner.protocol import (
     ActRequest, ActResponse, EpisodeRequest, EpisodeResponse, EpisodeStatus, ObservationIn,
 )
 from services.planner.state import EpisodeStore
-
-log = logging.getLogger("cbfocus.services")
-
 
 def make_backends(s: StackSettings):
     """(decomposer, completion detector) from the settings."""

@@ -111,27 +111,31 @@ class FocusPolicy:
     # ---- graph features (the graph service caches these per frame) ---------------------
     def graph_features(self, graphs: Sequence[SceneGraph]) -> np.ndarray:
         """(len(graphs), G) GAT features; each graph's robot_state is part of its node features."""
+        return self._features_and_hits(graphs)[0]
+
+    def graph_feature(self, graph: SceneGraph) -> tuple[np.ndarray, bool]:
+        """One graph's GAT feature, and whether the feature cache held it."""
+        feats, hits = self._features_and_hits([graph])
+        return feats[0], hits[0]
+
+    def _features_and_hits(self, graphs: Sequence[SceneGraph]) -> tuple[np.ndarray, list[bool]]:
         if not graphs:
             raise PolicyInputError("no graphs given")
         for g in graphs:
             if g.robot_state is None or g.robot_state.shape != (self.cfg.state_dim,):
                 raise PolicyInputError(f"graph robot_state must have shape ({self.cfg.state_dim},)")
         if not self.feature_cache:
-            return self._encode(graphs)
+            return self._encode(graphs), [False] * len(graphs)
         keys = [g.digest() for g in graphs]
         found = self._features.get_many(keys)
+        hits = [k in found for k in keys]
         missing = list(dict.fromkeys(k for k in keys if k not in found))
         if missing:
             first = {k: i for i, k in reversed(list(enumerate(keys)))}
             new = dict(zip(missing, self._encode([graphs[first[k]] for k in missing])))
             self._features.put_many(new)
             found.update(new)
-        return np.stack([found[k] for k in keys])
-
-    def graph_feature(self, graph: SceneGraph) -> tuple[np.ndarray, bool]:
-        """One graph's GAT feature, and whether the feature cache held it."""
-        hit = bool(self.feature_cache) and bool(self._features.get_many([graph.digest()]))
-        return self.graph_features([graph])[0], hit
+        return np.stack([found[k] for k in keys]), hits
 
     def _encode(self, graphs: Sequence[SceneGraph]) -> np.ndarray:
         try:
