@@ -1,11 +1,11 @@
-"""Demonstrations -> scene-graph episodes, through the one focus path: a recorded expert run
-replays with the camera on, every frame keeps only its skill's objects, the store resumes; the
-replay renders to an mp4 with the graph overlay."""
+"""Demonstrations -> scene-graph episodes, through the one focus path: a recorded expert run's
+states are restored with the camera on (exactly what a physics replay sees), every frame keeps
+only its skill's objects, the store resumes; the replay renders to an mp4 with the graph overlay."""
 
 import numpy as np
 import pytest
 
-from cbfocus.sim.convert import convert_demos, load_trajectories
+from cbfocus.sim.convert import convert_demos, default_builder, load_trajectories, replay_episode, restore_episode
 from cbfocus.sim.demos import generate
 from cbfocus.training.dataset import EpisodeStore
 
@@ -20,7 +20,7 @@ def demos(tmp_path_factory):
 def test_demo_converts_to_focused_frames(demos, tmp_path):
     store_path = tmp_path / "put_into_bin.zarr"
     stats = convert_demos(demos, store_path, "put_into_bin", points_per_node=32, limit=1, progress=False)
-    assert stats["converted"] == 1 and stats["diverged"] == 0 and stats["episodes_in_store"] == 1
+    assert stats["converted"] == 1 and stats["episodes_in_store"] == 1
     h5 = next(demos.glob("*.h5"))
     _, episodes = load_trajectories(h5)
     store = EpisodeStore(store_path)
@@ -39,6 +39,36 @@ def test_demo_converts_to_focused_frames(demos, tmp_path):
     more = convert_demos(demos, store_path, "put_into_bin", points_per_node=32, workers=2, progress=False)
     assert more["converted"] == 1 and more["episodes_in_store"] == 2     # the other one, in a worker process
     assert len({(e["source"], e["episode_id"]) for e in EpisodeStore(store_path).episodes}) == 2
+
+
+def test_restored_states_are_what_a_replay_sees(demos, tmp_path):
+    import gymnasium as gym
+
+    h5 = next(demos.glob("*.h5"))
+    info, episodes = load_trajectories(h5)
+    replayed, actions, ok = replay_episode(h5, episodes[0], "put_into_bin", default_builder(32), env_info=info)
+    env = gym.make(info["env_id"], **{**info["env_kwargs"], "obs_mode": "rgb+depth+segmentation"})
+    try:
+        frames = restore_episode(env, h5, episodes[0], "put_into_bin", default_builder(32), frame_stride=4)
+    finally:
+        env.close()
+    assert ok and len(frames) == len(replayed) == len(actions)
+    seen = [t for t, f in enumerate(frames) if f.graph is not None]
+    assert seen == list(range(0, len(frames), 4))
+    for t in seen:
+        a, b = frames[t].graph, replayed[t]
+        assert a.names == b.names and np.array_equal(a.robot_state, b.robot_state)
+        for na, nb in zip(a.nodes, b.nodes):
+            assert na.mask_area == nb.mask_area and np.allclose(na.points, nb.points, atol=1e-5), (t, na.name)
+    for t, f in enumerate(frames):
+        assert np.array_equal(f.action, actions[t])
+        if f.graph is None:   # unobserved steps keep the recorded joint state
+            assert np.allclose(f.state, replayed[t].robot_state, atol=1e-6)
+    store_path = tmp_path / "strided.zarr"
+    stats = convert_demos(demos, store_path, "put_into_bin", points_per_node=32, limit=1, progress=False, frame_stride=4)
+    d = EpisodeStore(store_path).load()
+    assert stats["observed_frames"] == len(seen) == int(d["observed"].sum())
+    assert not d["node_mask"][~d["observed"]].any() and d["node_mask"][d["observed"]][:, :3].all()
 
 
 def test_replay_to_mp4(demos, tmp_path):

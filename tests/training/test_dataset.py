@@ -23,7 +23,7 @@ def test_store_append_reopen_and_contents(tmp_path):
     d = r.load()
     assert d["points"].shape == (8, 4, 8, 3) and d["node_mask"][5].tolist() == [True, True, False, False]
     assert d["edge_bits"][0, 0, 1] == 1 and d["text_id"].tolist() == [0] * 5 + [1] * 3
-    with pytest.raises(ValueError, match="robot_state"):
+    with pytest.raises(ValueError, match="robot state"):
         bad = frame(0)
         bad.graph.robot_state = np.zeros(5, np.float32)
         s.add_episode([bad], EpisodeInfo("x"))
@@ -65,3 +65,36 @@ def test_load_episodes_picks_whole_episodes_in_order(tmp_path):
     assert d["points"].shape == (9, 4, 8, 3)
     with pytest.raises(ValueError, match="not in the store"):
         s.load_episodes([3])
+
+
+def test_strided_frames_serve_the_policy_cadence(tmp_path):
+    """Frames rendered every 4th step: the sampler starts only where the frame and its whole
+    history (8 steps apart, the serving spacing) were observed, and serving's chunk requests
+    (every n_action_steps from a sub-goal's start) all land on observed frames."""
+    from cbfocus.config import preset
+
+    cfg = preset("tiny", state_dim=2, action_dim=3, points_per_node=8)
+    s = EpisodeStore(tmp_path / "d", "a", max_nodes=4, points_per_node=8, state_dim=2, action_dim=3)
+    for n in (37, 21):
+        frames = [frame(t) if t % 4 == 0 else Frame(None, np.full(3, t, np.float32), "skill 3",
+                                                    state=np.full(2, t, np.float32)) for t in range(n)]
+        s.add_episode(frames, EpisodeInfo("reach"))
+    d = s.load()
+    assert d["observed"].tolist()[:9] == [True, False, False, False, True, False, False, False, True]
+    assert d["state"][5].tolist() == [5, 5] and not d["node_mask"][5].any()
+    sp = SequenceSampler.for_policy(d, s.episode_ends, cfg)
+    starts = np.r_[0, s.episode_ends[:-1]]
+    current = sp.indices[:, cfg.n_obs_steps - 1]
+    local = current - starts[np.searchsorted(s.episode_ends, current, side="right")]
+    last = 37 - cfg.horizon + cfg.n_action_steps          # the last frame with a whole chunk after it
+    first_ep = local[current < s.episode_ends[0]]
+    assert set(first_ep.tolist()) == set(range(0, last + 1, 4))   # every observed frame, and only those
+    assert d["observed"][sp.obs_indices].all()
+    assert set(range(0, last + 1, cfg.n_action_steps)) <= set(first_ep.tolist())
+    assert (np.diff(sp.obs_indices, axis=1)[local >= cfg.obs_stride] == cfg.obs_stride).all()
+    unseen = d.copy()
+    unseen["observed"] = np.zeros_like(d["observed"])
+    with pytest.raises(ValueError, match="history"):
+        SequenceSampler(unseen, s.episode_ends, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps, (-8, 0))
+    with pytest.raises(ValueError, match="first frame"):
+        s.add_episode([Frame(None, np.zeros(3, np.float32), "x", state=np.zeros(2, np.float32))], EpisodeInfo("x"))

@@ -3,8 +3,9 @@
     python -m cbfocus.sim setup                                 unpack SAPIEN's CPU Vulkan driver (once)
     python -m cbfocus.sim list                                  families, skills, scenes
     python -m cbfocus.sim render CBF-SortByColor-v1 [--skill S] [--seed 0] [--plain] [--out x.png]
+    python -m cbfocus.sim dataset [--out data] [-n 100] [--workers 2] [--frame-stride 4]   all 13 skills -> data/skills.zarr
     python -m cbfocus.sim demos --skill put_into_bin -n 100 --workers 2 --out demos/
-    python -m cbfocus.sim convert demos/ --skill put_into_bin --out data/put_into_bin.zarr [--workers 2]
+    python -m cbfocus.sim convert demos/ --skill put_into_bin --out data/put_into_bin.zarr [--workers 2] [--frame-stride 4]
     python -m cbfocus.sim replay demos/CBF-PutIntoBin-v1.put_into_bin.w0.<run>.h5 [--episode 0] [--out x.mp4]
 
 Every command runs the setup step first: scripts/setup_vulkan.sh (apt-get), only while
@@ -74,9 +75,22 @@ def _render(args) -> int:
 def _convert(args) -> int:
     from cbfocus.sim.convert import convert_demos
 
-    stats = convert_demos(args.demo_dir, args.out, args.skill, args.points, limit=args.limit, workers=args.workers)
+    stats = convert_demos(args.demo_dir, args.out, args.skill, args.points, limit=args.limit, workers=args.workers,
+                          frame_stride=args.frame_stride)
     print(json.dumps(stats))
     return 0 if stats["episodes_in_store"] > 0 else 1
+
+
+def _dataset(args) -> int:
+    from cbfocus.sim.dataset import build_dataset
+
+    try:
+        m = build_dataset(args.out, args.n, args.workers, args.frame_stride, args.points, args.skills)
+    except (ValueError, RuntimeError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps({k: m[k] for k in ("store", "episodes", "frames", "frame_stride", "points_per_node")}))
+    return 0
 
 
 def _replay(args) -> int:
@@ -109,7 +123,15 @@ def main(argv=None) -> int:
     c.add_argument("--out", required=True)
     c.add_argument("--points", type=int, default=100, help="points per node")
     c.add_argument("--limit", type=int, help="at most this many episodes in the store")
-    c.add_argument("--workers", type=int, default=2, help="replay processes")
+    c.add_argument("--workers", type=int, default=2, help="render processes")
+    c.add_argument("--frame-stride", type=int, default=1, help="render every k-th step")
+    d = sub.add_parser("dataset", help="demonstrations of every atomic skill -> one episode store (resumable)")
+    d.add_argument("--out", default="data")
+    d.add_argument("-n", type=int, default=100, help="demonstrations per skill")
+    d.add_argument("--workers", type=int, default=2)
+    d.add_argument("--frame-stride", type=int, default=4, help="render every k-th step (a divisor of obs_stride)")
+    d.add_argument("--points", type=int, default=100, help="points per node")
+    d.add_argument("--skills", nargs="+", choices=sorted(TRAINING), help="default: all 13")
     p = sub.add_parser("replay", help="replay a demonstration to mp4")
     p.add_argument("h5")
     p.add_argument("--episode", type=int, default=0)
@@ -125,7 +147,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if rc := _sim_setup():
         return rc
-    return {"setup": _setup, "list": _list, "render": _render, "convert": _convert,
+    return {"setup": _setup, "list": _list, "render": _render, "convert": _convert, "dataset": _dataset,
             "replay": _replay}[args.verb](args)
 
 

@@ -121,21 +121,98 @@ def replay_episode(h5_path: str | Path, episode: dict, skill: str | None = None,
     return graphs, actions, success
 
 
-def _replay_job(job) -> tuple:
-    """One demonstration, replayed in a worker process; graphs travel as msgpack bytes."""
-    h5, ep, skill, points, env_info = job
-    graphs, actions, ok = replay_episode(h5, ep, skill, default_builder(points), env_info=env_info)
-    return str(h5), ep, ok, [g.to_msgpack() for g in graphs], actions
+# ---- recorded states -> scene-graph episodes (the data set's path) ----------------------------
+
+def recorded_states(h5_path: str | Path, episode_id: int) -> tuple[np.ndarray, list[dict]]:
+    """The actions of one recorded episode and its env state before every action (and after
+    the last), as :meth:`set_state_dict` takes them."""
+    import h5py
+    from mani_skill.trajectory.dataset import load_h5_data
+    from mani_skill.trajectory.utils import dict_to_list_of_dicts
+
+    with h5py.File(h5_path, "r") as f:
+        traj = f[f"traj_{episode_id}"]
+        actions = np.asarray(traj["actions"], np.float32)
+        states = dict_to_list_of_dicts(load_h5_data(traj["env_states"]))
+    return actions, states
+
+
+def restore_episode(env, h5_path: str | Path, episode: dict, skill: str, builder: GraphBuilder,
+                    frame_stride: int = 1) -> list:
+    """One recorded demonstration as store frames, by restoring its recorded states, not by
+    replaying its physics: the scene is reset with the episode's seed (its objects, colours and
+    the env's own start poses), then every ``frame_stride``-th step's state is set and the
+    camera renders it, and that frame goes through the focus path; the other steps keep their
+    action and robot state only. Restoring is exact where a physics replay may diverge.
+    Hidden objects are carried by a :class:`NodeMemory` updated at the observed frames only,
+    as serving updates it at each ``/act``."""
+    from cbfocus.training.dataset import Frame
+
+    actions, states = recorded_states(h5_path, int(episode["episode_id"]))
+    env.reset(**episode.get("reset_kwargs", {"seed": episode["episode_seed"]}))
+    u = env.unwrapped
+    names = u.episode_bindings()[skill]
+    s = SKILLS[skill]
+    objects = [FocusObject(names[slot], role) for slot, role in s.roles]
+    text = s.text(**names)
+    memory = NodeMemory()
+    robot = next(k for k in states[0]["articulations"])
+    dof = (states[0]["articulations"][robot].shape[-1] - 13) // 2
+    frames = []
+    for t, a in enumerate(actions):
+        if t % frame_stride:
+            qpos = np.asarray(states[t]["articulations"][robot][13:13 + dof], np.float32)
+            frames.append(Frame(None, a, text, state=qpos))
+            continue
+        u.set_state_dict(states[t])
+        obs = u.get_obs()
+        gripper, tcp = gripper_state(env)
+        g = builder.build(camera_frames(env, obs), objects, gripper=gripper, tcp_pose=tcp, robot_state=robot_state(env),
+                          meta=FrameMeta("", t, text), memory=memory).graph
+        frames.append(Frame(g, a, text))
+    return frames
+
+
+_WORKER_ENVS: dict = {}
+
+
+def _restore_job(job) -> tuple:
+    """One demonstration in a worker process (one SAPIEN scene per env id, kept for the next
+    job); frames travel as msgpack bytes."""
+    import gymnasium as gym
+
+    import cbfocus.sim.tasks  # noqa: F401
+
+    h5, ep, skill, points, stride, env_info = job
+    key = (env_info["env_id"], json.dumps(env_info.get("env_kwargs", {}), sort_keys=True))
+    if key not in _WORKER_ENVS:
+        for old in _WORKER_ENVS.values():
+            old.close()
+        _WORKER_ENVS.clear()
+        kwargs = {**env_info.get("env_kwargs", {}), "obs_mode": "rgb+depth+segmentation"}
+        _WORKER_ENVS[key] = gym.make(env_info["env_id"], **kwargs)
+    frames = restore_episode(_WORKER_ENVS[key], h5, ep, skill, default_builder(points), stride)
+    packed = [(f.graph.to_msgpack() if f.graph is not None else None, f.action, f.text, f.state) for f in frames]
+    return str(h5), ep, packed
+
+
+def _worker_init() -> None:
+    import torch
+
+    torch.set_num_threads(1)
 
 
 def convert_demos(demo_dir: str | Path, store_path: str | Path, skill: str, points_per_node: int = 100,
-                  max_nodes: int = 4, limit: int | None = None, workers: int = 1, progress: bool = True) -> dict:
-    """Replay the successful demonstrations of ``skill`` in ``demo_dir`` into an
-    :class:`~cbfocus.training.dataset.EpisodeStore` of focused scene-graph frames.
+                  max_nodes: int = 4, limit: int | None = None, workers: int = 1, progress: bool = True,
+                  frame_stride: int = 1, max_episodes: int | None = None) -> dict:
+    """The successful demonstrations of ``skill`` in ``demo_dir`` into an
+    :class:`~cbfocus.training.dataset.EpisodeStore` of focused scene-graph frames, through
+    :func:`restore_episode` (every ``frame_stride``-th step observed).
 
-    ``workers`` processes replay in parallel (one SAPIEN scene each); this process alone writes
+    ``workers`` processes render in parallel (one SAPIEN scene each); this process alone writes
     the store. Resumable: episodes whose (file, episode id) the store already holds are skipped.
-    A replay that no longer ends in success (the simulator diverged) is left out and counted.
+    ``limit``: at most this many episodes in the store; ``max_episodes``: at most this many of
+    this skill's episodes.
     """
     import multiprocessing as mp
 
@@ -145,33 +222,42 @@ def convert_demos(demo_dir: str | Path, store_path: str | Path, skill: str, poin
 
     store = EpisodeStore(store_path, "a", max_nodes=max_nodes, points_per_node=points_per_node, state_dim=9, action_dim=8)
     have = {(e.get("source"), e.get("episode_id")) for e in store.episodes}
+    mine = sum(1 for e in store.episodes if e["skill"] == skill)
     todo = []
     for h5 in sorted(Path(demo_dir).glob(f"*.{skill}.w*.h5")):
         env_info, episodes = load_trajectories(h5)
         todo += [(h5, ep, env_info) for ep in episodes
                  if ep.get("success", True) and (h5.name, ep["episode_id"]) not in have]
+    todo.sort(key=lambda j: (int(j[1]["episode_seed"]), j[0].name))
     if limit is not None:
         todo = todo[:max(0, limit - len(have))]
-    stats = {"converted": 0, "diverged": 0, "frames": 0, "carried_nodes": 0}
-    jobs = [(str(h5), ep, skill, points_per_node, env_info) for h5, ep, env_info in todo]
-    pool = mp.get_context("spawn").Pool(workers) if workers > 1 and len(jobs) > 1 else None
+    if max_episodes is not None:
+        todo = todo[:max(0, max_episodes - mine)]
+    stats = {"converted": 0, "frames": 0, "observed_frames": 0, "carried_nodes": 0}
+    jobs = [(str(h5), ep, skill, points_per_node, frame_stride, env_info) for h5, ep, env_info in todo]
+    if workers > 1 and len(jobs) > 1:
+        pool = mp.get_context("spawn").Pool(min(workers, len(jobs)), initializer=_worker_init)
+        results = pool.imap_unordered(_restore_job, jobs)
+    else:
+        pool, results = None, map(_restore_job, jobs)
     try:
-        results = pool.imap_unordered(_replay_job, jobs) if pool else map(_replay_job, jobs)
-        for h5, ep, ok, packed, actions in tqdm(results, total=len(jobs), desc=f"{skill} -> graphs",
-                                                disable=not progress):
-            if not ok:
-                stats["diverged"] += 1
-                continue
-            graphs = [SceneGraph.from_msgpack(b) for b in packed]
-            frames = [Frame(g, a, g.meta.sub_goal) for g, a in zip(graphs, actions)]
-            stats["carried_nodes"] += sum(1 for g in graphs for n in g.nodes if n.role != Role.GRIPPER and n.mask_area == 0)
+        for h5, ep, packed in tqdm(results, total=len(jobs), desc=f"{skill} -> graphs", disable=not progress):
+            frames = [Frame(SceneGraph.from_msgpack(g) if g is not None else None, a, text, state)
+                      for g, a, text, state in packed]
+            seen = [f.graph for f in frames if f.graph is not None]
+            stats["carried_nodes"] += sum(1 for g in seen for n in g.nodes if n.role != Role.GRIPPER and n.mask_area == 0)
             store.add_episode(frames, EpisodeInfo(skill, int(ep["episode_seed"]),
-                                                  {"source": Path(h5).name, "episode_id": int(ep["episode_id"])}))
+                                                  {"source": Path(h5).name, "episode_id": int(ep["episode_id"]),
+                                                   "frame_stride": frame_stride}))
             stats["converted"] += 1
             stats["frames"] += len(frames)
+            stats["observed_frames"] += len(seen)
     finally:
         if pool:
             pool.close()
             pool.join()
+        for env in _WORKER_ENVS.values():
+            env.close()
+        _WORKER_ENVS.clear()
     stats["episodes_in_store"] = store.n_episodes
     return stats

@@ -11,8 +11,14 @@ without this library. Layout of one store (a zarr v3 group)::
     state      (T, S)       float32   robot joint state
     action     (T, A)       float32   action taken at that frame
     text_id    (T,)         int32     index into attrs["texts"] (the skill description)
+    observed   (T,)         bool      the frame was seen by the camera (its graph is stored)
     attrs: format, max_nodes, points_per_node, state_dim, action_dim, texts,
            episode_ends (cumulative frame counts), episodes (per-episode skill, seed, node names)
+
+Every control step of a demonstration is a frame (its action and robot state), but only the
+observed ones hold a graph: conversion may render every k-th step only (``frame_stride``), as
+serving looks at the scene only when it asks for a new action chunk. The sampler then starts
+sequences only at observed frames whose whole history is observed.
 """
 
 from __future__ import annotations
@@ -28,15 +34,16 @@ import zarr
 from cbfocus.graph.scene_graph import SceneGraph
 from cbfocus.graph.tensors import NUM_RELATIONS, edge_bits, edges_from_bits, graph_arrays
 
-STORE_FORMAT = "cbfocus-episodes-v1"
-FIELDS = ("points", "node_mask", "roles", "edge_bits", "state", "action", "text_id")
+STORE_FORMAT = "cbfocus-episodes-v2"
+FIELDS = ("points", "node_mask", "roles", "edge_bits", "state", "action", "text_id", "observed")
 
 
 @dataclass
 class Frame:
-    graph: SceneGraph   # focused graph; its robot_state is the frame's state
-    action: np.ndarray  # (A,)
-    text: str           # the sub-goal / atomic-skill description
+    graph: SceneGraph | None   # focused graph (its robot_state is the frame's state); None: not observed
+    action: np.ndarray         # (A,)
+    text: str                  # the sub-goal / atomic-skill description
+    state: np.ndarray | None = None   # the robot state of an unobserved frame
 
 
 @dataclass
@@ -63,7 +70,7 @@ class EpisodeStore:
             spec = {"points": ((0, N, P, 3), "float32", (256, N, P, 3)), "node_mask": ((0, N), "bool", (4096, N)),
                     "roles": ((0, N), "int8", (4096, N)), "edge_bits": ((0, N, N), "uint32", (4096, N, N)),
                     "state": ((0, S), "float32", (4096, S)), "action": ((0, A), "float32", (4096, A)),
-                    "text_id": ((0,), "int32", (4096,))}
+                    "text_id": ((0,), "int32", (4096,)), "observed": ((0,), "bool", (4096,))}
             for name, (shape, dtype, chunks) in spec.items():
                 self.root.create_array(name, shape=shape, dtype=dtype, chunks=chunks)
             self.root.attrs.update({"format": STORE_FORMAT, "max_nodes": N, "points_per_node": P, "state_dim": S,
@@ -94,21 +101,32 @@ class EpisodeStore:
         if not frames:
             raise ValueError("an episode needs at least one frame")
         texts = self.texts
-        arrs = {k: [] for k in ("points", "node_mask", "roles", "edge_bits", "state", "action", "text_id")}
+        arrs = {k: [] for k in FIELDS}
+        if frames[0].graph is None:
+            raise ValueError("an episode's first frame must be observed")
+        N, P = self.max_nodes, self.points_per_node
         for f in frames:
-            if f.graph.robot_state is None or f.graph.robot_state.shape != (self.state_dim,):
-                raise ValueError(f"every frame's graph needs robot_state of shape ({self.state_dim},)")
+            state = f.graph.robot_state if f.graph is not None else f.state
+            if state is None or np.shape(state) != (self.state_dim,):
+                raise ValueError(f"every frame needs a robot state of shape ({self.state_dim},)")
             act = np.asarray(f.action, np.float32).reshape(-1)
             if act.shape != (self.action_dim,):
                 raise ValueError(f"action must have shape ({self.action_dim},), got {act.shape}")
-            g = graph_arrays(f.graph, self.max_nodes, self.points_per_node)
             if f.text not in texts:
                 texts.append(f.text)
-            arrs["points"].append(g["points"])
-            arrs["node_mask"].append(g["node_mask"])
-            arrs["roles"].append(g["roles"].astype(np.int8))
-            arrs["edge_bits"].append(edge_bits(g["edges"]))
-            arrs["state"].append(f.graph.robot_state)
+            if f.graph is not None:
+                g = graph_arrays(f.graph, N, P)
+                arrs["points"].append(g["points"])
+                arrs["node_mask"].append(g["node_mask"])
+                arrs["roles"].append(g["roles"].astype(np.int8))
+                arrs["edge_bits"].append(edge_bits(g["edges"]))
+            else:
+                arrs["points"].append(np.zeros((N, P, 3), np.float32))
+                arrs["node_mask"].append(np.zeros(N, bool))
+                arrs["roles"].append(np.zeros(N, np.int8))
+                arrs["edge_bits"].append(np.zeros((N, N), np.uint32))
+            arrs["observed"].append(f.graph is not None)
+            arrs["state"].append(np.asarray(state, np.float32))
             arrs["action"].append(act)
             arrs["text_id"].append(texts.index(f.text))
         for k, v in arrs.items():
@@ -139,6 +157,11 @@ class EpisodeStore:
         # only the chunks that hold these rows are read
         return {k: np.asarray(self.root[k].oindex[rows]) for k in FIELDS}, np.cumsum([ends[e] - starts[e] for e in eps])
 
+    def episodes_of(self, skills: Sequence[str]) -> list[int]:
+        """The indices of the episodes of these skills."""
+        want = set(skills)
+        return [i for i, e in enumerate(self.episodes) if e["skill"] in want]
+
 
 def sequence_indices(episode_ends: np.ndarray, horizon: int, pad_before: int, pad_after: int) -> np.ndarray:
     """(M, horizon) frame indices of every training sequence, padded at episode edges by
@@ -160,7 +183,8 @@ class SequenceSampler:
     The action chunk is the ``horizon`` frames from ``t - (n_obs_steps - 1)`` (Diffusion
     Policy's window); the observation history is the frames at ``t + offset`` for each of
     ``history_offsets`` (default: consecutive frames), clamped to the episode's first frame,
-    as serving pads the history at a sub-goal's start."""
+    as serving pads the history at a sub-goal's start. With an ``observed`` field in ``data``,
+    only sequences whose current frame and history are all observed are kept."""
 
     def __init__(self, data: dict[str, np.ndarray], episode_ends: np.ndarray, horizon: int,
                  n_obs_steps: int, n_action_steps: int, history_offsets: Sequence[int] | None = None) -> None:
@@ -176,6 +200,11 @@ class SequenceSampler:
         current = self.indices[:, n_obs_steps - 1]
         start = np.r_[0, ends[:-1]][np.searchsorted(ends, current, side="right")]
         self.obs_indices = np.maximum(current[:, None] + offsets[None], start[:, None])   # (M, To)
+        if "observed" in data:
+            keep = np.asarray(data["observed"], bool)[self.obs_indices].all(axis=1)
+            self.indices, self.obs_indices = self.indices[keep], self.obs_indices[keep]
+            if len(self.indices) == 0:
+                raise ValueError("no sequence has its whole observation history observed (frame stride vs obs_stride?)")
 
     @classmethod
     def for_policy(cls, data: dict[str, np.ndarray], episode_ends: np.ndarray, cfg) -> "SequenceSampler":

@@ -1,0 +1,73 @@
+"""The benchmark's training data set in one resumable command: expert demonstrations of every
+atomic skill in its plain training scene, converted into one episode store through the focus path.
+
+    python -m cbfocus.sim dataset [--out data] [-n 100] [--workers 2] [--frame-stride 4]
+
+1. ``<out>/demos/<skill>/``: ``n`` successful demonstrations per skill, recorded without cameras
+   (:mod:`cbfocus.sim.demos`; seeds from 0 up, failures skipped).
+2. ``<out>/skills.zarr``: every demonstration as focused scene-graph frames
+   (:func:`~cbfocus.sim.convert.convert_demos`): recorded states restored, every
+   ``frame_stride``-th step rendered. The policy's history spacing (``obs_stride``, 8) must be a
+   multiple of the stride.
+
+Each step skips what is already there, so an interrupted run picks up where it stopped.
+``<out>/dataset.json`` keeps the seeds of every skill's demonstrations, so evaluation seeds can
+be kept apart from them.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from cbfocus.sim.registry import TRAINING
+
+DEFAULT_FRAME_STRIDE = 4
+
+
+def build_dataset(out: str | Path = "data", n: int = 100, workers: int = 2, frame_stride: int = DEFAULT_FRAME_STRIDE,
+                  points_per_node: int = 100, skills: list[str] | None = None, progress: bool = True) -> dict:
+    """Demonstrations, then the store; returns the manifest written to ``<out>/dataset.json``."""
+    from cbfocus.sim.convert import convert_demos
+    from cbfocus.sim.demos import generate, recorded_seeds
+    from cbfocus.training.dataset import EpisodeStore
+
+    out = Path(out)
+    skills = list(skills or TRAINING)
+    unknown = sorted(set(skills) - set(TRAINING))
+    if unknown:
+        raise ValueError(f"no training scene for {unknown}; skills: {sorted(TRAINING)}")
+    store_path = out / "skills.zarr"
+    if (store_path / "zarr.json").exists():
+        have = EpisodeStore(store_path)
+        strides = {e.get("frame_stride", 1) for e in have.episodes}
+        if have.points_per_node != points_per_node or strides - {frame_stride}:
+            raise ValueError(f"{store_path} holds {have.points_per_node} points per node at frame strides {sorted(strides)}; "
+                             f"asked for {points_per_node} at {frame_stride}: use another --out")
+    timings: dict[str, dict] = {}
+    for skill in skills:
+        t0 = time.perf_counter()
+        made = generate(skill, out / "demos" / skill, n, workers=workers, progress=progress)
+        if made < n:
+            raise RuntimeError(f"{skill}: only {made} of {n} demonstrations succeeded")
+        t1 = time.perf_counter()
+        stats = convert_demos(out / "demos" / skill, store_path, skill, points_per_node, workers=workers,
+                              progress=progress, frame_stride=frame_stride, max_episodes=n)
+        t2 = time.perf_counter()
+        timings[skill] = {"demos_s": round(t1 - t0, 1), "convert_s": round(t2 - t1, 1), **stats}
+    store = EpisodeStore(store_path)
+    manifest = {
+        "store": str(store_path), "frame_stride": frame_stride, "points_per_node": points_per_node,
+        "demos_per_skill": n, "episodes": store.n_episodes, "frames": int(store.episode_ends[-1]),
+        "seeds": {s: sorted(recorded_seeds(out / "demos" / s, s)) for s in skills},
+        "store_seeds": {s: sorted(int(e["seed"]) for e in store.episodes if e["skill"] == s) for s in skills},
+        "last_run": timings,
+    }
+    (out / "dataset.json").write_text(json.dumps(manifest, indent=1))
+    return manifest
+
+
+def demo_seeds(manifest_path: str | Path) -> dict[str, list[int]]:
+    """The seeds of the demonstrations in a data set's store, per skill."""
+    return json.loads(Path(manifest_path).read_text())["store_seeds"]
