@@ -160,6 +160,9 @@ class TrainConfig(_Cfg):
     seed: int = 0
     device: str = "auto"             # "auto": CUDA when present
     num_workers: int = 0
+    # bf16 autocast of forward and loss (weights, optimizer and EMA stay fp32); "auto": on where the
+    # hardware does bf16 matrix products (CUDA with bf16, or a CPU with oneDNN bf16: AVX512-BF16 / AMX)
+    precision: Literal["auto", "bf16", "fp32"] = "auto"
 
 
 def preset(name: str, **overrides) -> PolicyConfig:

@@ -27,10 +27,12 @@ class PointNetEncoder(nn.Module):
         if cfg.final_norm == "layernorm":
             proj.append(nn.LayerNorm(cfg.out_dim))
         self.proj = nn.Sequential(*proj)
+        self.out_dim = cfg.out_dim
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         x = self.mlp(points)
-        x = torch.amax(x, dim=-2)
+        # max with indices: its backward scatters to the winners, cheaper than amax's mask
+        x = torch.max(x, dim=-2).values
         return self.proj(x)
 
 
@@ -53,9 +55,18 @@ class NodeEncoder(nn.Module):
         self.out_dim = pn.out_dim + node.state_mlp_dims[-1]
         self.role_emb = nn.Embedding(num_roles, self.out_dim) if node.role_embedding else None
 
-    def forward(self, points: torch.Tensor, roles: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """points (B, N, P, 3), roles (B, N) long, state (B, S) -> (B, N, D)."""
-        f = self.pointnet(points)
+    def forward(self, points: torch.Tensor, roles: torch.Tensor, state: torch.Tensor,
+                node_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """points (B, N, P, 3), roles (B, N) long, state (B, S) -> (B, N, D). With ``node_mask``
+        the PointNet runs on the present nodes only (padded slots get a zero point feature:
+        the GAT gives them only their self-loop and the pooling leaves them out, so the graph
+        feature is the same, at a fraction of the cost in training). An ONNX export traces
+        the dense path, whose shapes do not depend on the data."""
+        if node_mask is not None and not torch.onnx.is_in_onnx_export():
+            present = self.pointnet(points[node_mask])
+            f = present.new_zeros(*points.shape[:2], self.pointnet.out_dim).index_put((node_mask,), present)
+        else:
+            f = self.pointnet(points)
         s = self.state_mlp(state)[:, None, :].expand(-1, f.shape[1], -1)
         x = torch.cat([f, s], dim=-1)
         if self.role_emb is not None:

@@ -24,10 +24,21 @@ class FocusPolicyNet(nn.Module):
         self.unet = ConditionalUnet1D(cfg.action_dim, cfg.global_cond_dim, cfg.unet)
 
     def encode_graph(self, points: torch.Tensor, node_mask: torch.Tensor, roles: torch.Tensor,
-                     edges: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """Batched graphs (B, N, ...) and normalized robot state (B, S) -> (B, gat.out_dim)."""
-        x = self.node_encoder(points, roles, state)
+                     edges: torch.Tensor, state: torch.Tensor, skip_padding: bool = True) -> torch.Tensor:
+        """Batched graphs (B, N, ...) and normalized robot state (B, S) -> (B, gat.out_dim).
+        ``skip_padding``: run the PointNet on present nodes only (same result, less work)."""
+        x = self.node_encoder(points, roles, state, node_mask if skip_padding else None)
         return self.gat(x, edges, node_mask)
+
+    def forward(self, points: torch.Tensor, node_mask: torch.Tensor, roles: torch.Tensor, edges: torch.Tensor,
+                state: torch.Tensor, text_emb: torch.Tensor, noisy_action: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
+        """The training pass: observation histories (B, To, N, ...), normalized states (B, To, S),
+        text embeddings (B, Dt), noisy chunks (B, H, A) at ``timesteps`` (B,) -> the U-Net's
+        prediction (B, H, A)."""
+        B, To = points.shape[:2]
+        flat = lambda x: x.flatten(0, 1)  # noqa: E731
+        feat = self.encode_graph(flat(points), flat(node_mask), flat(roles), flat(edges), flat(state)).view(B, To, -1)
+        return self.unet(noisy_action, timesteps, self.global_cond(feat, state, text_emb))
 
     def global_cond(self, graph_feat: torch.Tensor, state: torch.Tensor, text_emb: torch.Tensor) -> torch.Tensor:
         """graph_feat (B, To, G), normalized state (B, To, S), text_emb (B, Dt) -> (B, To*(G+S+T))."""

@@ -1,13 +1,16 @@
 """Train a policy on an episode store.
 
-    python -m cbfocus.training --store data/episodes.zarr --out runs/cpu --preset cpu [--steps N]
+    python -m cbfocus.training --store data/skills.zarr --out runs/cpu --preset cpu [--steps N]
+    torchrun --standalone --nproc_per_node 2 -m cbfocus.training --store ... --out ...   # DDP
 
-Resumes from ``--out`` when a training state is there (``--fresh`` starts over).
+Resumes from ``--out`` when a training state is there (``--fresh`` starts over). Under
+``torchrun`` every process trains on its share of the same global ``--batch-size``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 
 from cbfocus.config import PRESETS, TrainConfig, preset
@@ -25,8 +28,11 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-size", type=int, default=TrainConfig().batch_size)
     ap.add_argument("--lr", type=float, default=TrainConfig().lr)
     ap.add_argument("--checkpoint-every", type=int, default=TrainConfig().checkpoint_every)
+    ap.add_argument("--log-every", type=int, default=TrainConfig().log_every)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="auto")
+    ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default=TrainConfig().precision)
+    ap.add_argument("--warmup-steps", type=int, default=TrainConfig().warmup_steps)
     ap.add_argument("--fresh", action="store_true", help="discard an existing training state in --out")
     args = ap.parse_args(argv)
     store = EpisodeStore(args.store)
@@ -35,8 +41,9 @@ def main(argv=None) -> int:
     if store.max_nodes > cfg.gat.max_nodes:
         cfg = cfg.model_copy(update={"gat": cfg.gat.model_copy(update={"max_nodes": store.max_nodes})})
     tc = TrainConfig(num_steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                     checkpoint_every=args.checkpoint_every, seed=args.seed, device=args.device)
-    if args.fresh:
+                     checkpoint_every=args.checkpoint_every, seed=args.seed, device=args.device,
+                     precision=args.precision, warmup_steps=args.warmup_steps, log_every=args.log_every)
+    if args.fresh and int(os.environ.get("RANK", "0")) == 0:
         shutil.rmtree(args.out, ignore_errors=True)
     path = Trainer(store, cfg, tc, args.out, make_text_encoder(cfg.text)).train(resume=True)
     print(f"checkpoint: {path}")

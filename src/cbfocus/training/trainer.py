@@ -5,6 +5,12 @@ AdamW, cosine schedule with linear warm-up (diffusers ``get_scheduler``), EMA of
 (tqdm), loss CSV and PNG curve, periodic checkpoints of the EMA weights, and a resumable
 training state. Batches are drawn with a generator seeded by (seed, step), so a resumed
 run sees the same batches as an uninterrupted one.
+
+Under ``torchrun`` (``WORLD_SIZE`` > 1) the model is wrapped in DistributedDataParallel (gloo
+on CPU, nccl on CUDA). ``batch_size`` stays the global batch: every process draws the same
+global batch, noise and timesteps, and trains on its share of the rows, so the averaged
+gradient is the single-process one and the run matches a one-process run of the same batch.
+Rank 0 alone logs, keeps the EMA and writes checkpoints.
 """
 
 from __future__ import annotations
@@ -42,26 +48,92 @@ def pick_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def diffusion_loss(net: FocusPolicyNet, batch: dict[str, torch.Tensor], text_emb: torch.Tensor,
-                   noise_sched, gen: torch.Generator | None = None) -> torch.Tensor:
-    pts = batch["points"]
-    B, To = pts.shape[:2]
-    flat = lambda x: x.flatten(0, 1)  # noqa: E731
-    gfeat = net.encode_graph(flat(pts), flat(batch["node_mask"]), flat(batch["roles"]), flat(batch["edges"]),
-                             flat(batch["state"])).view(B, To, -1)
-    cond = net.global_cond(gfeat, batch["state"], text_emb)
-    return denoising_loss(net.unet, cond, batch["action"], noise_sched, gen)
+def diffusion_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], text_emb: torch.Tensor,
+                   noise_sched, gen: torch.Generator | None = None, noise: torch.Tensor | None = None,
+                   timesteps: torch.Tensor | None = None) -> torch.Tensor:
+    """The whole network's loss on a batch of observation histories and action chunks; ``model``
+    is a :class:`FocusPolicyNet` or its DistributedDataParallel wrapper (called through
+    ``forward``, as DDP needs)."""
+    def unet(noisy, t, _):
+        return model(batch["points"], batch["node_mask"], batch["roles"], batch["edges"], batch["state"], text_emb, noisy, t)
+
+    return denoising_loss(unet, None, batch["action"], noise_sched, gen, noise, timesteps)
 
 
-def denoising_loss(unet: torch.nn.Module, cond: torch.Tensor, action: torch.Tensor, noise_sched,
-                   gen: torch.Generator | None = None) -> torch.Tensor:
+def denoising_loss(unet, cond: torch.Tensor | None, action: torch.Tensor, noise_sched,
+                   gen: torch.Generator | None = None, noise: torch.Tensor | None = None,
+                   timesteps: torch.Tensor | None = None) -> torch.Tensor:
     """The U-Net's loss for normalized action chunks (B, H, A) under global conditioning (B, K):
-    noise them at random DDPM timesteps, predict the noise (or the clean chunk)."""
-    noise = torch.randn(action.shape, generator=gen, device="cpu").to(action.device)
-    t = torch.randint(0, noise_sched.config.num_train_timesteps, (len(action),), generator=gen, device="cpu").to(action.device)
+    noise them at random DDPM timesteps, predict the noise (or the clean chunk). ``noise`` and
+    ``timesteps``: drawn by the caller (else from ``gen``)."""
+    if noise is None:
+        noise = torch.randn(action.shape, generator=gen, device="cpu")
+    if timesteps is None:
+        timesteps = torch.randint(0, noise_sched.config.num_train_timesteps, (len(action),), generator=gen, device="cpu")
+    noise, t = noise.to(action.device), timesteps.to(action.device)
     noisy = noise_sched.add_noise(action, noise, t)
     target = action if noise_sched.config.prediction_type == "sample" else noise
-    return F.mse_loss(unet(noisy, t, cond), target)
+    return F.mse_loss(unet(noisy, t, cond).float(), target)
+
+
+def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
+    """bf16 for ``precision`` "bf16", or for "auto" where the hardware multiplies in bf16; else None."""
+    if precision == "fp32":
+        return None
+    if precision == "bf16":
+        return torch.bfloat16
+    if device.type == "cuda":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
+    return torch.bfloat16 if torch.ops.mkldnn._is_mkldnn_bf16_supported() else None
+
+
+class Distributed:
+    """This process's place under ``torchrun`` (world size 1 without it)."""
+
+    def __init__(self, device: torch.device) -> None:
+        import torch.distributed as dist
+
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        if self.world > 1 and not dist.is_initialized():
+            dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        self.main = self.rank == 0
+
+    def device(self, device: torch.device) -> torch.device:
+        if device.type == "cuda" and self.world > 1:
+            torch.cuda.set_device(self.local_rank)
+            return torch.device("cuda", self.local_rank)
+        return device
+
+    def rows(self, batch_size: int) -> slice:
+        if batch_size % self.world:
+            raise ValueError(f"the global batch {batch_size} must divide by the {self.world} processes")
+        per = batch_size // self.world
+        return slice(self.rank * per, (self.rank + 1) * per)
+
+    def mean(self, value: torch.Tensor) -> float:
+        """The mean over the processes of a scalar (the global batch's loss, for the log)."""
+        if self.world > 1:
+            import torch.distributed as dist
+
+            value = value.clone()
+            dist.all_reduce(value)
+            value /= self.world
+        return float(value)
+
+    def barrier(self) -> None:
+        if self.world > 1:
+            import torch.distributed as dist
+
+            dist.barrier()
+
+
+def make_optimizer(net: torch.nn.Module, lr: float, weight_decay: float, betas: tuple[float, float],
+                   fused: bool = True) -> torch.optim.AdamW:
+    """AdamW; ``fused``: one kernel over all parameters (CPU and CUDA), several times faster
+    than the per-parameter loop on a model of many small tensors."""
+    return torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=weight_decay, betas=betas, fused=fused)
 
 
 class Trainer:
@@ -76,8 +148,10 @@ class Trainer:
             raise ValueError("store state/action dims differ from the config")
         self.cfg, self.tcfg, self.out = cfg, tcfg, Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
-        self.device = pick_device(tcfg.device)
-        self.progress = progress
+        self.dist = Distributed(pick_device(tcfg.device))
+        self.device = self.dist.device(pick_device(tcfg.device))
+        self.amp = autocast_dtype(tcfg.precision, self.device)
+        self.progress = progress and self.dist.main
         if episodes is None:
             data, ends = store.load(), store.episode_ends
         else:
@@ -90,15 +164,21 @@ class Trainer:
         self.text_table = torch.as_tensor(text_encoder.encode(self.texts), dtype=torch.float32, device=self.device)
         torch.manual_seed(tcfg.seed)
         self.net = FocusPolicyNet(cfg).to(self.device)
-        self.ema = EMAModel(self.net.parameters(), power=tcfg.ema_power)
-        self.opt = torch.optim.AdamW(self.net.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay, betas=tcfg.betas)
+        self.model = self.net   # what the loss runs: DDP's wrapper under torchrun
+        if self.dist.world > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            self.model = DistributedDataParallel(self.net, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+        self.ema = EMAModel(self.net.parameters(), power=tcfg.ema_power, foreach=True)
+        self.opt = make_optimizer(self.net, tcfg.lr, tcfg.weight_decay, tcfg.betas)
         self.lr_sched = get_scheduler("cosine", optimizer=self.opt, num_warmup_steps=tcfg.warmup_steps,
                                       num_training_steps=tcfg.num_steps)
         self.noise_sched = training_scheduler(cfg.diffusion)
         self.step = 0
         self.meta = {"texts": self.texts, "store": str(store.path),
                      "episodes": store.n_episodes if episodes is None else [int(e) for e in episodes],
-                     "train": json.loads(tcfg.model_dump_json())}
+                     "train": json.loads(tcfg.model_dump_json()), "processes": self.dist.world,
+                     "precision": str(self.amp).replace("torch.", "") if self.amp else "float32"}
 
     # ---- state ---------------------------------------------------------------------------
     def save_state(self) -> None:
@@ -158,12 +238,14 @@ class Trainer:
         tc = self.tcfg
         if resume:
             self.load_state()
+        main = self.dist.main
         log_path = self.out / "loss.csv"
         new_log = not log_path.exists() or self.step == 0
-        logf = open(log_path, "w" if new_log else "a", newline="")
-        writer = csv.writer(logf)
-        if new_log:
+        logf = open(log_path, "w" if new_log else "a", newline="") if main else None
+        writer = csv.writer(logf) if main else None
+        if main and new_log:
             writer.writerow(["step", "loss", "lr", "elapsed_s"])
+        rows = self.dist.rows(tc.batch_size)
         t0 = time.time()
         self.net.train()
         bar = tqdm(total=tc.num_steps, initial=self.step, desc="train", disable=not self.progress, dynamic_ncols=True)
@@ -173,32 +255,42 @@ class Trainer:
                 rng = np.random.default_rng([tc.seed, self.step])
                 gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
                 nb = self.sampler.sample(rng, tc.batch_size)
+                action_shape = nb["action"].shape
+                noise = torch.randn(action_shape, generator=gen)
+                t = torch.randint(0, self.noise_sched.config.num_train_timesteps, (action_shape[0],), generator=gen)
+                nb = {k: v[rows] for k, v in nb.items()}
                 batch = self._tensor_batch(nb)
                 text = self.text_table[torch.from_numpy(nb["text_id"]).long().to(self.device)]
-                loss = diffusion_loss(self.net, batch, text, self.noise_sched, gen)
+                with torch.autocast(self.device.type, dtype=self.amp or torch.float32, enabled=self.amp is not None):
+                    loss = diffusion_loss(self.model, batch, text, self.noise_sched, noise=noise[rows], timesteps=t[rows])
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
                 self.opt.step()
                 self.lr_sched.step()
-                self.ema.step(self.net.parameters())
+                if main:
+                    self.ema.step(self.net.parameters())
                 self.step += 1
-                running.append(loss.item())
-                if self.step % tc.log_every == 0 or self.step == tc.num_steps:
+                running.append(self.dist.mean(loss.detach()))
+                if main and (self.step % tc.log_every == 0 or self.step == tc.num_steps):
                     writer.writerow([self.step, float(np.mean(running)), self.lr_sched.get_last_lr()[0],
                                      round(time.time() - t0, 2)])
                     logf.flush()
                     bar.set_postfix(loss=f"{np.mean(running):.4f}")
                     running = []
                 bar.update(1)
-                if self.step % tc.checkpoint_every == 0 and self.step < tc.num_steps:
+                if main and self.step % tc.checkpoint_every == 0 and self.step < tc.num_steps:
                     self.save_state()
                     self.save_policy()
         finally:
             bar.close()
-            logf.close()
-        self.save_state()
-        path = self.save_policy()
-        plot_loss(log_path, self.out / "loss.png")
+            if logf:
+                logf.close()
+        path = self.out / "checkpoint"
+        if main:
+            self.save_state()
+            path = self.save_policy()
+            plot_loss(log_path, self.out / "loss.png")
+        self.dist.barrier()
         return path
 
 
