@@ -62,12 +62,16 @@ def _digest(path: Path) -> str:
 
 
 def save_checkpoint(path: str | os.PathLike, net: torch.nn.Module, config: PolicyConfig,
-                    normalizer: PolicyNormalizer, meta: dict[str, Any] | None = None) -> str:
-    """Write atomically (temp folder, then rename); returns the checkpoint id."""
+                    normalizer: PolicyNormalizer, meta: dict[str, Any] | None = None,
+                    weights_dtype: torch.dtype = torch.float32) -> str:
+    """Write atomically (temp folder, then rename); returns the checkpoint id. ``weights_dtype``
+    float16 halves the file (a checkpoint to ship); loading casts the weights back to float32.
+    The normalizer stays float32."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".tmp-ckpt-", dir=path.parent))
-    tensors = {f"net.{k}": v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
+    tensors = {f"net.{k}": (v.detach().cpu().to(weights_dtype) if v.is_floating_point() else v.detach().cpu()).contiguous()
+               for k, v in net.state_dict().items()}
     tensors.update({k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in normalizer.tensors().items()})
     save_file(tensors, str(tmp / WEIGHTS_FILE))
     cid = _digest(tmp / WEIGHTS_FILE)
@@ -121,7 +125,8 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
         normalizer = PolicyNormalizer.from_tensors(arrays)
     except KeyError as exc:
         raise CheckpointError(f"{w_file}: missing normalizer tensor {exc.args[0]}") from None
-    state = {k[4:]: torch.from_numpy(v) for k, v in arrays.items() if k.startswith("net.")}
+    state = {k[4:]: torch.from_numpy(v).float() if np.issubdtype(v.dtype, np.floating) else torch.from_numpy(v)
+             for k, v in arrays.items() if k.startswith("net.")}
     cid = doc.get("checkpoint_id") or _digest(w_file)
     return Checkpoint(config, state, normalizer, cid, doc.get("meta") or {}, path)
 

@@ -1,0 +1,112 @@
+"""A training run's policy as a checkpoint to ship, with its model card.
+
+    python -m cbfocus.training.release runs/cbf-cpu --out checkpoints/cbf-cpu-13skills \\
+        [--dataset data/dataset.json] [--results results/] [--command "..."]
+
+Writes ``<out>/`` (the EMA weights in float16, which halves the file; loading casts them back to
+float32), ``<out>/loss.png``, ``<out>/loss.csv`` and ``<out>/MODEL_CARD.md``: the training command,
+the data set (skills, demonstrations, seeds, frame stride), the steps, the loss curve, and the
+evaluation numbers of ``results/table.json`` when given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+
+import torch
+
+
+def _ranges(seeds: list[int]) -> str:
+    """[0, 1, 2, 5] -> "0–2, 5"."""
+    out, start, prev = [], None, None
+    for s in sorted(seeds):
+        if start is None:
+            start = prev = s
+        elif s == prev + 1:
+            prev = s
+        else:
+            out.append(f"{start}–{prev}" if prev > start else f"{start}")
+            start = prev = s
+    if start is not None:
+        out.append(f"{start}–{prev}" if prev > start else f"{start}")
+    return ", ".join(out)
+
+
+def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, command: str | None) -> str:
+    meta, cfg = ckpt.meta, ckpt.config
+    train = meta.get("train", {})
+    lines = [f"# Compose by Focus policy `{ckpt.checkpoint_id}`", "",
+             f"One scene-graph diffusion policy over the benchmark's atomic skills ({len(meta.get('texts', []))} skill "
+             f"texts), preset `{cfg.preset}`, trained by this project's pipeline only. Weights: the EMA, stored in "
+             "float16.", "", "## How it was made", ""]
+    if command:
+        lines += ["```", command, "```", ""]
+    lines += [f"- steps: {meta.get('step')}, global batch {train.get('batch_size')}, lr {train.get('lr')}, "
+              f"warm-up {train.get('warmup_steps')}, seed {train.get('seed')}, {meta.get('processes', 1)} process(es), "
+              f"precision {meta.get('precision', 'float32')}",
+              f"- history: {cfg.n_obs_steps} frames {cfg.obs_stride} steps apart; chunk: horizon {cfg.horizon}, "
+              f"{cfg.n_action_steps} executed; {cfg.points_per_node} points per node; "
+              f"{cfg.diffusion.prediction_type} prediction, DDIM {cfg.diffusion.num_inference_steps} steps", ""]
+    if dataset:
+        lines += ["## Data", "", f"`python -m cbfocus.sim dataset`: {dataset['demos_per_skill']} scripted-expert "
+                  f"demonstrations per skill in its plain training scene, every {dataset['frame_stride']}th step "
+                  f"rendered ({dataset['episodes']} episodes, {dataset['frames']} steps).", "",
+                  "| skill | demonstrations | seeds |", "|---|---|---|"]
+        for skill, seeds in dataset.get("store_seeds", {}).items():
+            lines.append(f"| {skill} | {len(seeds)} | {_ranges(seeds)} |")
+        lines.append("")
+    lines += ["## Loss", "", "![loss](loss.png)", ""]
+    if results:
+        sg = results["scene_graph"]
+        lines += ["## Evaluation (closed loop over HTTP, `python -m clients.evaluate`)", "",
+                  f"{sg['seeds']} seeds per scene, disjoint from the demonstrations' seeds.", "",
+                  "| family | single | composition |", "|---|---|---|"]
+        for fam in sorted(set(sg.get("single", {})) | set(sg.get("composition", {}))):
+            s, c = sg["single"].get(fam), sg["composition"].get(fam)
+            lines.append(f"| {fam} | {'—' if s is None else f'{s:.2f}'} | {'—' if c is None else f'{c:.2f}'} |")
+        for env_id, v in sg.get("held_out", {}).items():
+            lines.append(f"| held out: {env_id} | | {v:.2f} |")
+        lines.append("")
+    else:
+        lines += ["## Evaluation", "", "Not evaluated yet.", ""]
+    return "\n".join(lines)
+
+
+def release(run: str | Path, out: str | Path, dataset: str | Path | None = None, results: str | Path | None = None,
+            command: str | None = None) -> Path:
+    from cbfocus.policy.checkpoint import build_net, load_checkpoint, save_checkpoint
+
+    run, out = Path(run), Path(out)
+    ckpt = load_checkpoint(run / "checkpoint")
+    net = build_net(ckpt)
+    save_checkpoint(out, net, ckpt.config, ckpt.normalizer, ckpt.meta, weights_dtype=torch.float16)
+    shipped = load_checkpoint(out)
+    for name in ("loss.png", "loss.csv"):
+        if (run / name).is_file():
+            shutil.copy(run / name, out / name)
+    ds = json.loads(Path(dataset).read_text()) if dataset and Path(dataset).is_file() else None
+    res = None
+    if results and (Path(results) / "table.json").is_file():
+        res = json.loads((Path(results) / "table.json").read_text())
+    (out / "MODEL_CARD.md").write_text(model_card(shipped, run, ds, res, command))
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m cbfocus.training.release", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run", help="a training run's folder (holds checkpoint/)")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--dataset", default="data/dataset.json")
+    ap.add_argument("--results", help="an evaluation's folder (its table.json goes into the card)")
+    ap.add_argument("--command", help="the training command, for the card")
+    args = ap.parse_args(argv)
+    print(release(args.run, args.out, args.dataset, args.results, args.command))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
