@@ -115,3 +115,23 @@ def test_scene_as_names_only():
     p = D.decompose("pull one cube back with red tool and push another cube away with yellow tool, while avoiding "
                     "the obstacles", ["blue cube", "green cube", "red tool", "yellow tool", "obstacle"])
     assert [g.skill for g in p.sub_goals] == ["pull_around_obstacle_right", "push_past_obstacle"]
+
+
+def test_an_atomic_skill_in_its_own_words_is_a_one_step_plan():
+    """Each training scene's instruction is its skill's text: the plan is that skill alone, on the
+    objects it names (with the scene's object names, and without them)."""
+    from cbfocus.planner.skills import SKILLS
+    from cbfocus.sim.registry import TRAINING, bindings
+
+    d = RuleBasedDecomposer()
+    for skill in TRAINING:
+        names = bindings(skill)
+        text = SKILLS[skill].text(**names)
+        for scene in (sorted(set(names.values())), None):
+            plan = d.decompose(text, scene)
+            assert [g.skill for g in plan.sub_goals] == [skill], (text, scene)
+            assert [o.name for o in plan.sub_goals[0].objects] == [names[slot] for slot, _ in SKILLS[skill].roles]
+    # a composition instruction that starts like an atomic one is still the composition
+    plan = d.decompose("put the blue cube into the bin so that only the blue cube remains inside",
+                       ["red cube", "blue cube", "bin"])
+    assert [g.skill for g in plan.sub_goals] == ["take_out_of_bin", "put_into_bin"]

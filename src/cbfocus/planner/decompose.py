@@ -63,6 +63,11 @@ def _kind(name: str) -> str | None:
     return next((k for k in SORT_KINDS if k in name.split()), None)
 
 
+def _template(description: str) -> re.Pattern:
+    """An atomic skill's description as a pattern with a named group per slot."""
+    return re.compile(re.sub(r"\\\{(\w+)\\\}", r"(?P<\1>.+?)", re.escape(_norm(description))))
+
+
 def scene_text(scene: SceneGraph) -> str:
     """The scene description a language model plans from: every object with its colour and
     where it is (table frame, metres; the robot stands at -x), then the relations."""
@@ -94,7 +99,7 @@ class RuleBasedDecomposer:
             edges = {(e.src.lower(), e.relation.value, e.dst.lower()) for e in scene.edges} if scene else set()
             if scene is not None:  # rules look nodes up by lower-case name
                 scene = SceneGraph([Node(n.name.lower(), n.role, n.points, n.mask_area, n.color) for n in scene.nodes])
-        for rule in (self._cube_in_out, self._sort, self._stacking, self._obstacles, self._tools):
+        for rule in (self._atomic, self._cube_in_out, self._sort, self._stacking, self._obstacles, self._tools):
             goals = rule(text, objs, edges, scene)
             if goals:
                 return Plan(instruction=instruction, sub_goals=goals, decomposer=self.name)
@@ -102,6 +107,22 @@ class RuleBasedDecomposer:
             f"cannot parse instruction {instruction!r}: it matches none of the rule-based patterns "
             "(cube into the bin, sort by colour, stacking game, tool use, obstacle avoidance); "
             "configure an LLM decomposer for free-form instructions")
+
+    # 0. one atomic skill, in its own words: "place the apple onto the red ellipse" -> that skill alone
+    def _atomic(self, text, objs, edges, scene):
+        for name, skill in SKILLS.items():
+            m = _template(skill.description).fullmatch(text)
+            if not m:
+                continue
+            names = m.groupdict()
+            if objs and not all(v in objs for v in names.values()):
+                continue   # a slot that names no object of the scene: a longer instruction that starts alike
+            if not objs and any(len(v.split()) > 3 for v in names.values()):
+                continue
+            if skill.family == "sort_by_color" and name != f"place_{_kind(names['obj'])}_on_ellipse":
+                continue   # the three sorting skills share one text: the object's kind picks the skill
+            return [make_sub_goal(name, **names)]
+        return []
 
     # 1. "put the blue cube into the bin so that only the blue cube remains inside"
     def _cube_in_out(self, text, objs, edges, scene):
