@@ -30,6 +30,8 @@ class ActResult:
     episode_done: bool
     graph_key: str | None = None
     completion: str | None = None
+    focus: list[dict] = field(default_factory=list)        # nodes: name, role, centroid (world, m), points
+    focus_edges: list[dict] = field(default_factory=list)  # src, relation, dst
     timing_ms: dict[str, float] = field(default_factory=dict)
 
     @classmethod

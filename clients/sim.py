@@ -43,7 +43,7 @@ def observation(env, obs: dict) -> dict:
 
 def run_episode(client: FocusClient, env_id: str, seed: int, max_steps: int | None = None,
                 video: str | Path | None = None, env_kwargs: dict | None = None, expert: bool = False,
-                **act_kwargs: Any) -> dict:
+                on_event=None, **act_kwargs: Any) -> dict:
     """One episode of ``env_id`` driven by the stack behind ``client``; returns its record.
     ``expert``: execute the scripted expert's recorded actions, chunk by chunk, in place of the
     returned chunks (a stand-in for a trained policy: the planning, focus and completion are the
@@ -68,10 +68,10 @@ def run_episode(client: FocusClient, env_id: str, seed: int, max_steps: int | No
         actions = r.actions
         if recorded is not None and len(actions):
             actions = recorded[np.minimum(np.arange(step, step + len(actions)), len(recorded) - 1)]
-        return Chunk(actions, r.sub_goal)
+        return Chunk(actions, r.sub_goal, focus={"nodes": r.focus, "edges": r.focus_edges}, sub_goal_done=r.sub_goal_done)
 
     try:
-        record = drive(env, seed, start, act, max_steps, video)
+        record = drive(env, seed, start, act, max_steps, video, on_event=on_event)
     finally:
         env.close()
     record["episode_id"] = ep.get("episode_id")

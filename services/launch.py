@@ -1,6 +1,11 @@
 """Start redis-server and every service as processes on loopback, in the foreground, and keep them up.
 
     python -m services.launch            # or: make up
+    python -m services.launch --log stack.log -- python -m clients.sim --env CBF-CubeOutAndIn-v1
+
+With a command after ``--``, the launcher starts the stack, runs the command once every service is
+ready, and stops the stack when it ends, exiting with its code (``docker compose run``'s shape);
+``--log`` sends the services' logs to a file instead of the terminal.
 
 Refuses to start when one of its ports (``CBF_*_PORT``, Redis included) is taken, waits for each
 ``/readyz``, prints the URLs, streams logs with a service prefix and supervises: a process that
@@ -219,8 +224,11 @@ class Stack:
         for name in ORDER:
             print(f"  {name:<11} {self.s.url(name)}   (docs: {self.s.url(name)}/docs)")
         print(f"  {'redis':<11} {self.s.redis()}", flush=True)
-        if not self.s.checkpoint:
-            print("\n  !! No CBF_CHECKPOINT configured and no trained checkpoint ships yet: the graph and policy"
+        ckpt = self.s.policy_checkpoint()
+        if ckpt:
+            print(f"  {'checkpoint':<11} {ckpt}")
+        else:
+            print("\n  !! No checkpoint (CBF_CHECKPOINT=fresh, or none shipped): the graph and policy"
                   f"\n  !! services run a freshly initialised, UNTRAINED {self.s.policy_preset!r} policy. "
                   "Actions are meaningless.")
         print("Press Ctrl-C to stop.\n", flush=True)
@@ -281,13 +289,42 @@ class Stack:
             shutil.rmtree(self.tmp, ignore_errors=True)
 
 
-def main() -> int:
-    stack = Stack()
+def run_command(stack: "Stack", cmd: list[str], poll_s: float = 0.25) -> int:
+    """Run ``cmd`` while supervising the stack; its exit code (130 when the launcher is stopped first)."""
+    job = subprocess.Popen(cmd, preexec_fn=_die_with(os.getpid()))
+    while job.poll() is None and not stack.stopping.wait(poll_s):
+        stack.supervise()
+    if job.poll() is None:
+        job.terminate()
+        try:
+            job.wait(timeout=STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            job.kill()
+            job.wait()
+        return 130
+    return job.returncode
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m services.launch", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--log", help="write the services' logs to this file")
+    ap.add_argument("command", nargs=argparse.REMAINDER, help="-- CMD ...: run it against the stack, then stop")
+    args = ap.parse_args(argv)
+    cmd = args.command[1:] if args.command[:1] == ["--"] else args.command
+    log = open(args.log, "a") if args.log else None
+    stack = Stack(log=log)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stack.stopping.set())
+    code = 0
     try:
         stack.start()
-        stack.run()
+        if cmd:
+            code = run_command(stack, cmd)
+        else:
+            stack.run()
     except Stopped:
         pass
     except RuntimeError as exc:  # ports taken, or a service that never became ready
@@ -297,7 +334,9 @@ def main() -> int:
         if stack.procs:
             stack.say("launch", "stopping everything")
         stack.stop()
-    return 0
+        if log:
+            log.close()
+    return code
 
 
 if __name__ == "__main__":

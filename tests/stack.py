@@ -29,8 +29,8 @@ def stack(tmp_path_factory):
     saved = dict(os.environ)
     log = open(tmp_path_factory.mktemp("stack") / "stack.log", "w")
     os.environ.update(dict(zip(PORT_VARS, map(str, free_ports(len(PORT_VARS))))))
-    os.environ.update({"CBF_MAX_BODY_MB": "4", "CBF_POLICY_PRESET": "tiny", "CBF_POINTS_PER_NODE": "32",
-                       "CBF_TORCH_THREADS": "1", "HF_HUB_OFFLINE": "1"})
+    os.environ.update({"CBF_MAX_BODY_MB": "4", "CBF_CHECKPOINT": "fresh", "CBF_POLICY_PRESET": "tiny",
+                       "CBF_POINTS_PER_NODE": "32", "CBF_TORCH_THREADS": "1", "HF_HUB_OFFLINE": "1"})
     st = Stack(StackSettings(), log=log)
     try:
         st.start()

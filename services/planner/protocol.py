@@ -44,6 +44,20 @@ class ActRequest(_M):
     seed: int | None = Field(None, ge=0)
 
 
+class FocusNode(_M):
+    name: str
+    role: str
+    centroid: list[float] | None     # world frame, metres; None when the node has no points
+    points: int
+    mask_area: int
+
+
+class FocusEdge(_M):
+    src: str
+    relation: str
+    dst: str
+
+
 class ActResponse(_M):
     episode_id: str
     step: int
@@ -56,6 +70,8 @@ class ActResponse(_M):
     completion: str | None = None    # why the last sub-goal ended
     history_steps: list[int] = []    # the steps of the frames the policy saw (oldest first)
     feature_cached: bool | None = None   # the focused graph's GAT feature was a cache hit
+    focus: list[FocusNode] = []      # the focused graph's nodes the chunk was predicted from (what to draw)
+    focus_edges: list[FocusEdge] = []
     timing_ms: dict[str, float] = {}
 
 

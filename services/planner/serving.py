@@ -21,7 +21,7 @@ from services.graph.serving import graph_key
 from services.perception.protocol import tcp_of, to_camera_frames
 from services.planner.downstream import SERVICES, Downstream, HttpStages, PolicyMeta
 from services.planner.protocol import (
-    ActRequest, ActResponse, EpisodeRequest, EpisodeResponse, EpisodeStatus, ObservationIn,
+    ActRequest, ActResponse, EpisodeRequest, EpisodeResponse, EpisodeStatus, FocusEdge, FocusNode, ObservationIn,
 )
 from services.planner.state import EpisodeStore
 
@@ -128,11 +128,12 @@ class PlannerServing:
         for stage, ms in out.timings_ms.items():
             if stage not in ("total", "state", "graph_store"):
                 self.metrics.stage.labels(stage).observe(ms / 1e3)
+        focus = out.graph.summary() if out.graph is not None else {"nodes": [], "edges": []}
         return ActResponse(episode_id=st.episode_id, step=req.step, actions=out.actions, sub_goal_index=out.sub_goal_index,
                            sub_goal=out.sub_goal, sub_goal_done=out.sub_goal_done, episode_done=out.episode_done,
                            graph_key=key, completion=out.completion, history_steps=out.history_steps,
-                           feature_cached=out.feature_cached,
-                           timing_ms=out.timings_ms)
+                           feature_cached=out.feature_cached, focus=[FocusNode(**n) for n in focus["nodes"]],
+                           focus_edges=[FocusEdge(**e) for e in focus["edges"]], timing_ms=out.timings_ms)
 
     async def close(self) -> None:
         self.down.close()

@@ -150,6 +150,14 @@ class SceneGraph:
         rs = d.get("robot_state")
         return cls(nodes=nodes, edges=edges, meta=meta, robot_state=None if rs is None else np.asarray(rs))
 
+    def summary(self) -> dict[str, list[dict]]:
+        """What to draw of the graph: each node's name, role, centroid (None without points),
+        point count and mask area, and the edges as (src, relation, dst)."""
+        return {"nodes": [{"name": n.name, "role": n.role.value, "points": len(n.points), "mask_area": int(n.mask_area),
+                           "centroid": [round(float(x), 4) for x in n.points.mean(0)] if len(n.points) else None}
+                          for n in self.nodes],
+                "edges": [{"src": e.src, "relation": e.relation.value, "dst": e.dst} for e in self.edges]}
+
     def to_msgpack(self) -> bytes:
         return wire.packb(self.to_dict())
 

@@ -97,11 +97,13 @@ class Chunk:
     actions: np.ndarray        # (n, action_dim); empty: the episode is over
     sub_goal: str | None = None
     error: str | None = None   # why the source could not go on (e.g. an object it cannot find)
+    focus: dict | None = None  # the focused graph the chunk came from (SceneGraph.summary()), to draw
+    sub_goal_done: bool = False   # the source judged a sub-goal finished at this request
 
 
 def drive(env, seed: int, start: Callable[[dict], dict], act: Callable[[int, dict], Chunk],
           max_steps: int | None = None, video: str | Path | None = None, video_name: str | None = None,
-          grace_steps: int = 48, settle_steps: int = 10) -> dict:
+          grace_steps: int = 48, settle_steps: int = 10, on_event: Callable[[str], None] | None = None) -> dict:
     """Reset ``env`` with ``seed``; ``start(obs)`` begins the episode (returns its plan as
     ``{"sub_goals": [{"skill", "objects": [{"name"}]}]}``), then ``act(step, obs)`` gives each
     chunk, whose every action is executed before the next request. Ends when the source says
@@ -112,16 +114,26 @@ def drive(env, seed: int, start: Callable[[dict], dict], act: Callable[[int, dic
     completion detector may judge a few steps later, e.g. once the hand has let go); an episode
     the scene ended otherwise gets one last look. When the source ends the episode first, the
     robot holds its last targets for up to ``settle_steps`` while the objects come to rest.
-    Returns the episode's record."""
+    ``on_event(text)`` hears each sub-goal as it ends, by the source's verdict and by the env's
+    predicates. A video frame holds the render camera and the robot camera's last observation
+    with the focused graph drawn in. Returns the episode's record."""
     obs, _ = env.reset(seed=seed)
     u = env.unwrapped
     plan = start(obs)
+    say = on_event or (lambda _text: None)
+    goals = [g["skill"] for g in plan["sub_goals"]]
+    env_done: set[str] = set()
+    view = None
     limit = max_steps or env.spec.max_episode_steps or 1000
     frames: list[np.ndarray] = []
     steps, requests, ended, final, grace, source_done = 0, 0, "step limit", None, None, False
     while steps < limit and (grace is None or grace > 0):
         chunk = act(steps, obs)
         requests += 1
+        if chunk.sub_goal_done:
+            say(f"step {steps:4d}: the planner judges a sub-goal done; next: {chunk.sub_goal or 'none (episode over)'}")
+        if video:
+            view = _robot_view(obs, chunk.focus)
         if len(chunk.actions) == 0:
             ended, source_done = "planner done" if final is None else "all sub-skills done", True
             if chunk.error:
@@ -134,7 +146,11 @@ def drive(env, seed: int, start: Callable[[dict], dict], act: Callable[[int, dic
             if grace is not None:
                 grace -= 1
             if video:
-                frames.append(_video_frame(env, chunk.sub_goal))
+                frames.append(_video_frame(env, chunk.sub_goal, view))
+            for skill in goals:
+                if skill not in env_done and skill in info and bool(info[skill][0]):
+                    env_done.add(skill)
+                    say(f"step {steps:4d}: env predicate holds: {skill}")
             if final is None and bool(info["success"][0]):
                 final, grace = u.evaluate(), grace_steps
             failed = final is None and bool(info["fail"][0])
@@ -187,19 +203,64 @@ def agreement(record: dict, results: list[dict]) -> list[dict]:
     return out
 
 
-def _video_frame(env, sub_goal: str | None) -> np.ndarray:
+def _video_frame(env, sub_goal: str | None, view: np.ndarray | None = None) -> np.ndarray:
     import cv2
 
     img = env.render()
     a = np.asarray(img.cpu().numpy() if hasattr(img, "cpu") else img)
     a = np.ascontiguousarray((a[0] if a.ndim == 4 else a)[..., :3].astype(np.uint8))
+    if view is not None:
+        a = np.concatenate([a, cv2.resize(view, (a.shape[0], a.shape[0]), interpolation=cv2.INTER_NEAREST)], axis=1)
     if sub_goal:
-        cv2.putText(a, sub_goal[:70], (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(a, sub_goal[:90], (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     return a
 
 
+ROLE_COLORS = {"gripper": (255, 255, 255), "object": (255, 80, 80), "target": (80, 255, 80), "tool": (80, 160, 255),
+               "obstacle": (255, 200, 0)}
+
+
+def _robot_view(obs: dict, focus: dict | None, scale: int = 4) -> np.ndarray:
+    """The first camera's image (what the policy saw), scaled up, with the focused graph's nodes
+    (projected centroids) and edges drawn in."""
+    import cv2
+
+    def arr(x):
+        return np.asarray(x.cpu().numpy() if hasattr(x, "cpu") else x)
+
+    name = next(iter(obs["sensor_data"]))
+    rgb = arr(obs["sensor_data"][name]["rgb"])[0][..., :3].astype(np.uint8)
+    img = np.ascontiguousarray(cv2.resize(rgb, (rgb.shape[1] * scale, rgb.shape[0] * scale), interpolation=cv2.INTER_NEAREST))
+    if not focus:
+        return img
+    K = arr(obs["sensor_param"][name]["intrinsic_cv"])[0]
+    E = arr(obs["sensor_param"][name]["extrinsic_cv"])[0]
+    uv = {}
+    for n in focus.get("nodes", []):
+        if n.get("centroid") is None:
+            continue
+        p = E @ np.r_[np.asarray(n["centroid"], float), 1.0]
+        if p[2] <= 1e-3:
+            continue
+        q = K @ p
+        uv[n["name"]] = (int(q[0] / q[2] * scale), int(q[1] / q[2] * scale))
+    for e in focus.get("edges", []):
+        if e["src"] in uv and e["dst"] in uv:
+            a, b = uv[e["src"]], uv[e["dst"]]
+            cv2.line(img, a, b, (230, 230, 230), 1, cv2.LINE_AA)
+            mid = ((a[0] + b[0]) // 2, (a[1] + b[1]) // 2)
+            cv2.putText(img, e["relation"], mid, cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 0), 1, cv2.LINE_AA)
+    for n in focus.get("nodes", []):
+        if n["name"] in uv:
+            c = ROLE_COLORS.get(n["role"], (255, 255, 255))
+            cv2.circle(img, uv[n["name"]], 6, c, 2, cv2.LINE_AA)
+            cv2.putText(img, n["name"], (uv[n["name"]][0] + 8, uv[n["name"]][1] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.45, c, 1,
+                        cv2.LINE_AA)
+    return img
+
+
 def run_episode(runner, env, seed: int, max_steps: int | None = None, video: str | Path | None = None,
-                options: PredictOptions | None = None) -> dict:
+                options: PredictOptions | None = None, on_event: Callable[[str], None] | None = None) -> dict:
     """One episode of ``env`` driven by an :class:`~cbfocus.runner.EpisodeRunner` in this
     process; the record adds the planner's sub-goal results and their agreement with the env."""
     state: dict = {}
@@ -214,9 +275,10 @@ def run_episode(runner, env, seed: int, max_steps: int | None = None, video: str
             out = runner.act(state["st"], step, observation(env, obs), options)
         except ValueError as exc:   # FocusError, SegmentationError, RunnerError: the episode cannot go on
             return Chunk(np.zeros((0, 0), np.float32), error=str(exc))
-        return Chunk(out.actions, out.sub_goal)
+        return Chunk(out.actions, out.sub_goal, focus=out.graph.summary() if out.graph is not None else None,
+                     sub_goal_done=out.sub_goal_done)
 
-    record = drive(env, seed, start, act, max_steps, video)
+    record = drive(env, seed, start, act, max_steps, video, on_event=on_event)
     st = state["st"]
     record["planner"] = [r.model_dump() for r in st.results]
     record["agreement"] = agreement(record, record["planner"])

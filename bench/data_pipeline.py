@@ -1,0 +1,147 @@
+"""Where the data set's time goes, per stage, and how long the whole default data set takes.
+
+    python bench/data_pipeline.py [--skills put_into_bin pull_cube_with_tool] [-n 3] [--frame-stride 4]
+
+On a few fresh demonstrations per skill (one process, so the stages are timed alone):
+  demos      the scripted expert recorded without cameras (s per demonstration)
+  restore    recorded state set, camera rendered (RGB-D + segmentation), every frame_stride-th step
+  focus      those frames through the focus path: segmentation, lifting, FPS, relations
+  store      frames appended to the zarr store
+and, as the reference, the old path on the same demonstrations: a physics replay with the camera
+on at every step and every step through the focus path. The default data set (100 demonstrations
+of each of the 13 skills, 2 workers) is then extrapolated from these rates and each skill's
+frames per demonstration; when ``--manifest`` (``python -m cbfocus.sim dataset``'s
+``dataset.json``) holds a whole run's timings, the measured minutes are printed beside it.
+Writes ``bench/results/data_pipeline.md``; the last line is ``dataset_minutes: <x>`` (measured
+when a manifest has them, else extrapolated) with the ratio to the reference path.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--skills", nargs="+", default=["put_into_bin", "pull_cube_with_tool"])
+    ap.add_argument("-n", type=int, default=3, help="demonstrations per skill")
+    ap.add_argument("--frame-stride", type=int, default=4)
+    ap.add_argument("--workers", type=int, default=2, help="of the full build being extrapolated")
+    ap.add_argument("--manifest", default="data/dataset.json")
+    ap.add_argument("--out", default="bench/results/data_pipeline.md")
+    args = ap.parse_args(argv)
+
+    import gymnasium as gym
+    import torch
+
+    import cbfocus.sim.tasks  # noqa: F401
+    from cbfocus.graph.builder import FocusObject, NodeMemory
+    from cbfocus.graph.scene_graph import FrameMeta
+    from cbfocus.planner.skills import SKILLS
+    from cbfocus.sim.convert import (camera_frames, default_builder, gripper_state, load_trajectories, recorded_states,
+                                     replay_episode, robot_state)
+    from cbfocus.sim.demos import generate
+    from cbfocus.sim.registry import TRAINING
+    from cbfocus.training.dataset import EpisodeInfo, EpisodeStore, Frame
+
+    torch.set_num_threads(1)
+    work = Path(tempfile.mkdtemp(prefix="cbf-datapipe-"))
+    rows, per_skill = [], {}
+    ref_s, ref_frames = 0.0, 0
+    for skill in args.skills:
+        t0 = time.perf_counter()
+        generate(skill, work / skill, args.n, workers=1, progress=False)
+        demo_s = (time.perf_counter() - t0) / args.n
+        builder = default_builder(100)
+        h5 = next((work / skill).glob("*.h5"))
+        info, episodes = load_trajectories(h5)
+        env = gym.make(info["env_id"], **{**info["env_kwargs"], "obs_mode": "rgb+depth+segmentation"})
+        store = EpisodeStore(work / "s.zarr", "a", max_nodes=4, points_per_node=100, state_dim=9, action_dim=8)
+        t_restore = t_focus = t_store = 0.0
+        seen = steps = 0
+        try:
+            for ep in episodes[:args.n]:
+                actions, states = recorded_states(h5, int(ep["episode_id"]))
+                env.reset(**ep["reset_kwargs"])
+                u = env.unwrapped
+                names = u.episode_bindings()[skill]
+                s = SKILLS[skill]
+                objects = [FocusObject(names[slot], role) for slot, role in s.roles]
+                memory = NodeMemory()
+                frames = []
+                for t, a in enumerate(actions):
+                    if t % args.frame_stride:
+                        qpos = np.asarray(states[t]["articulations"]["panda"][13:22])
+                        frames.append(Frame(None, a, s.text(**names), state=qpos))
+                        continue
+                    a0 = time.perf_counter()
+                    u.set_state_dict(states[t])
+                    obs = u.get_obs()
+                    a1 = time.perf_counter()
+                    gripper, tcp = gripper_state(env)
+                    g = builder.build(camera_frames(env, obs), objects, gripper=gripper, tcp_pose=tcp,
+                                      robot_state=robot_state(env), meta=FrameMeta("", t, s.text(**names)), memory=memory).graph
+                    a2 = time.perf_counter()
+                    t_restore += a1 - a0
+                    t_focus += a2 - a1
+                    frames.append(Frame(g, a, s.text(**names)))
+                    seen += 1
+                steps += len(actions)
+                a0 = time.perf_counter()
+                store.add_episode(frames, EpisodeInfo(skill))
+                t_store += time.perf_counter() - a0
+            r0 = time.perf_counter()   # the reference: physics replay, every step rendered and focused
+            graphs, _, _ = replay_episode(h5, episodes[0], skill, builder, env_info=info)
+            ref_s += time.perf_counter() - r0
+            ref_frames += len(graphs)
+        finally:
+            env.close()
+        per_demo_steps = steps / args.n
+        per_skill[skill] = {"demo_s": demo_s, "steps": per_demo_steps, "seen": seen / args.n,
+                            "convert_s": (t_restore + t_focus + t_store) / args.n}
+        rows.append((skill, demo_s, seen / t_restore, seen / t_focus, steps / t_store, per_demo_steps,
+                     (t_restore + t_focus + t_store) / args.n))
+    ref_fps = ref_frames / ref_s
+    # extrapolation: every skill at the mean of the measured ones, 100 demonstrations, `workers` processes
+    mean_demo = statistics.mean(v["demo_s"] for v in per_skill.values())
+    mean_conv = statistics.mean(v["convert_s"] for v in per_skill.values())
+    mean_steps = statistics.mean(v["steps"] for v in per_skill.values())
+    n_demos = 100 * len(TRAINING)
+    est_min = n_demos * (mean_demo + mean_conv) / args.workers / 60
+    ref_min = n_demos * (mean_demo + mean_steps / ref_fps) / args.workers / 60
+    measured = None
+    m = Path(args.manifest)
+    if m.is_file():
+        runs = json.loads(m.read_text()).get("last_run", {})
+        if len(runs) == len(TRAINING):
+            measured = sum(v["demos_s"] + v["convert_s"] for v in runs.values()) / 60
+    lines = ["# Data pipeline, per stage", "",
+             f"{args.n} fresh demonstrations per skill, one process, frame stride {args.frame_stride}; "
+             f"reference: physics replay with every step rendered and focused ({ref_fps:.1f} frames/s).", "",
+             "| skill | expert s / demo | restore+render frames/s | focus path frames/s | store steps/s | steps / demo "
+             "| convert s / demo |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r[0]} | {r[1]:.2f} | {r[2]:.1f} | {r[3]:.1f} | {r[4]:.0f} | {r[5]:.0f} | {r[6]:.2f} |")
+    lines += ["", f"Default data set (100 demonstrations × 13 skills, {args.workers} workers), extrapolated: "
+              f"**{est_min:.1f} min**; with the reference path: {ref_min:.1f} min ({ref_min / est_min:.1f}×)."]
+    if measured is not None:
+        lines.append(f"Measured by the last full `python -m cbfocus.sim dataset` run ({m}): **{measured:.1f} min**.")
+    text = "\n".join(lines) + "\n"
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(text)
+    print(text)
+    final = measured if measured is not None else est_min
+    print(f"dataset_minutes: {final:.1f} reference_minutes: {ref_min:.1f} ratio: {ref_min / final:.1f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,300 @@
+"""Closed-loop evaluation over HTTP: N seeds of benchmark scenes against the planner's ``/act``,
+through the simulated robot client, as a real robot would drive the stack.
+
+    python -m clients.evaluate --url http://127.0.0.1:8000 --suite table --seeds 50 --workers 2 --out results/
+    python -m clients.evaluate --scenes CBF-CubeOutAndIn-v1 --seeds 10 --video 2 --out outputs/eval
+
+Suites: ``table`` (every atomic skill in its training scene, then every composition scene, held-out
+bricks included), ``single``, ``composition``, or ``--scenes`` by id. Seeds start at
+``EVAL_SEED_BASE`` (10000), apart from the demonstrations' (which count from 0); with ``--dataset``
+(a data set's ``dataset.json``) an overlap is refused. Episodes run in ``--workers`` processes,
+each with its own client and scene. Per episode a JSON file under ``<out>/episodes/`` (an
+interrupted run resumes: episodes already there are skipped); then ``<out>/results.md`` (scores per
+scene and per sub-skill, the env's predicates), ``<out>/table.json`` (per family, the paper's
+shape), ``<out>/scores.png``, and ``--video K`` mp4s (the first K seeds of each scene) with the
+current sub-goal drawn in. The score of an episode is the paper's: the fraction of its sub-skills
+completed under the step limits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import multiprocessing as mp
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+EVAL_SEED_BASE = 10_000
+FAMILY_KEYS = {"cube_in_out": "cube_out_in", "sort_by_color": "sort_by_color", "stacking": "blocks_stacking",
+               "tools": "tools_usage", "obstacles": "obstacle_avoidance"}
+PAPER = {"cube_out_in": 0.78, "sort_by_color": 0.79, "blocks_stacking": 0.93, "tools_usage": 0.88,
+         "obstacle_avoidance": 0.90}   # the paper's composition success (scene-graph policy)
+HELD_OUT = ("CBF-ObstacleAvoidanceBricks-v1",)
+
+
+def suite(name: str) -> list[tuple[str, str, str]]:
+    """(env id, kind, family key) of a suite's scenes."""
+    from cbfocus.sim.registry import scenes
+
+    rows = [(e, k, FAMILY_KEYS[f]) for e, k, f in scenes()]
+    if name == "single":
+        return [r for r in rows if r[1] == "training"]
+    if name == "composition":
+        return [r for r in rows if r[1] == "composition"]
+    if name == "table":
+        return rows
+    raise ValueError(f"unknown suite {name!r}")
+
+
+def eval_seeds(n: int, base: int = EVAL_SEED_BASE) -> list[int]:
+    return list(range(base, base + n))
+
+
+def check_disjoint(seeds: list[int], manifest: str | Path | None) -> None:
+    if not manifest or not Path(manifest).is_file():
+        return
+    used = {s for v in json.loads(Path(manifest).read_text())["seeds"].values() for s in v}
+    clash = sorted(used & set(seeds))
+    if clash:
+        raise ValueError(f"evaluation seeds {clash[:5]}... were used for demonstrations in {manifest}")
+
+
+def sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+# ---- workers --------------------------------------------------------------------------------
+
+_CLIENT: dict[str, Any] = {}
+
+
+def _init_worker(url: str, token: str | None, threads: int, verbose: bool = False) -> None:
+    import torch
+
+    from clients.client import FocusClient
+
+    torch.set_num_threads(threads)
+    _CLIENT["c"] = FocusClient(url, token, timeout=300)
+    _CLIENT["verbose"] = verbose
+
+
+def _episode(job: tuple[str, int, str | None, str, int | None]) -> dict:
+    from clients.client import FocusClientError
+    from clients.sim import run_episode
+
+    env_id, seed, video, out, max_steps = job
+    t0 = time.perf_counter()
+
+    def say(text: str) -> None:
+        print(f"{env_id} seed {seed} | {text}", flush=True)
+
+    if _CLIENT.get("verbose"):
+        say("started")
+    try:
+        rec = run_episode(_CLIENT["c"], env_id, seed, max_steps, video=video,
+                          on_event=say if _CLIENT.get("verbose") else None)
+    except FocusClientError as exc:
+        rec = {"env_id": env_id, "seed": seed, "error": str(exc), "score": 0.0, "sub_skills": {}}
+    rec["wall_s"] = round(time.perf_counter() - t0, 2)
+    if _CLIENT.get("verbose"):
+        say(f"score {rec['score']:.2f} ({rec.get('ended', rec.get('error'))}), sub-skills {rec['sub_skills']}, "
+            f"{rec.get('steps', 0)} steps in {rec['wall_s']:.0f} s")
+    path = Path(out) / "episodes" / f"{env_id}.{seed}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(rec))
+    tmp.replace(path)
+    return rec
+
+
+def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str | Path, workers: int = 2,
+        videos: int = 0, token: str | None = None, threads: int = 1, progress: bool = True,
+        max_steps: int | None = None, verbose: bool = False) -> tuple[list[dict], int]:
+    """Every (scene, seed) episode not yet under ``out``; returns all records of these scenes and
+    seeds, and how many ran now."""
+    from tqdm.auto import tqdm
+
+    out = Path(out)
+    jobs, records = [], []
+    for env_id, _, _ in scenes:
+        for i, seed in enumerate(seeds):
+            path = out / "episodes" / f"{env_id}.{seed}.json"
+            if path.is_file():
+                records.append(json.loads(path.read_text()))
+            else:
+                jobs.append((env_id, seed, str(out / "videos") if i < videos else None, str(out), max_steps))
+    bar = tqdm(total=len(jobs) + len(records), initial=len(records), desc="episodes", disable=not progress,
+               dynamic_ncols=True)
+    scores: list[float] = [r["score"] for r in records]
+    if jobs:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(max(1, workers), initializer=_init_worker, initargs=(url, token, threads, verbose)) as pool:
+            for rec in pool.imap_unordered(_episode, jobs):
+                records.append(rec)
+                scores.append(rec["score"])
+                bar.set_postfix(mean=f"{statistics.mean(scores):.2f}", last=f"{rec['env_id'][4:-3]}:{rec['score']:.2f}")
+                bar.update(1)
+    bar.close()
+    return records, len(jobs)
+
+
+# ---- summaries ------------------------------------------------------------------------------
+
+def summarize(records: list[dict], scenes: list[tuple[str, str, str]], checkpoint_sha: str | None,
+              seeds: list[int], wall_s: float | None = None, ran: int | None = None) -> dict:
+    """Per scene and per family; ``ran`` episodes took ``wall_s`` (the episodes per hour)."""
+    by_scene: dict[str, list[dict]] = {}
+    for r in records:
+        by_scene.setdefault(r["env_id"], []).append(r)
+    rows = []
+    for env_id, kind, fam in scenes:
+        recs = by_scene.get(env_id, [])
+        if not recs:
+            continue
+        subs: dict[str, list[bool]] = {}
+        for r in recs:
+            for s, ok in r.get("sub_skills", {}).items():
+                subs.setdefault(s, []).append(bool(ok))
+        rows.append({"env_id": env_id, "kind": kind, "family": fam, "episodes": len(recs),
+                     "score": statistics.mean(r["score"] for r in recs),
+                     "success": statistics.mean(float(r.get("success", False)) for r in recs),
+                     "plan_ok": statistics.mean(float(r.get("plan") == r.get("expected_plan")) for r in recs),
+                     "errors": sum(1 for r in recs if "error" in r or str(r.get("ended", "")).startswith("error")),
+                     "sub_skills": {s: statistics.mean(v) for s, v in subs.items()},
+                     "wall_s_median": statistics.median(r.get("wall_s", 0.0) for r in recs)})
+    table: dict[str, dict] = {"single": {}, "composition": {}}
+    for kind, key in (("training", "single"), ("composition", "composition")):
+        fams: dict[str, list[float]] = {}
+        for row in rows:
+            if row["kind"] == kind and row["env_id"] not in HELD_OUT:
+                fams.setdefault(row["family"], []).append(row["score"])
+        table[key] = {f: round(statistics.mean(v), 4) for f, v in fams.items()}
+    held = {row["env_id"]: round(row["score"], 4) for row in rows if row["env_id"] in HELD_OUT}
+    out = {"scene_graph": {**table, "held_out": held, "seeds": len(seeds), "checkpoint_sha256": checkpoint_sha},
+           "scenes": rows, "seed_range": [min(seeds), max(seeds)] if seeds else []}
+    if wall_s and ran:
+        out["episodes_per_hour"] = round(ran / wall_s * 3600, 1)
+    return out
+
+
+def markdown(summary: dict) -> str:
+    sg = summary["scene_graph"]
+    lines = [f"# Closed-loop evaluation over HTTP ({sg['seeds']} seeds per scene, seeds "
+             f"{summary['seed_range'][0]}–{summary['seed_range'][1]})", "",
+             f"Checkpoint sha256: `{sg['checkpoint_sha256']}`. Score: the fraction of the episode's sub-skills "
+             "completed under the step limits (the env's predicates), mean over seeds.", ""]
+    if summary.get("episodes_per_hour"):
+        lines += [f"Throughput: {summary['episodes_per_hour']} episodes per hour.", ""]
+    lines += ["| family | single (mean over its atomic skills) | composition | paper (composition) |", "|---|---|---|---|"]
+    for fam in PAPER:
+        s, c = sg["single"].get(fam), sg["composition"].get(fam)
+        lines.append(f"| {fam} | {'—' if s is None else f'{s:.2f}'} | {'—' if c is None else f'{c:.2f}'} | {PAPER[fam]:.2f} |")
+    for env_id, v in sg.get("held_out", {}).items():
+        lines.append(f"| held out: {env_id} | | {v:.2f} | |")
+    lines += ["", "| scene | kind | episodes | score | all done | plan as the scene's | errors | per sub-skill | median s |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for r in summary["scenes"]:
+        subs = ", ".join(f"{k} {v:.2f}" for k, v in r["sub_skills"].items())
+        lines.append(f"| {r['env_id']} | {r['kind']} | {r['episodes']} | {r['score']:.2f} | {r['success']:.2f} | "
+                     f"{r['plan_ok']:.2f} | {r['errors']} | {subs} | {r['wall_s_median']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(summary: dict, path: str | Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    sg = summary["scene_graph"]
+    fams = list(PAPER)
+    x = np.arange(len(fams))
+    fig, ax = plt.subplots(figsize=(8, 3.6), dpi=120)
+    ax.bar(x - 0.2, [sg["single"].get(f, 0) for f in fams], 0.4, label="single skill (training scene)")
+    ax.bar(x + 0.2, [sg["composition"].get(f, 0) for f in fams], 0.4, label="composition")
+    ax.scatter(x + 0.2, [PAPER[f] for f in fams], marker="_", s=400, c="k", label="paper, composition", zorder=3)
+    ax.set_xticks(x, [f.replace("_", "\n") for f in fams], fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("score")
+    ax.set_title(f"scene-graph policy, {sg['seeds']} seeds per scene")
+    ax.legend(fontsize=7, loc="lower right")
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write(summary: dict, out: str | Path) -> None:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.json").write_text(json.dumps({"scene_graph": summary["scene_graph"]}, indent=1))
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    (out / "results.md").write_text(markdown(summary))
+    plot(summary, out / "scores.png")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m clients.evaluate", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--url", default="http://127.0.0.1:8000")
+    ap.add_argument("--token", default=None)
+    g = ap.add_mutually_exclusive_group()
+    g.add_argument("--suite", choices=["table", "single", "composition"], default="table")
+    g.add_argument("--scenes", nargs="+", help="scene ids")
+    ap.add_argument("--seeds", type=int, default=50, help="seeds per scene")
+    ap.add_argument("--seed-base", type=int, default=EVAL_SEED_BASE)
+    ap.add_argument("--workers", type=int, default=2, help="episode processes")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads per episode process")
+    ap.add_argument("--video", type=int, default=0, help="mp4s of the first K seeds of each scene")
+    ap.add_argument("--checkpoint", help="the served checkpoint folder (its weights' sha256 goes into the table)")
+    ap.add_argument("--dataset", default="data/dataset.json", help="refuse seeds the demonstrations used")
+    ap.add_argument("--max-steps", type=int, help="cut every episode at this many steps (default: the scene's limit)")
+    ap.add_argument("--verbose", action="store_true", help="print each sub-goal's outcome as it happens")
+    ap.add_argument("--out", default="results")
+    args = ap.parse_args(argv)
+    from cbfocus.sim.registry import scenes as all_scenes
+
+    if args.scenes:
+        known = {e: (e, k, FAMILY_KEYS[f]) for e, k, f in all_scenes()}
+        bad = [s for s in args.scenes if s not in known]
+        if bad:
+            print(f"error: unknown scenes {bad}", file=sys.stderr)
+            return 2
+        chosen = [known[s] for s in args.scenes]
+    else:
+        chosen = suite(args.suite)
+    seeds = eval_seeds(args.seeds, args.seed_base)
+    try:
+        check_disjoint(seeds, args.dataset)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    sha = None
+    if args.checkpoint:
+        from cbfocus.policy.checkpoint import WEIGHTS_FILE
+
+        sha = sha256(Path(args.checkpoint) / WEIGHTS_FILE)
+    t0 = time.perf_counter()
+    records, ran = run(args.url, chosen, seeds, args.out, args.workers, args.video, args.token, args.threads,
+                       max_steps=args.max_steps, verbose=args.verbose, progress=not args.verbose)
+    summary = summarize(records, chosen, sha, seeds, time.perf_counter() - t0, ran)
+    write(summary, args.out)
+    print(markdown(summary))
+    sg = summary["scene_graph"]
+    comp = list(sg["composition"].values())
+    print(f"composition_mean: {statistics.mean(comp) if comp else float('nan'):.3f} "
+          f"single_mean: {statistics.mean(sg['single'].values()) if sg['single'] else float('nan'):.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,64 @@
+"""Closed-loop evaluation over HTTP: episodes in worker processes against a real stack, one JSON
+per episode, a resumed run skips what is there, and the table has the paper's shape; seeds that
+demonstrations used are refused."""
+
+import json
+
+import pytest
+
+from clients.evaluate import EVAL_SEED_BASE, check_disjoint, eval_seeds, main, markdown, suite, summarize
+
+
+def test_suites_and_seeds(tmp_path):
+    table = suite("table")
+    assert len([r for r in table if r[1] == "training"]) == 13 and len(suite("composition")) == 6
+    assert {f for _, _, f in table} == {"cube_out_in", "sort_by_color", "blocks_stacking", "tools_usage",
+                                        "obstacle_avoidance"}
+    assert eval_seeds(3) == [EVAL_SEED_BASE, EVAL_SEED_BASE + 1, EVAL_SEED_BASE + 2]
+    m = tmp_path / "dataset.json"
+    m.write_text(json.dumps({"seeds": {"put_into_bin": [0, 1, 10001]}}))
+    with pytest.raises(ValueError, match="10001"):
+        check_disjoint(eval_seeds(3), m)
+    check_disjoint(eval_seeds(3, 20_000), m)
+
+
+def test_summary_scores_by_family():
+    scenes = [("CBF-PutIntoBin-v1", "training", "cube_out_in"), ("CBF-TakeOutOfBin-v1", "training", "cube_out_in"),
+              ("CBF-CubeOutAndIn-v1", "composition", "cube_out_in"),
+              ("CBF-ObstacleAvoidanceBricks-v1", "composition", "obstacle_avoidance")]
+    recs = [{"env_id": "CBF-PutIntoBin-v1", "seed": 1, "score": 1.0, "success": True, "sub_skills": {"put_into_bin": True}},
+            {"env_id": "CBF-TakeOutOfBin-v1", "seed": 1, "score": 0.0, "success": False,
+             "sub_skills": {"take_out_of_bin": False}},
+            {"env_id": "CBF-CubeOutAndIn-v1", "seed": 1, "score": 0.5, "success": False,
+             "sub_skills": {"take_out_of_bin": True, "put_into_bin": False}},
+            {"env_id": "CBF-CubeOutAndIn-v1", "seed": 2, "score": 1.0, "success": True,
+             "sub_skills": {"take_out_of_bin": True, "put_into_bin": True}},
+            {"env_id": "CBF-ObstacleAvoidanceBricks-v1", "seed": 1, "score": 0.5, "sub_skills": {}}]
+    s = summarize(recs, scenes, "abc", [1, 2], wall_s=3600.0, ran=5)
+    sg = s["scene_graph"]
+    assert sg["single"] == {"cube_out_in": 0.5} and sg["composition"] == {"cube_out_in": 0.75}
+    assert sg["held_out"] == {"CBF-ObstacleAvoidanceBricks-v1": 0.5} and sg["checkpoint_sha256"] == "abc"
+    assert s["episodes_per_hour"] == 5.0
+    row = next(r for r in s["scenes"] if r["env_id"] == "CBF-CubeOutAndIn-v1")
+    assert row["sub_skills"] == {"take_out_of_bin": 1.0, "put_into_bin": 0.5}
+    assert "| cube_out_in | 0.50 | 0.75 | 0.78 |" in markdown(s)
+
+
+def test_evaluation_over_http(stack, tmp_path, capsys):
+    out = tmp_path / "eval"
+    args = ["--url", stack.s.url("planner"), "--scenes", "CBF-PutIntoBin-v1", "CBF-CubeOutAndIn-v1", "--seeds", "2",
+            "--workers", "2", "--max-steps", "16", "--out", str(out), "--dataset", str(tmp_path / "none.json")]
+    assert main(args) == 0
+    eps = sorted(p.name for p in (out / "episodes").glob("*.json"))
+    assert eps == [f"{e}.{s}.json" for e in ("CBF-CubeOutAndIn-v1", "CBF-PutIntoBin-v1")
+                   for s in (EVAL_SEED_BASE, EVAL_SEED_BASE + 1)]
+    rec = json.loads((out / "episodes" / f"CBF-CubeOutAndIn-v1.{EVAL_SEED_BASE}.json").read_text())
+    assert rec["steps"] == 16 and rec["plan"] == rec["expected_plan"] and "wall_s" in rec
+    table = json.loads((out / "table.json").read_text())["scene_graph"]
+    assert table["seeds"] == 2 and set(table["composition"]) == {"cube_out_in"} and set(table["single"]) == {"cube_out_in"}
+    assert (out / "scores.png").stat().st_size > 1000 and "| scene |" in (out / "results.md").read_text()
+    capsys.readouterr()
+    before = {p: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.json")}
+    assert main(args) == 0                                   # resumed: every episode is there already
+    assert {p: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.json")} == before
+    assert capsys.readouterr().out.strip().splitlines()[-1].startswith("composition_mean: ")
