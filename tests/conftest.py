@@ -5,6 +5,9 @@ import pytest
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+# stacks the tests start serve the fresh stand-in of the preset they name, not the shipped checkpoint
+# (tests/services/test_settings.py checks the shipped default)
+os.environ.setdefault("CBF_CHECKPOINT", "fresh")
 
 
 @pytest.fixture(scope="session")

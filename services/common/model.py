@@ -13,10 +13,11 @@ log = logging.getLogger("cbfocus.services")
 
 def load_policy(s: StackSettings) -> tuple[FocusPolicy, bool]:
     """(policy, fresh)."""
-    if s.checkpoint:
-        return FocusPolicy.from_checkpoint(s.checkpoint, backend=s.policy_backend, device=s.device), False
+    path = s.policy_checkpoint()
+    if path:
+        return FocusPolicy.from_checkpoint(path, backend=s.policy_backend, device=s.device), False
     log.warning("=" * 72)
-    log.warning("NO CHECKPOINT CONFIGURED (CBF_CHECKPOINT): using a freshly initialised, UNTRAINED %r policy. "
-                "Its actions are meaningless.", s.policy_preset)
+    log.warning("NO CHECKPOINT (CBF_CHECKPOINT=%s): using a freshly initialised, UNTRAINED %r policy. "
+                "Its actions are meaningless.", s.checkpoint or "unset, none shipped", s.policy_preset)
     log.warning("=" * 72)
     return FocusPolicy.fresh(s.policy_preset, backend=s.policy_backend, device=s.device), True

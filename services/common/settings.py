@@ -3,11 +3,15 @@ every service and the launcher read the same names; the README's config table li
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Literal
 
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 SERVICES = ("planner", "perception", "relations", "graph", "policy")
+# the checkpoint this repository ships (trained by its own pipeline; see its MODEL_CARD.md)
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "cbf-cpu-13skills"
+FRESH = "fresh"
 
 
 class StackSettings(BaseSettings):
@@ -49,7 +53,9 @@ class StackSettings(BaseSettings):
     vlm_api_key: str | None = None
     vlm_timeout_s: float = 5.0
 
-    checkpoint: str | None = None          # policy checkpoint folder
+    # policy checkpoint folder; unset: the shipped one (SHIPPED_CHECKPOINT) when it is there;
+    # "fresh": an untrained policy of policy_preset (a stand-in, only when asked for)
+    checkpoint: str | None = None
     policy_backend: Literal["torch", "onnx"] = "onnx"
     device: str = "cpu"                    # torch backend device ("cuda" in the GPU override)
     policy_preset: Literal["paper", "cpu", "tiny"] = "cpu"  # for a fresh, untrained policy
@@ -61,6 +67,14 @@ class StackSettings(BaseSettings):
     llm_model: str | None = None
     llm_api_key: str | None = None
     llm_timeout_s: float = 5.0
+
+    def policy_checkpoint(self) -> str | None:
+        """The checkpoint folder to serve, or None for the fresh stand-in."""
+        if self.checkpoint == FRESH:
+            return None
+        if self.checkpoint:
+            return self.checkpoint
+        return str(SHIPPED_CHECKPOINT) if (SHIPPED_CHECKPOINT / "config.json").is_file() else None
 
     def port(self, service: str) -> int:
         return getattr(self, f"{service}_port")
