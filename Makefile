@@ -4,7 +4,7 @@ export OMP_NUM_THREADS ?= 2
 export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 
-.PHONY: venv sim-setup demo test bench bench-denoiser up
+.PHONY: venv sim-setup demo demo-synthetic test bench bench-denoiser bench-train up dataset train release eval
 
 venv:
 	scripts/setup.sh $(VENV)
@@ -15,9 +15,48 @@ venv:
 sim-setup:
 	@if [ -z "$$VK_ICD_FILENAMES" ]; then scripts/setup_vulkan.sh > /dev/null; fi
 
-## install + main job: train focused and unfocused policies on the synthetic task, compare, draw
-demo: venv
-	$(PY) -m cbfocus.demo --out outputs/demo
+DATA ?= data
+RUN ?= runs/cbf-cpu
+CKPT ?= checkpoints/cbf-cpu-13skills
+STEPS ?= 12000
+SEEDS ?= 50
+DEMO_SEEDS ?= 3
+DEMO_SCENE ?= CBF-CubeOutAndIn-v1
+# one process serves every stage (embedded planner), the sim client's episodes run beside it
+STACK_ENV = CBF_CHECKPOINT=$(CKPT) CBF_PLANNER_MODE=embedded CBF_TORCH_THREADS=1
+TRAIN_CMD = $(PY) -m cbfocus.training --store $(DATA)/skills.zarr --out $(RUN) --preset cpu --steps $(STEPS) --batch-size 64
+
+## install + main job: the shipped checkpoint behind the whole stack; composition episodes of one family
+## driven over HTTP by the simulated robot client; sub-goal outcomes as they happen, an mp4 per episode,
+## outputs/demo/results.md
+demo: venv sim-setup
+	@mkdir -p outputs/demo
+	$(STACK_ENV) $(PY) -m services.launch --log outputs/demo/stack.log -- \
+	  $(PY) -m clients.evaluate --scenes $(DEMO_SCENE) --seeds $(DEMO_SEEDS) --workers 1 --video $(DEMO_SEEDS) \
+	    --verbose --checkpoint $(CKPT) --out outputs/demo
+
+## the synthetic reach task: focused vs unfocused policies trained and compared (about 4 min)
+demo-synthetic: venv
+	$(PY) -m cbfocus.demo --out outputs/demo-synthetic
+
+## the training data: 100 expert demonstrations of each of the 13 atomic skills -> $(DATA)/skills.zarr (resumable)
+dataset: venv sim-setup
+	$(PY) -m cbfocus.sim dataset --out $(DATA)
+
+## data + the `cpu` recipe's training, resumable (both skip what is done)
+train: dataset
+	$(TRAIN_CMD)
+
+## a run's policy as the checkpoint to ship (float16) with its model card
+release: venv
+	$(PY) -m cbfocus.training.release $(RUN) --out $(CKPT) --dataset $(DATA)/dataset.json --results results \
+	  --command "make train STEPS=$(STEPS)   # = $(TRAIN_CMD)"
+
+## the scene-graph table: 13 atomic skills + 6 composition scenes x $(SEEDS) seeds, over HTTP -> results/
+eval: venv sim-setup
+	@mkdir -p results
+	$(STACK_ENV) $(PY) -m services.launch --log results/stack.log -- \
+	  $(PY) -m clients.evaluate --suite table --seeds $(SEEDS) --workers 2 --checkpoint $(CKPT) --out results
 
 ## install + tests
 test: venv sim-setup
@@ -34,11 +73,10 @@ bench: venv sim-setup
 	$(PY) bench/synthetic_steps.py
 	$(PY) bench/composition_expert.py
 
-## the denoiser study: expert demonstrations of the CubeOutAndIn family -> graphs -> candidates (about 1 h on 2 cores)
-DATA ?= data
-bench-denoiser: venv sim-setup
-	$(PY) -m cbfocus.sim demos --skill put_into_bin -n 61 --workers 2 --out $(DATA)/demos/put_into_bin
-	$(PY) -m cbfocus.sim demos --skill take_out_of_bin -n 24 --workers 2 --out $(DATA)/demos/take_out_of_bin
-	$(PY) -m cbfocus.sim convert $(DATA)/demos/put_into_bin --skill put_into_bin --out $(DATA)/cube_in_out.zarr --workers 2
-	$(PY) -m cbfocus.sim convert $(DATA)/demos/take_out_of_bin --skill take_out_of_bin --out $(DATA)/cube_in_out.zarr --workers 2
-	$(PY) bench/denoiser_choice.py --store $(DATA)/cube_in_out.zarr --work $(DATA)/denoiser_runs --encoder-steps 1200 --steps 1500
+bench-train: venv
+	$(PY) bench/train_speed.py --store $(DATA)/skills.zarr
+
+## the denoiser study on the data set's CubeOutAndIn family (its two skills' demonstrations) -> candidates
+bench-denoiser: dataset
+	$(PY) bench/denoiser_choice.py --store $(DATA)/skills.zarr --skills put_into_bin take_out_of_bin \
+	  --work $(DATA)/denoiser_runs --encoder-steps 1200 --steps 1500

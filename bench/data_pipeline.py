@@ -25,7 +25,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 
 
 def main(argv=None) -> int:
@@ -38,18 +37,12 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="bench/results/data_pipeline.md")
     args = ap.parse_args(argv)
 
-    import gymnasium as gym
     import torch
 
-    import cbfocus.sim.tasks  # noqa: F401
-    from cbfocus.graph.builder import FocusObject, NodeMemory
-    from cbfocus.graph.scene_graph import FrameMeta
-    from cbfocus.planner.skills import SKILLS
-    from cbfocus.sim.convert import (camera_frames, default_builder, gripper_state, load_trajectories, recorded_states,
-                                     replay_episode, robot_state)
+    from cbfocus.sim.convert import convert_env, default_builder, load_trajectories, replay_episode, restore_episode
     from cbfocus.sim.demos import generate
     from cbfocus.sim.registry import TRAINING
-    from cbfocus.training.dataset import EpisodeInfo, EpisodeStore, Frame
+    from cbfocus.training.dataset import EpisodeInfo, EpisodeStore
 
     torch.set_num_threads(1)
     work = Path(tempfile.mkdtemp(prefix="cbf-datapipe-"))
@@ -62,38 +55,15 @@ def main(argv=None) -> int:
         builder = default_builder(100)
         h5 = next((work / skill).glob("*.h5"))
         info, episodes = load_trajectories(h5)
-        env = gym.make(info["env_id"], **{**info["env_kwargs"], "obs_mode": "rgb+depth+segmentation"})
+        env = convert_env(info)
         store = EpisodeStore(work / "s.zarr", "a", max_nodes=4, points_per_node=100, state_dim=9, action_dim=8)
-        t_restore = t_focus = t_store = 0.0
-        seen = steps = 0
+        clock: dict[str, float] = {}
+        t_store, seen, steps = 0.0, 0, 0
         try:
             for ep in episodes[:args.n]:
-                actions, states = recorded_states(h5, int(ep["episode_id"]))
-                env.reset(**ep["reset_kwargs"])
-                u = env.unwrapped
-                names = u.episode_bindings()[skill]
-                s = SKILLS[skill]
-                objects = [FocusObject(names[slot], role) for slot, role in s.roles]
-                memory = NodeMemory()
-                frames = []
-                for t, a in enumerate(actions):
-                    if t % args.frame_stride:
-                        qpos = np.asarray(states[t]["articulations"]["panda"][13:22])
-                        frames.append(Frame(None, a, s.text(**names), state=qpos))
-                        continue
-                    a0 = time.perf_counter()
-                    u.set_state_dict(states[t])
-                    obs = u.get_obs()
-                    a1 = time.perf_counter()
-                    gripper, tcp = gripper_state(env)
-                    g = builder.build(camera_frames(env, obs), objects, gripper=gripper, tcp_pose=tcp,
-                                      robot_state=robot_state(env), meta=FrameMeta("", t, s.text(**names)), memory=memory).graph
-                    a2 = time.perf_counter()
-                    t_restore += a1 - a0
-                    t_focus += a2 - a1
-                    frames.append(Frame(g, a, s.text(**names)))
-                    seen += 1
-                steps += len(actions)
+                frames = restore_episode(env, h5, ep, skill, builder, args.frame_stride, timings=clock)
+                seen += sum(f.graph is not None for f in frames)
+                steps += len(frames)
                 a0 = time.perf_counter()
                 store.add_episode(frames, EpisodeInfo(skill))
                 t_store += time.perf_counter() - a0
@@ -103,11 +73,10 @@ def main(argv=None) -> int:
             ref_frames += len(graphs)
         finally:
             env.close()
-        per_demo_steps = steps / args.n
-        per_skill[skill] = {"demo_s": demo_s, "steps": per_demo_steps, "seen": seen / args.n,
-                            "convert_s": (t_restore + t_focus + t_store) / args.n}
-        rows.append((skill, demo_s, seen / t_restore, seen / t_focus, steps / t_store, per_demo_steps,
-                     (t_restore + t_focus + t_store) / args.n))
+        convert_s = (clock["restore"] + clock["focus"] + t_store) / args.n
+        per_skill[skill] = {"demo_s": demo_s, "steps": steps / args.n, "convert_s": convert_s}
+        rows.append((skill, demo_s, seen / clock["restore"], seen / clock["focus"], steps / t_store, steps / args.n,
+                     convert_s))
     ref_fps = ref_frames / ref_s
     # extrapolation: every skill at the mean of the measured ones, 100 demonstrations, `workers` processes
     mean_demo = statistics.mean(v["demo_s"] for v in per_skill.values())
@@ -119,8 +88,11 @@ def main(argv=None) -> int:
     measured = None
     m = Path(args.manifest)
     if m.is_file():
-        runs = json.loads(m.read_text()).get("last_run", {})
-        if len(runs) == len(TRAINING):
+        doc = json.loads(m.read_text())
+        runs = doc.get("last_run", {})
+        n = doc.get("demos_per_skill")
+        # a whole build from scratch: every skill converted all its demonstrations in that run
+        if len(runs) == len(TRAINING) and all(v.get("converted") == n for v in runs.values()):
             measured = sum(v["demos_s"] + v["convert_s"] for v in runs.values()) / 60
     lines = ["# Data pipeline, per stage", "",
              f"{args.n} fresh demonstrations per skill, one process, frame stride {args.frame_stride}; "

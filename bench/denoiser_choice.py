@@ -1,7 +1,8 @@
 """Which denoiser should the ``cpu`` preset use? Quality vs latency of candidate U-Nets and
 DDIM step counts, on demonstrations of the benchmark.
 
-    python bench/denoiser_choice.py --store data/cube_in_out.zarr [--encoder-steps 1500] [--steps 2500]
+    python bench/denoiser_choice.py --store data/skills.zarr --skills put_into_bin take_out_of_bin \
+        [--encoder-steps 1500] [--steps 2500]
 
 1. The whole network of the ``cpu`` preset with the reference denoiser (``cpu-eps``: the
    preset's former noise-predicting U-Net) is trained end to end (``Trainer``) on the training
@@ -96,7 +97,8 @@ def train_denoiser(net: FocusPolicyNet, feats: np.ndarray, data: dict, ends: np.
                    steps: int, tc: TrainConfig, desc: str) -> FocusPolicyNet:
     """Train ``net.unet`` from scratch on frozen features; EMA weights copied in at the end."""
     cfg = net.cfg
-    seqs = SequenceSampler.for_policy({}, ends, cfg)   # the training windows and history spacing (indices only)
+    # the training windows and history spacing (indices only; only sequences whose history was observed)
+    seqs = SequenceSampler.for_policy({"observed": data["observed"]}, ends, cfg)
     state_n = torch.from_numpy(normalizer.state.normalize(data["state"]))
     action_n = torch.from_numpy(normalizer.action.normalize(data["action"]))
     feats_t, text_id = torch.from_numpy(feats), torch.from_numpy(data["text_id"].astype(np.int64))
@@ -146,6 +148,7 @@ def main(argv=None) -> int:
     ap.add_argument("--encoder-steps", type=int, default=1500)
     ap.add_argument("--steps", type=int, default=2500, help="training steps of each candidate denoiser")
     ap.add_argument("--holdout", type=int, default=5, help="every k-th episode is held out")
+    ap.add_argument("--skills", nargs="+", help="only the episodes of these skills (default: all)")
     ap.add_argument("--eval-steps", type=int, nargs="+", default=[1, 2, 4, 8, 16])
     ap.add_argument("--stride", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=50)
@@ -168,9 +171,9 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
 
     store = EpisodeStore(args.store)
-    eps = np.arange(store.n_episodes)
-    held = [int(e) for e in eps if e % args.holdout == args.holdout - 1]
-    train = [int(e) for e in eps if e % args.holdout != args.holdout - 1]
+    eps = store.episodes_of(args.skills) if args.skills else list(range(store.n_episodes))
+    held = [int(e) for i, e in enumerate(eps) if i % args.holdout == args.holdout - 1]
+    train = [int(e) for i, e in enumerate(eps) if i % args.holdout != args.holdout - 1]
     base = preset("cpu", state_dim=store.state_dim, action_dim=store.action_dim, points_per_node=store.points_per_node)
     base = base.model_copy(update={"gat": base.gat.model_copy(update={"max_nodes": max(store.max_nodes, base.gat.max_nodes)})})
     text_encoder = make_text_encoder(base.text)
@@ -210,7 +213,7 @@ def main(argv=None) -> int:
                          "chunk_ms": chunk_ms(onnx, k, args.repeats)})
             print(rows[-1], flush=True)
 
-    return decide(rows, args, meta={"train": train, "held": held, "skills": sorted({e["skill"] for e in store.episodes})})
+    return decide(rows, args, meta={"train": train, "held": held, "skills": sorted({store.episodes[e]["skill"] for e in eps})})
 
 
 def decide(rows, args, meta) -> int:

@@ -86,6 +86,10 @@ class FocusClient:
                            headers={"Content-Type": MSGPACK})
         return ActResult.from_wire(_result(r))
 
+    def metadata(self) -> dict:
+        """The planner's mode, decomposer, and the served policy's checkpoint id and shapes."""
+        return _result(self.http.get("/metadata"))
+
     def episode(self, episode_id: str) -> dict:
         return _result(self.http.get(f"/episodes/{episode_id}"))
 

@@ -8,8 +8,11 @@ Suites: ``table`` (every atomic skill in its training scene, then every composit
 bricks included), ``single``, ``composition``, or ``--scenes`` by id. Seeds start at
 ``EVAL_SEED_BASE`` (10000), apart from the demonstrations' (which count from 0); with ``--dataset``
 (a data set's ``dataset.json``) an overlap is refused. Episodes run in ``--workers`` processes,
-each with its own client and scene. Per episode a JSON file under ``<out>/episodes/`` (an
-interrupted run resumes: episodes already there are skipped); then ``<out>/results.md`` (scores per
+each with its own client and scene. Per episode a JSON file under ``<out>/episodes/``, with the
+served checkpoint's id (the planner's ``/metadata``); an interrupted run resumes, skipping the
+episodes already there of the same checkpoint and step limit. An episode the stack could not
+serve (it was down, refused the client, or a worker died) is not recorded, and the command
+exits 1 after the others. Then ``<out>/results.md`` (scores per
 scene and per sub-skill, the env's predicates), ``<out>/table.json`` (per family, the paper's
 shape), ``<out>/scores.png``, and ``--video K`` mp4s (the first K seeds of each scene) with the
 current sub-goal drawn in. The score of an episode is the paper's: the fraction of its sub-skills
@@ -19,7 +22,6 @@ completed under the step limits.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import multiprocessing as mp
 import statistics
@@ -27,6 +29,8 @@ import sys
 import time
 from pathlib import Path
 from typing import Any
+
+import httpx
 
 EVAL_SEED_BASE = 10_000
 FAMILY_KEYS = {"cube_in_out": "cube_out_in", "sort_by_color": "sort_by_color", "stacking": "blocks_stacking",
@@ -63,14 +67,6 @@ def check_disjoint(seeds: list[int], manifest: str | Path | None) -> None:
         raise ValueError(f"evaluation seeds {clash[:5]}... were used for demonstrations in {manifest}")
 
 
-def sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 # ---- workers --------------------------------------------------------------------------------
 
 _CLIENT: dict[str, Any] = {}
@@ -86,11 +82,13 @@ def _init_worker(url: str, token: str | None, threads: int, verbose: bool = Fals
     _CLIENT["verbose"] = verbose
 
 
-def _episode(job: tuple[str, int, str | None, str, int | None]) -> dict:
+def _episode(job: tuple[str, int, str | None, str, int | None, str]) -> dict:
+    import httpx
+
     from clients.client import FocusClientError
     from clients.sim import run_episode
 
-    env_id, seed, video, out, max_steps = job
+    env_id, seed, video, out, max_steps, checkpoint_id = job
     t0 = time.perf_counter()
 
     def say(text: str) -> None:
@@ -101,9 +99,10 @@ def _episode(job: tuple[str, int, str | None, str, int | None]) -> dict:
     try:
         rec = run_episode(_CLIENT["c"], env_id, seed, max_steps, video=video,
                           on_event=say if _CLIENT.get("verbose") else None)
-    except FocusClientError as exc:
-        rec = {"env_id": env_id, "seed": seed, "error": str(exc), "score": 0.0, "sub_skills": {}}
+    except (FocusClientError, httpx.HTTPError) as exc:   # the stack could not serve: not the episode's outcome
+        return {"env_id": env_id, "seed": seed, "unserved": f"{type(exc).__name__}: {exc}"}
     rec["wall_s"] = round(time.perf_counter() - t0, 2)
+    rec["checkpoint_id"], rec["max_steps"] = checkpoint_id, max_steps
     if _CLIENT.get("verbose"):
         say(f"score {rec['score']:.2f} ({rec.get('ended', rec.get('error'))}), sub-skills {rec['sub_skills']}, "
             f"{rec.get('steps', 0)} steps in {rec['wall_s']:.0f} s")
@@ -117,33 +116,51 @@ def _episode(job: tuple[str, int, str | None, str, int | None]) -> dict:
 
 def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str | Path, workers: int = 2,
         videos: int = 0, token: str | None = None, threads: int = 1, progress: bool = True,
-        max_steps: int | None = None, verbose: bool = False) -> tuple[list[dict], int]:
-    """Every (scene, seed) episode not yet under ``out``; returns all records of these scenes and
-    seeds, and how many ran now."""
+        max_steps: int | None = None, verbose: bool = False,
+        checkpoint_id: str | None = None) -> tuple[list[dict], int, list[dict]]:
+    """Every (scene, seed) episode not yet under ``out`` for this checkpoint and step limit;
+    returns the records of these scenes and seeds, how many ran now, and the unserved ones."""
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
     from tqdm.auto import tqdm
 
     out = Path(out)
-    jobs, records = [], []
+    jobs, records, unserved = [], [], []
     for env_id, _, _ in scenes:
         for i, seed in enumerate(seeds):
             path = out / "episodes" / f"{env_id}.{seed}.json"
-            if path.is_file():
-                records.append(json.loads(path.read_text()))
+            old = json.loads(path.read_text()) if path.is_file() else None
+            if old and old.get("checkpoint_id") == checkpoint_id and old.get("max_steps") == max_steps:
+                records.append(old)
             else:
-                jobs.append((env_id, seed, str(out / "videos") if i < videos else None, str(out), max_steps))
+                jobs.append((env_id, seed, str(out / "videos") if i < videos else None, str(out), max_steps,
+                             checkpoint_id))
     bar = tqdm(total=len(jobs) + len(records), initial=len(records), desc="episodes", disable=not progress,
                dynamic_ncols=True)
     scores: list[float] = [r["score"] for r in records]
     if jobs:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(max(1, workers), initializer=_init_worker, initargs=(url, token, threads, verbose)) as pool:
-            for rec in pool.imap_unordered(_episode, jobs):
-                records.append(rec)
-                scores.append(rec["score"])
-                bar.set_postfix(mean=f"{statistics.mean(scores):.2f}", last=f"{rec['env_id'][4:-3]}:{rec['score']:.2f}")
+        # a worker that dies (a simulator crash, the OOM killer) breaks the pool: its episodes are
+        # reported unserved instead of waited for
+        with ProcessPoolExecutor(max(1, workers), mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                 initargs=(url, token, threads, verbose)) as pool:
+            futures = {pool.submit(_episode, j): j for j in jobs}
+            for fut in as_completed(futures):
+                try:
+                    rec = fut.result()
+                except BrokenProcessPool as exc:
+                    j = futures[fut]
+                    rec = {"env_id": j[0], "seed": j[1], "unserved": f"worker died: {exc}"}
+                if "unserved" in rec:
+                    unserved.append(rec)
+                    bar.write(f"unserved: {rec['env_id']} seed {rec['seed']}: {rec['unserved']}")
+                else:
+                    records.append(rec)
+                    scores.append(rec["score"])
+                    bar.set_postfix(mean=f"{statistics.mean(scores):.2f}", last=f"{rec['env_id'][4:-3]}:{rec['score']:.2f}")
                 bar.update(1)
     bar.close()
-    return records, len(jobs)
+    return records, len(jobs) - len(unserved), unserved
 
 
 # ---- summaries ------------------------------------------------------------------------------
@@ -166,7 +183,7 @@ def summarize(records: list[dict], scenes: list[tuple[str, str, str]], checkpoin
         rows.append({"env_id": env_id, "kind": kind, "family": fam, "episodes": len(recs),
                      "score": statistics.mean(r["score"] for r in recs),
                      "success": statistics.mean(float(r.get("success", False)) for r in recs),
-                     "plan_ok": statistics.mean(float(r.get("plan") == r.get("expected_plan")) for r in recs),
+                     "plan_ok": statistics.mean(float("plan" in r and r["plan"] == r.get("expected_plan")) for r in recs),
                      "errors": sum(1 for r in recs if "error" in r or str(r.get("ended", "")).startswith("error")),
                      "sub_skills": {s: statistics.mean(v) for s, v in subs.items()},
                      "wall_s_median": statistics.median(r.get("wall_s", 0.0) for r in recs)})
@@ -278,21 +295,37 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    from clients.client import FocusClient, FocusClientError
+
+    try:
+        with FocusClient(args.url, args.token) as c:
+            served = c.metadata()["checkpoint_id"]
+    except (FocusClientError, OSError, httpx.HTTPError) as exc:
+        print(f"error: the planner at {args.url} does not answer /metadata: {exc}", file=sys.stderr)
+        return 1
     sha = None
     if args.checkpoint:
-        from cbfocus.policy.checkpoint import WEIGHTS_FILE
+        from cbfocus.policy.checkpoint import WEIGHTS_FILE, sha256_file
 
-        sha = sha256(Path(args.checkpoint) / WEIGHTS_FILE)
+        sha = sha256_file(Path(args.checkpoint) / WEIGHTS_FILE)
+        if not sha.startswith(served):
+            print(f"error: the stack serves checkpoint {served}, not {args.checkpoint} ({sha[:16]})", file=sys.stderr)
+            return 1
     t0 = time.perf_counter()
-    records, ran = run(args.url, chosen, seeds, args.out, args.workers, args.video, args.token, args.threads,
-                       max_steps=args.max_steps, verbose=args.verbose, progress=not args.verbose)
-    summary = summarize(records, chosen, sha, seeds, time.perf_counter() - t0, ran)
+    records, ran, unserved = run(args.url, chosen, seeds, args.out, args.workers, args.video, args.token, args.threads,
+                                 max_steps=args.max_steps, verbose=args.verbose, progress=not args.verbose,
+                                 checkpoint_id=served)
+    summary = summarize(records, chosen, sha or served, seeds, time.perf_counter() - t0, ran)
+    summary["unserved"] = len(unserved)
     write(summary, args.out)
     print(markdown(summary))
     sg = summary["scene_graph"]
     comp = list(sg["composition"].values())
     print(f"composition_mean: {statistics.mean(comp) if comp else float('nan'):.3f} "
           f"single_mean: {statistics.mean(sg['single'].values()) if sg['single'] else float('nan'):.3f}")
+    if unserved:
+        print(f"error: {len(unserved)} episodes were not served (see above); rerun to retry them", file=sys.stderr)
+        return 1
     return 0
 
 

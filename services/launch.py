@@ -290,8 +290,13 @@ class Stack:
 
 
 def run_command(stack: "Stack", cmd: list[str], poll_s: float = 0.25) -> int:
-    """Run ``cmd`` while supervising the stack; its exit code (130 when the launcher is stopped first)."""
-    job = subprocess.Popen(cmd, preexec_fn=_die_with(os.getpid()))
+    """Run ``cmd`` while supervising the stack; its exit code (130 when the launcher is stopped first,
+    127 when the command cannot be started)."""
+    try:
+        job = subprocess.Popen(cmd, preexec_fn=_die_with(os.getpid()))
+    except OSError as exc:
+        print(f"launch: cannot run {cmd[0]!r}: {exc}", file=sys.stderr, flush=True)
+        return 127
     while job.poll() is None and not stack.stopping.wait(poll_s):
         stack.supervise()
     if job.poll() is None:
@@ -326,7 +331,7 @@ def main(argv=None) -> int:
         else:
             stack.run()
     except Stopped:
-        pass
+        code = 130 if cmd else 0   # stopped before the command could run
     except RuntimeError as exc:  # ports taken, or a service that never became ready
         print(f"launch: {exc}", file=sys.stderr, flush=True)
         return 1

@@ -6,7 +6,7 @@ from fastapi import APIRouter, Request
 from services.common.app import Metrics, create_app
 from services.common.protocol import body_schema, encode, parse, read_body
 from services.common.settings import StackSettings
-from services.planner.protocol import ActRequest, EpisodeRequest, EpisodeStatus
+from services.planner.protocol import ActRequest, EpisodeRequest, EpisodeStatus, PlannerMetadata
 from services.planner.downstream import SERVICES
 from services.planner.serving import PlannerServing
 
@@ -27,6 +27,10 @@ def make_app(settings: StackSettings):
     @router.get("/episodes/{episode_id}", response_model=EpisodeStatus, tags=["planner"])
     async def status(episode_id: str, request: Request):
         return encode(await serving.status(episode_id), request)
+
+    @router.get("/metadata", response_model=PlannerMetadata, tags=["planner"])
+    async def metadata(request: Request):
+        return encode(await serving.metadata(request.state.request_id), request)
 
     @router.post("/act", openapi_extra=body_schema(ActRequest), tags=["planner"])
     async def act(request: Request):

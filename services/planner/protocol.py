@@ -44,6 +44,16 @@ class ActRequest(_M):
     seed: int | None = Field(None, ge=0)
 
 
+class PlannerMetadata(_M):
+    mode: str                        # "http" or "embedded"
+    decomposer: str
+    checkpoint_id: str               # the served policy's (sha256 prefix of its weights file)
+    n_obs_steps: int
+    n_action_steps: int
+    obs_stride: int
+    points_per_node: int
+
+
 class FocusNode(_M):
     name: str
     role: str

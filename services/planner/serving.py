@@ -22,6 +22,7 @@ from services.perception.protocol import tcp_of, to_camera_frames
 from services.planner.downstream import SERVICES, Downstream, HttpStages, PolicyMeta
 from services.planner.protocol import (
     ActRequest, ActResponse, EpisodeRequest, EpisodeResponse, EpisodeStatus, FocusEdge, FocusNode, ObservationIn,
+    PlannerMetadata,
 )
 from services.planner.state import EpisodeStore
 
@@ -134,6 +135,14 @@ class PlannerServing:
                            graph_key=key, completion=out.completion, history_steps=out.history_steps,
                            feature_cached=out.feature_cached, focus=[FocusNode(**n) for n in focus["nodes"]],
                            focus_edges=[FocusEdge(**e) for e in focus["edges"]], timing_ms=out.timings_ms)
+
+    async def metadata(self, rid: str | None = None) -> PlannerMetadata:
+        """What this planner serves: its mode, decomposer and the policy's checkpoint and shapes."""
+        info = await self._run(lambda: self.runner(rid).stages.info())
+        return PlannerMetadata(mode=self.settings.planner_mode, decomposer=self.decomposer.name,
+                               checkpoint_id=info.checkpoint_id, n_obs_steps=info.n_obs_steps,
+                               n_action_steps=info.n_action_steps, obs_stride=info.obs_stride,
+                               points_per_node=info.points_per_node)
 
     async def close(self) -> None:
         self.down.close()

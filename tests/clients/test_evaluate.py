@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from clients import FocusClient
 from clients.evaluate import EVAL_SEED_BASE, check_disjoint, eval_seeds, main, markdown, suite, summarize
 
 
@@ -54,6 +55,9 @@ def test_evaluation_over_http(stack, tmp_path, capsys):
                    for s in (EVAL_SEED_BASE, EVAL_SEED_BASE + 1)]
     rec = json.loads((out / "episodes" / f"CBF-CubeOutAndIn-v1.{EVAL_SEED_BASE}.json").read_text())
     assert rec["steps"] == 16 and rec["plan"] == rec["expected_plan"] and "wall_s" in rec
+    with FocusClient(stack.s.url("planner")) as c:
+        meta = c.metadata()
+    assert rec["checkpoint_id"] == meta["checkpoint_id"] == "fresh-tiny-seed0" and meta["n_action_steps"] == 8
     table = json.loads((out / "table.json").read_text())["scene_graph"]
     assert table["seeds"] == 2 and set(table["composition"]) == {"cube_out_in"} and set(table["single"]) == {"cube_out_in"}
     assert (out / "scores.png").stat().st_size > 1000 and "| scene |" in (out / "results.md").read_text()
@@ -62,3 +66,5 @@ def test_evaluation_over_http(stack, tmp_path, capsys):
     assert main(args) == 0                                   # resumed: every episode is there already
     assert {p: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.json")} == before
     assert capsys.readouterr().out.strip().splitlines()[-1].startswith("composition_mean: ")
+    assert main([*args[:-4], "--max-steps", "8", *args[-4:]]) == 0   # another step limit: run again, not reused
+    assert json.loads((out / "episodes" / f"CBF-PutIntoBin-v1.{EVAL_SEED_BASE}.json").read_text())["steps"] == 8

@@ -53,12 +53,17 @@ class Checkpoint:
     path: Path | None = None
 
 
-def _digest(path: Path) -> str:
+def sha256_file(path: str | os.PathLike) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
-    return h.hexdigest()[:16]
+    return h.hexdigest()
+
+
+def _digest(path: Path) -> str:
+    """A checkpoint's id: the start of its weights file's sha256."""
+    return sha256_file(path)[:16]
 
 
 def save_checkpoint(path: str | os.PathLike, net: torch.nn.Module, config: PolicyConfig,

@@ -86,17 +86,10 @@ def replay_episode(h5_path: str | Path, episode: dict, skill: str | None = None,
     sees every step. Returns ``(graphs, actions, success)``, success being the skill's
     predicate after the last action (a replay can diverge from the recording). ``env_info``:
     the file's, when the caller has read it already."""
-    import gymnasium as gym
     import h5py
 
-    import cbfocus.sim.tasks  # noqa: F401
-
     env_info = env_info if env_info is not None else load_trajectories(h5_path)[0]
-    kwargs = dict(env_info.get("env_kwargs", {}))
-    kwargs["obs_mode"] = "rgb+depth+segmentation"
-    if render:
-        kwargs["render_mode"] = "rgb_array"
-    env = gym.make(env_info["env_id"], **kwargs)
+    env = convert_env(env_info, render)
     b = builder or default_builder()
     memory = NodeMemory()
     graphs: list[SceneGraph] = []
@@ -138,39 +131,56 @@ def recorded_states(h5_path: str | Path, episode_id: int) -> tuple[np.ndarray, l
 
 
 def restore_episode(env, h5_path: str | Path, episode: dict, skill: str, builder: GraphBuilder,
-                    frame_stride: int = 1) -> list:
+                    frame_stride: int = 1, timings: dict | None = None) -> list:
     """One recorded demonstration as store frames, by restoring its recorded states, not by
     replaying its physics: the scene is reset with the episode's seed (its objects, colours and
     the env's own start poses), then every ``frame_stride``-th step's state is set and the
     camera renders it, and that frame goes through the focus path; the other steps keep their
     action and robot state only. Restoring is exact where a physics replay may diverge.
-    Hidden objects are carried by a :class:`NodeMemory` updated at the observed frames only,
-    as serving updates it at each ``/act``."""
+    Hidden objects are carried by a :class:`NodeMemory` updated at the observed frames.
+    ``timings``: seconds spent restoring + rendering and in the focus path are added to its
+    ``"restore"`` and ``"focus"`` entries."""
+    import time
+
     from cbfocus.training.dataset import Frame
 
+    if frame_stride < 1:
+        raise ValueError(f"frame_stride must be >= 1, got {frame_stride}")
     actions, states = recorded_states(h5_path, int(episode["episode_id"]))
     env.reset(**episode.get("reset_kwargs", {"seed": episode["episode_seed"]}))
     u = env.unwrapped
     names = u.episode_bindings()[skill]
-    s = SKILLS[skill]
-    objects = [FocusObject(names[slot], role) for slot, role in s.roles]
-    text = s.text(**names)
+    text = SKILLS[skill].text(**names)
     memory = NodeMemory()
-    robot = next(k for k in states[0]["articulations"])
-    dof = (states[0]["articulations"][robot].shape[-1] - 13) // 2
+    robot = u.agent.robot.name
+    dof = (states[0]["articulations"][robot].shape[-1] - 13) // 2   # root pose (13), then qpos, qvel
+    clock = timings if timings is not None else {}
     frames = []
     for t, a in enumerate(actions):
         if t % frame_stride:
             qpos = np.asarray(states[t]["articulations"][robot][13:13 + dof], np.float32)
             frames.append(Frame(None, a, text, state=qpos))
             continue
+        t0 = time.perf_counter()
         u.set_state_dict(states[t])
         obs = u.get_obs()
-        gripper, tcp = gripper_state(env)
-        g = builder.build(camera_frames(env, obs), objects, gripper=gripper, tcp_pose=tcp, robot_state=robot_state(env),
-                          meta=FrameMeta("", t, text), memory=memory).graph
-        frames.append(Frame(g, a, text))
+        t1 = time.perf_counter()
+        frames.append(Frame(skill_graph(env, obs, skill, names, builder, frame=t, memory=memory), a, text))
+        clock["restore"] = clock.get("restore", 0.0) + t1 - t0
+        clock["focus"] = clock.get("focus", 0.0) + time.perf_counter() - t1
     return frames
+
+
+def convert_env(env_info: dict, render: bool = False):
+    """The env a recorded file's episodes are converted (or replayed) in: its own kwargs, with the camera on."""
+    import gymnasium as gym
+
+    import cbfocus.sim.tasks  # noqa: F401
+
+    kwargs = {**env_info.get("env_kwargs", {}), "obs_mode": "rgb+depth+segmentation"}
+    if render:
+        kwargs["render_mode"] = "rgb_array"
+    return gym.make(env_info["env_id"], **kwargs)
 
 
 _WORKER_ENVS: dict = {}
@@ -178,22 +188,21 @@ _WORKER_ENVS: dict = {}
 
 def _restore_job(job) -> tuple:
     """One demonstration in a worker process (one SAPIEN scene per env id, kept for the next
-    job); frames travel as msgpack bytes."""
-    import gymnasium as gym
-
-    import cbfocus.sim.tasks  # noqa: F401
-
+    job); frames travel as msgpack bytes. A demonstration that cannot be converted (e.g. an
+    object the camera never sees) comes back as its error, to be counted and skipped."""
     h5, ep, skill, points, stride, env_info = job
     key = (env_info["env_id"], json.dumps(env_info.get("env_kwargs", {}), sort_keys=True))
-    if key not in _WORKER_ENVS:
-        for old in _WORKER_ENVS.values():
-            old.close()
-        _WORKER_ENVS.clear()
-        kwargs = {**env_info.get("env_kwargs", {}), "obs_mode": "rgb+depth+segmentation"}
-        _WORKER_ENVS[key] = gym.make(env_info["env_id"], **kwargs)
-    frames = restore_episode(_WORKER_ENVS[key], h5, ep, skill, default_builder(points), stride)
+    try:
+        if key not in _WORKER_ENVS:
+            for old in _WORKER_ENVS.values():
+                old.close()
+            _WORKER_ENVS.clear()
+            _WORKER_ENVS[key] = convert_env(env_info)
+        frames = restore_episode(_WORKER_ENVS[key], h5, ep, skill, default_builder(points), stride)
+    except ValueError as exc:   # FocusError, SegmentationError: this demonstration's data
+        return str(h5), ep, None, f"{type(exc).__name__}: {exc}"
     packed = [(f.graph.to_msgpack() if f.graph is not None else None, f.action, f.text, f.state) for f in frames]
-    return str(h5), ep, packed
+    return str(h5), ep, packed, None
 
 
 def _worker_init() -> None:
@@ -233,15 +242,22 @@ def convert_demos(demo_dir: str | Path, store_path: str | Path, skill: str, poin
         todo = todo[:max(0, limit - len(have))]
     if max_episodes is not None:
         todo = todo[:max(0, max_episodes - mine)]
-    stats = {"converted": 0, "frames": 0, "observed_frames": 0, "carried_nodes": 0}
+    if frame_stride < 1:
+        raise ValueError(f"frame_stride must be >= 1, got {frame_stride}")
+    stats = {"converted": 0, "failed": 0, "frames": 0, "observed_frames": 0, "carried_nodes": 0}
     jobs = [(str(h5), ep, skill, points_per_node, frame_stride, env_info) for h5, ep, env_info in todo]
     if workers > 1 and len(jobs) > 1:
         pool = mp.get_context("spawn").Pool(min(workers, len(jobs)), initializer=_worker_init)
-        results = pool.imap_unordered(_restore_job, jobs)
+        results = pool.imap(_restore_job, jobs)   # in order: the store's episode order does not depend on timing
     else:
         pool, results = None, map(_restore_job, jobs)
+    ok = False
     try:
-        for h5, ep, packed in tqdm(results, total=len(jobs), desc=f"{skill} -> graphs", disable=not progress):
+        for h5, ep, packed, error in tqdm(results, total=len(jobs), desc=f"{skill} -> graphs", disable=not progress):
+            if error is not None:
+                stats["failed"] += 1
+                stats.setdefault("errors", []).append(f"{Path(h5).name} episode {ep['episode_id']}: {error}")
+                continue
             frames = [Frame(SceneGraph.from_msgpack(g) if g is not None else None, a, text, state)
                       for g, a, text, state in packed]
             seen = [f.graph for f in frames if f.graph is not None]
@@ -249,12 +265,17 @@ def convert_demos(demo_dir: str | Path, store_path: str | Path, skill: str, poin
             store.add_episode(frames, EpisodeInfo(skill, int(ep["episode_seed"]),
                                                   {"source": Path(h5).name, "episode_id": int(ep["episode_id"]),
                                                    "frame_stride": frame_stride}))
+            store.set_frame_stride(frame_stride)
             stats["converted"] += 1
             stats["frames"] += len(frames)
             stats["observed_frames"] += len(seen)
+        ok = True
     finally:
         if pool:
-            pool.close()
+            if ok:
+                pool.close()
+            else:   # interrupted: the queued renders are not waited for
+                pool.terminate()
             pool.join()
         for env in _WORKER_ENVS.values():
             env.close()

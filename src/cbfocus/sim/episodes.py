@@ -103,7 +103,8 @@ class Chunk:
 
 def drive(env, seed: int, start: Callable[[dict], dict], act: Callable[[int, dict], Chunk],
           max_steps: int | None = None, video: str | Path | None = None, video_name: str | None = None,
-          grace_steps: int = 48, settle_steps: int = 10, on_event: Callable[[str], None] | None = None) -> dict:
+          grace_steps: int = 48, settle_steps: int = 10, on_event: Callable[[str], None] | None = None,
+          video_every: int = 2) -> dict:
     """Reset ``env`` with ``seed``; ``start(obs)`` begins the episode (returns its plan as
     ``{"sub_goals": [{"skill", "objects": [{"name"}]}]}``), then ``act(step, obs)`` gives each
     chunk, whose every action is executed before the next request. Ends when the source says
@@ -116,7 +117,8 @@ def drive(env, seed: int, start: Callable[[dict], dict], act: Callable[[int, dic
     robot holds its last targets for up to ``settle_steps`` while the objects come to rest.
     ``on_event(text)`` hears each sub-goal as it ends, by the source's verdict and by the env's
     predicates. A video frame holds the render camera and the robot camera's last observation
-    with the focused graph drawn in. Returns the episode's record."""
+    with the focused graph drawn in, every ``video_every``-th step (rendering the 512×512 camera
+    costs more than the physics). Returns the episode's record."""
     obs, _ = env.reset(seed=seed)
     u = env.unwrapped
     plan = start(obs)
@@ -145,7 +147,7 @@ def drive(env, seed: int, start: Callable[[dict], dict], act: Callable[[int, dic
             steps += 1
             if grace is not None:
                 grace -= 1
-            if video:
+            if video and steps % video_every == 0:
                 frames.append(_video_frame(env, chunk.sub_goal, view))
             for skill in goals:
                 if skill not in env_done and skill in info and bool(info[skill][0]):
@@ -184,7 +186,7 @@ def drive(env, seed: int, start: Callable[[dict], dict], act: Callable[[int, dic
 
         path = Path(video) / f"{video_name or f'{env.spec.id}.seed{seed}'}.mp4"
         path.parent.mkdir(parents=True, exist_ok=True)
-        with imageio.get_writer(path, fps=20, quality=6, macro_block_size=16) as w:
+        with imageio.get_writer(path, fps=max(1, 20 // video_every), quality=6, macro_block_size=16) as w:
             for f in frames:
                 w.append_data(f)
         record["video"] = str(path)
@@ -225,8 +227,7 @@ def _robot_view(obs: dict, focus: dict | None, scale: int = 4) -> np.ndarray:
     (projected centroids) and edges drawn in."""
     import cv2
 
-    def arr(x):
-        return np.asarray(x.cpu().numpy() if hasattr(x, "cpu") else x)
+    from cbfocus.sim.convert import _np as arr
 
     name = next(iter(obs["sensor_data"]))
     rgb = arr(obs["sensor_data"][name]["rgb"])[0][..., :3].astype(np.uint8)

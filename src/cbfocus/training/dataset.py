@@ -12,7 +12,7 @@ without this library. Layout of one store (a zarr v3 group)::
     action     (T, A)       float32   action taken at that frame
     text_id    (T,)         int32     index into attrs["texts"] (the skill description)
     observed   (T,)         bool      the frame was seen by the camera (its graph is stored)
-    attrs: format, max_nodes, points_per_node, state_dim, action_dim, texts,
+    attrs: format, max_nodes, points_per_node, state_dim, action_dim, texts, frame_stride,
            episode_ends (cumulative frame counts), episodes (per-episode skill, seed, node names)
 
 Every control step of a demonstration is a frame (its action and robot state), but only the
@@ -35,6 +35,7 @@ from cbfocus.graph.scene_graph import SceneGraph
 from cbfocus.graph.tensors import NUM_RELATIONS, edge_bits, edges_from_bits, graph_arrays
 
 STORE_FORMAT = "cbfocus-episodes-v2"
+OLD_FORMATS = ("cbfocus-episodes-v1",)   # read as every frame observed
 FIELDS = ("points", "node_mask", "roles", "edge_bits", "state", "action", "text_id", "observed")
 
 
@@ -75,11 +76,30 @@ class EpisodeStore:
                 self.root.create_array(name, shape=shape, dtype=dtype, chunks=chunks)
             self.root.attrs.update({"format": STORE_FORMAT, "max_nodes": N, "points_per_node": P, "state_dim": S,
                                     "action_dim": A, "texts": [], "episode_ends": [], "episodes": []})
-        elif self.root.attrs.get("format") != STORE_FORMAT:
+        elif self.root.attrs.get("format") not in (STORE_FORMAT, *OLD_FORMATS):
             raise ValueError(f"{str(self.path)!r} is not a {STORE_FORMAT} store")
+        elif self.root.attrs.get("format") != STORE_FORMAT and mode != "r":
+            raise ValueError(f"{str(self.path)!r} is a {self.root.attrs['format']} store: open it read-only, or convert again")
         a = self.root.attrs
         self.max_nodes, self.points_per_node = int(a["max_nodes"]), int(a["points_per_node"])
         self.state_dim, self.action_dim = int(a["state_dim"]), int(a["action_dim"])
+
+    @property
+    def frame_stride(self) -> int:
+        """Every how many steps a frame was observed (1: every step)."""
+        return int(self.root.attrs.get("frame_stride", 1))
+
+    def set_frame_stride(self, stride: int) -> None:
+        have = self.root.attrs.get("frame_stride")
+        if have is not None and int(have) != int(stride):
+            raise ValueError(f"{str(self.path)!r} was observed every {have} steps, not {stride}")
+        self.root.attrs["frame_stride"] = int(stride)
+
+    def _field(self, name: str, rows=None) -> np.ndarray:
+        if name == "observed" and name not in self.root:   # an old store: every frame observed
+            n = int(self.episode_ends[-1]) if self.n_episodes else 0
+            return np.ones(n if rows is None else len(rows), bool)
+        return np.asarray(self.root[name][:int(self.episode_ends[-1])] if rows is None else self.root[name].oindex[rows])
 
     @property
     def texts(self) -> list[str]:
@@ -141,8 +161,9 @@ class EpisodeStore:
 
     def load(self) -> dict[str, np.ndarray]:
         """All frames in memory, cut to the recorded episodes."""
-        n = int(self.episode_ends[-1]) if self.n_episodes else 0
-        return {k: np.asarray(self.root[k][:n]) for k in FIELDS}
+        if not self.n_episodes:
+            return {k: np.asarray(self.root[k][:0]) if k in self.root else np.zeros(0, bool) for k in FIELDS}
+        return {k: self._field(k) for k in FIELDS}
 
     def load_episodes(self, episodes: Sequence[int]) -> tuple[dict[str, np.ndarray], np.ndarray]:
         """The frames of the given episodes (in that order) and their cumulative ends, e.g. a
@@ -155,7 +176,7 @@ class EpisodeStore:
         starts = np.r_[0, ends[:-1]]
         rows = np.concatenate([np.arange(starts[e], ends[e]) for e in eps])
         # only the chunks that hold these rows are read
-        return {k: np.asarray(self.root[k].oindex[rows]) for k in FIELDS}, np.cumsum([ends[e] - starts[e] for e in eps])
+        return {k: self._field(k, rows) for k in FIELDS}, np.cumsum([ends[e] - starts[e] for e in eps])
 
     def episodes_of(self, skills: Sequence[str]) -> list[int]:
         """The indices of the episodes of these skills."""

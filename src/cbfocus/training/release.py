@@ -77,7 +77,7 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
 
 def release(run: str | Path, out: str | Path, dataset: str | Path | None = None, results: str | Path | None = None,
             command: str | None = None) -> Path:
-    from cbfocus.policy.checkpoint import build_net, load_checkpoint, save_checkpoint
+    from cbfocus.policy.checkpoint import WEIGHTS_FILE, build_net, load_checkpoint, save_checkpoint, sha256_file
 
     run, out = Path(run), Path(out)
     ckpt = load_checkpoint(run / "checkpoint")
@@ -91,6 +91,8 @@ def release(run: str | Path, out: str | Path, dataset: str | Path | None = None,
     res = None
     if results and (Path(results) / "table.json").is_file():
         res = json.loads((Path(results) / "table.json").read_text())
+        if res.get("scene_graph", {}).get("checkpoint_sha256") != sha256_file(out / WEIGHTS_FILE):
+            res = None   # an evaluation of other weights: not this checkpoint's numbers
     (out / "MODEL_CARD.md").write_text(model_card(shipped, run, ds, res, command))
     return out
 

@@ -82,9 +82,19 @@ def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
         return None
     if precision == "bf16":
         return torch.bfloat16
-    if device.type == "cuda":
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
-    return torch.bfloat16 if torch.ops.mkldnn._is_mkldnn_bf16_supported() else None
+    if device.type == "cuda":   # bf16 tensor cores from Ampere on (older GPUs emulate it)
+        return torch.bfloat16 if torch.cuda.get_device_capability(device)[0] >= 8 else None
+    return torch.bfloat16 if cpu_has_bf16() else None
+
+
+def cpu_has_bf16() -> bool:
+    """Native bf16 dot products (AVX512-BF16) or AMX tiles, from the CPU flags (Linux; elsewhere
+    False): with AVX512 alone, oneDNN only emulates bf16, slower than float32."""
+    try:
+        flags = set(Path("/proc/cpuinfo").read_text().split())
+    except OSError:
+        return False
+    return bool({"avx512_bf16", "amx_bf16"} & flags)
 
 
 class Distributed:
@@ -122,6 +132,12 @@ class Distributed:
             value /= self.world
         return float(value)
 
+    def close(self) -> None:
+        import torch.distributed as dist
+
+        if self.world > 1 and dist.is_initialized():
+            dist.destroy_process_group()
+
     def barrier(self) -> None:
         if self.world > 1:
             import torch.distributed as dist
@@ -146,6 +162,9 @@ class Trainer:
                              f"the config (max_nodes={cfg.gat.max_nodes}, points={cfg.points_per_node})")
         if store.state_dim != cfg.state_dim or store.action_dim != cfg.action_dim:
             raise ValueError("store state/action dims differ from the config")
+        if cfg.obs_stride % store.frame_stride:
+            raise ValueError(f"the store was observed every {store.frame_stride} steps: the history spacing "
+                             f"(obs_stride {cfg.obs_stride}) must be a multiple of it")
         self.cfg, self.tcfg, self.out = cfg, tcfg, Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         self.dist = Distributed(pick_device(tcfg.device))
@@ -189,17 +208,27 @@ class Trainer:
         for pid, st in opt["state"].items():
             for name, v in st.items():
                 tensors[f"opt.{pid}.{name}"] = torch.as_tensor(v).detach().cpu().contiguous()
-        tmp = self.out / (STATE_FILE + ".tmp")
-        save_file(tensors, str(tmp))
-        os.replace(tmp, self.out / STATE_FILE)
         doc = {"step": self.step, "ema_optimization_step": int(self.ema.optimization_step),
                "param_groups": opt["param_groups"]}
-        (self.out / STATE_JSON).write_text(json.dumps(doc))
+        tmp = self.out / (STATE_FILE + ".tmp")
+        # the step and the optimizer's settings travel inside the tensor file: one atomic rename
+        save_file(tensors, str(tmp), metadata={"train_state": json.dumps(doc)})
+        os.replace(tmp, self.out / STATE_FILE)
+        (self.out / STATE_JSON).write_text(json.dumps(doc))   # the same, readable
 
     def load_state(self) -> bool:
-        if not (self.out / STATE_FILE).is_file() or not (self.out / STATE_JSON).is_file():
+        if not (self.out / STATE_FILE).is_file():
             return False
-        doc = json.loads((self.out / STATE_JSON).read_text())
+        from safetensors import safe_open
+
+        with safe_open(str(self.out / STATE_FILE), "pt") as f:
+            meta = f.metadata() or {}
+        if "train_state" in meta:
+            doc = json.loads(meta["train_state"])
+        elif (self.out / STATE_JSON).is_file():   # a state written before the step moved into the file
+            doc = json.loads((self.out / STATE_JSON).read_text())
+        else:
+            return False
         t = load_file(str(self.out / STATE_FILE), device=str(self.device))
         self.net.load_state_dict({k[4:]: v for k, v in t.items() if k.startswith("net.")})
         for i, p in enumerate(self.ema.shadow_params):
@@ -291,6 +320,7 @@ class Trainer:
             path = self.save_policy()
             plot_loss(log_path, self.out / "loss.png")
         self.dist.barrier()
+        self.dist.close()
         return path
 
 
