@@ -10,8 +10,6 @@ Resumes from ``--out`` when a training state is there (``--fresh`` starts over).
 from __future__ import annotations
 
 import argparse
-import os
-import shutil
 
 from cbfocus.config import PRESETS, TrainConfig, preset
 from cbfocus.models.text import make_text_encoder
@@ -43,9 +41,7 @@ def main(argv=None) -> int:
     tc = TrainConfig(num_steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                      checkpoint_every=args.checkpoint_every, seed=args.seed, device=args.device,
                      precision=args.precision, warmup_steps=args.warmup_steps, log_every=args.log_every)
-    if args.fresh and int(os.environ.get("RANK", "0")) == 0:
-        shutil.rmtree(args.out, ignore_errors=True)
-    path = Trainer(store, cfg, tc, args.out, make_text_encoder(cfg.text)).train(resume=True)
+    path = Trainer(store, cfg, tc, args.out, make_text_encoder(cfg.text), fresh=args.fresh).train(resume=True)
     print(f"checkpoint: {path}")
     return 0
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import time
 import warnings
 from pathlib import Path
@@ -154,9 +155,11 @@ def make_optimizer(net: torch.nn.Module, lr: float, weight_decay: float, betas: 
 
 class Trainer:
     def __init__(self, store: EpisodeStore, cfg: PolicyConfig, tcfg: TrainConfig, out_dir: str | os.PathLike,
-                 text_encoder: TextEncoder, progress: bool = True, episodes: Sequence[int] | None = None) -> None:
+                 text_encoder: TextEncoder, progress: bool = True, episodes: Sequence[int] | None = None,
+                 fresh: bool = False) -> None:
         """``episodes``: train on these episodes of the store only (default: all), e.g. to hold
-        some out for :func:`cbfocus.training.evaluate.chunk_error`."""
+        some out for :func:`cbfocus.training.evaluate.chunk_error`. ``fresh``: discard a training
+        state in ``out_dir`` (rank 0 deletes it, the others wait)."""
         if store.max_nodes > cfg.gat.max_nodes or store.points_per_node != cfg.points_per_node:
             raise ValueError(f"store (max_nodes={store.max_nodes}, points={store.points_per_node}) does not fit "
                              f"the config (max_nodes={cfg.gat.max_nodes}, points={cfg.points_per_node})")
@@ -166,8 +169,11 @@ class Trainer:
             raise ValueError(f"the store was observed every {store.frame_stride} steps: the history spacing "
                              f"(obs_stride {cfg.obs_stride}) must be a multiple of it")
         self.cfg, self.tcfg, self.out = cfg, tcfg, Path(out_dir)
-        self.out.mkdir(parents=True, exist_ok=True)
         self.dist = Distributed(pick_device(tcfg.device))
+        if fresh and self.dist.main:
+            shutil.rmtree(self.out, ignore_errors=True)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.dist.barrier()
         self.device = self.dist.device(pick_device(tcfg.device))
         self.amp = autocast_dtype(tcfg.precision, self.device)
         self.progress = progress and self.dist.main
