@@ -18,7 +18,7 @@ sim-setup:
 DATA ?= data
 RUN ?= runs/cbf-cpu
 CKPT ?= checkpoints/cbf-cpu-13skills
-STEPS ?= 12000
+STEPS ?= 9000
 SEEDS ?= 50
 DEMO_SEEDS ?= 3
 DEMO_SCENE ?= CBF-CubeOutAndIn-v1
@@ -49,8 +49,7 @@ train: dataset
 
 ## a run's policy as the checkpoint to ship (float16) with its model card
 release: venv
-	$(PY) -m cbfocus.training.release $(RUN) --out $(CKPT) --dataset $(DATA)/dataset.json --results results \
-	  --command "make train STEPS=$(STEPS)   # = $(TRAIN_CMD)"
+	$(PY) -m cbfocus.training.release $(RUN) --out $(CKPT) --dataset $(DATA)/dataset.json --results results
 
 ## the scene-graph table: 13 atomic skills + 6 composition scenes x $(SEEDS) seeds, over HTTP -> results/
 eval: venv sim-setup

@@ -42,8 +42,10 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
              f"One scene-graph diffusion policy over the benchmark's atomic skills ({len(meta.get('texts', []))} skill "
              f"texts), preset `{cfg.preset}`, trained by this project's pipeline only. Weights: the EMA, stored in "
              "float16.", "", "## How it was made", ""]
-    if command:
-        lines += ["```", command, "```", ""]
+    command = command or (f"make train STEPS={train.get('num_steps')}   # = python -m cbfocus.training --store "
+                          f"{meta.get('store')} --out {run} --preset {cfg.preset} --steps {train.get('num_steps')} "
+                          f"--batch-size {train.get('batch_size')}")
+    lines += ["```", command, "```", ""]
     lines += [f"- steps: {meta.get('step')}, global batch {train.get('batch_size')}, lr {train.get('lr')}, "
               f"warm-up {train.get('warmup_steps')}, seed {train.get('seed')}, {meta.get('processes', 1)} process(es), "
               f"precision {meta.get('precision', 'float32')}",
@@ -104,7 +106,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--dataset", default="data/dataset.json")
     ap.add_argument("--results", help="an evaluation's folder (its table.json goes into the card)")
-    ap.add_argument("--command", help="the training command, for the card")
+    ap.add_argument("--command", help="the training command, for the card (default: made from the run's settings)")
     args = ap.parse_args(argv)
     print(release(args.run, args.out, args.dataset, args.results, args.command))
     return 0
