@@ -173,14 +173,9 @@ def restore_episode(env, h5_path: str | Path, episode: dict, skill: str, builder
 
 def convert_env(env_info: dict, render: bool = False):
     """The env a recorded file's episodes are converted (or replayed) in: its own kwargs, with the camera on."""
-    import gymnasium as gym
+    from cbfocus.sim.episodes import make_env
 
-    import cbfocus.sim.tasks  # noqa: F401
-
-    kwargs = {**env_info.get("env_kwargs", {}), "obs_mode": "rgb+depth+segmentation"}
-    if render:
-        kwargs["render_mode"] = "rgb_array"
-    return gym.make(env_info["env_id"], **kwargs)
+    return make_env(env_info["env_id"], {**env_info.get("env_kwargs", {}), "obs_mode": "rgb+depth+segmentation"}, render)
 
 
 _WORKER_ENVS: dict = {}
