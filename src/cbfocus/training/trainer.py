@@ -289,11 +289,12 @@ class Trainer:
             while self.step < tc.num_steps:
                 rng = np.random.default_rng([tc.seed, self.step])
                 gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
-                nb = self.sampler.sample(rng, tc.batch_size)
-                action_shape = nb["action"].shape
-                noise = torch.randn(action_shape, generator=gen)
-                t = torch.randint(0, self.noise_sched.config.num_train_timesteps, (action_shape[0],), generator=gen)
-                nb = {k: v[rows] for k, v in nb.items()}
+                # the global batch's rows (the draw of SequenceSampler.sample), noise and timesteps, the
+                # same in every process; each decodes only its own rows
+                picks = rng.integers(0, len(self.sampler), size=tc.batch_size)
+                noise = torch.randn((tc.batch_size, self.cfg.horizon, self.cfg.action_dim), generator=gen)
+                t = torch.randint(0, self.noise_sched.config.num_train_timesteps, (tc.batch_size,), generator=gen)
+                nb = self.sampler.batch(picks[rows])
                 batch = self._tensor_batch(nb)
                 text = self.text_table[torch.from_numpy(nb["text_id"]).long().to(self.device)]
                 with torch.autocast(self.device.type, dtype=self.amp or torch.float32, enabled=self.amp is not None):
