@@ -101,6 +101,13 @@ def _replay(args) -> int:
     return 0
 
 
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def main(argv=None) -> int:
     from cbfocus.planner.skills import SKILLS
     from cbfocus.sim.registry import TRAINING, scenes
@@ -124,12 +131,12 @@ def main(argv=None) -> int:
     c.add_argument("--points", type=int, default=100, help="points per node")
     c.add_argument("--limit", type=int, help="at most this many episodes in the store")
     c.add_argument("--workers", type=int, default=2, help="render processes")
-    c.add_argument("--frame-stride", type=int, default=1, help="render every k-th step")
+    c.add_argument("--frame-stride", type=_positive, default=1, help="render every k-th step")
     d = sub.add_parser("dataset", help="demonstrations of every atomic skill -> one episode store (resumable)")
     d.add_argument("--out", default="data")
     d.add_argument("-n", type=int, default=100, help="demonstrations per skill")
     d.add_argument("--workers", type=int, default=2)
-    d.add_argument("--frame-stride", type=int, default=4, help="render every k-th step (a divisor of obs_stride)")
+    d.add_argument("--frame-stride", type=_positive, default=4, help="render every k-th step (a divisor of obs_stride)")
     d.add_argument("--points", type=int, default=100, help="points per node")
     d.add_argument("--skills", nargs="+", choices=sorted(TRAINING), help="default: all 13")
     p = sub.add_parser("replay", help="replay a demonstration to mp4")
