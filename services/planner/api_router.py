@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import asyncio
+
 import httpx
 from fastapi import APIRouter, Request
 
@@ -37,20 +39,22 @@ def make_app(settings: StackSettings):
         req = parse(ActRequest, await body(request))
         return encode(await serving.act(req, request.state.request_id), request)
 
-    probe = httpx.AsyncClient(timeout=1.0, headers=serving.down.headers)
+    # Readiness probes run concurrently, with the planner's own request timeout: on a loaded
+    # machine a dependency can take more than a second to answer and is still ready.
+    probe = httpx.AsyncClient(timeout=settings.request_timeout_s, headers=serving.down.headers)
+
+    async def probe_one(name: str) -> str:
+        if serving.urls[name] == "embedded":
+            return "ready"
+        try:
+            r = await probe.get(serving.urls[name] + "/readyz")
+            return "ready" if r.status_code == 200 else f"status {r.status_code}"
+        except Exception as exc:  # noqa: BLE001 - any failure means not ready
+            return f"unreachable ({type(exc).__name__})"
 
     async def ready():
-        redis_ok = await serving.redis.ping()
-        deps = {}
-        for s in SERVICES:
-            if serving.urls[s] == "embedded":
-                deps[s] = "ready"
-                continue
-            try:
-                r = await probe.get(serving.urls[s] + "/readyz")
-                deps[s] = "ready" if r.status_code == 200 else f"status {r.status_code}"
-            except Exception as exc:  # noqa: BLE001 - any failure means not ready
-                deps[s] = f"unreachable ({type(exc).__name__})"
+        redis_ok, *states = await asyncio.gather(serving.redis.ping(), *(probe_one(s) for s in SERVICES))
+        deps = dict(zip(SERVICES, states))
         ok = all(v == "ready" for v in deps.values())
         return ok, {"dependencies": deps, "redis": "up" if redis_ok else "down", "degraded": not redis_ok}
 

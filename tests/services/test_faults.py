@@ -25,7 +25,8 @@ def test_graph_service_killed_then_restarted(planner, stack):
     r = act(planner, eid, 8, scene)
     assert r.status_code == 503
     assert "graph service unavailable" in r.json()["error"]
-    assert planner.get("/readyz").status_code == 503
+    ready = planner.get("/readyz")
+    assert ready.status_code == 503 and ready.json()["dependencies"]["graph"].startswith("unreachable"), ready.text
     assert planner.get(f"/episodes/{eid}").json() == before  # nothing half-applied
     stack.start_service("graph")
     r = act(planner, eid, 8, scene)
@@ -47,8 +48,8 @@ def test_redis_killed_mid_episode(planner, stack):
     status = planner.get(f"/episodes/{eid}").json()
     assert status["score"] == 1.0 and status["state_backend"] == "memory"
     for name in ("planner", "graph"):
-        ready = httpx.get(stack.s.url(name) + "/readyz")
-        assert ready.status_code == 200 and ready.json()["status"] == "degraded"
+        ready = httpx.get(stack.s.url(name) + "/readyz", timeout=60)
+        assert ready.status_code == 200 and ready.json()["status"] == "degraded", ready.text
         assert "status degraded" in httpx.get(stack.s.url(name) + "/metrics").text
     assert 'cbf_graph_cache_total{cache="feature",result="bypass"}' in httpx.get(stack.s.url("graph") + "/metrics").text
     # a new episode works without Redis too
