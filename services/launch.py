@@ -137,7 +137,7 @@ def wait_ready(url: str, timeout_s: float, proc: subprocess.Popen, stop: threadi
         if proc.poll() is not None:
             return False
         try:
-            with urllib.request.urlopen(url + "/readyz", timeout=1) as r:
+            with urllib.request.urlopen(url + "/readyz", timeout=5) as r:
                 if r.status == 200:
                     return True
         except Exception:  # noqa: BLE001 - not up yet
