@@ -176,7 +176,7 @@ def preset(name: str, **overrides) -> PolicyConfig:
             diffusion=DiffusionConfig(sampler="ddpm", num_inference_steps=100),
         )
     elif name == "cpu":
-        cfg = PolicyConfig(preset="cpu", diffusion=DiffusionConfig(prediction_type="sample", num_inference_steps=2))
+        cfg = PolicyConfig(preset="cpu", diffusion=DiffusionConfig(prediction_type="sample", num_inference_steps=1))
     elif name == "tiny":
         cfg = PolicyConfig(
             preset="tiny",
@@ -186,7 +186,7 @@ def preset(name: str, **overrides) -> PolicyConfig:
             gat=GATConfig(hidden_dim=32, heads=4, out_dim=64, edge_dim=16),
             text=TextConfig(proj_dims=(64, 64, 64)),
             unet=UNetConfig(down_dims=(32, 64), diffusion_step_embed_dim=32),
-            diffusion=DiffusionConfig(prediction_type="sample", num_inference_steps=2),
+            diffusion=DiffusionConfig(prediction_type="sample", num_inference_steps=1),
         )
     else:
         raise ValueError(f"unknown preset {name!r}; choose paper, cpu or tiny")

@@ -102,9 +102,9 @@ def test_text_part_plus_observation_part_is_the_whole_conditioning(name):
         assert (net.obs_cond_cache(g, s, net.text_part(t + 1)) - whole).abs().max() > 1e-4
 
 
-def test_cpu_preset_predicts_the_clean_chunk_in_two_steps():
+def test_cpu_preset_predicts_the_clean_chunk_in_one_step():
     cfg = preset("cpu")
-    assert (cfg.diffusion.prediction_type, cfg.diffusion.sampler, cfg.diffusion.num_inference_steps) == ("sample", "ddim", 2)
+    assert (cfg.diffusion.prediction_type, cfg.diffusion.sampler, cfg.diffusion.num_inference_steps) == ("sample", "ddim", 1)
     assert cfg.unet.down_dims == (64, 128, 256)
 
 

@@ -94,7 +94,7 @@ def test_predict_shapes_history_and_settings(tiny, minilm, rng):
     c = pol.predict(hist, "put the red cube into the bin", seed=1)
     assert c.actions.shape == (16, 8) and c.executable.shape == (8, 8)
     np.testing.assert_array_equal(c.executable, c.actions[1:9])
-    assert (c.sampler, c.steps) == ("ddim", 2)
+    assert (c.sampler, c.steps) == ("ddim", 1)
     # deterministic under a seed; clipped to the normalizer's range
     np.testing.assert_array_equal(pol.predict(hist, "put the red cube into the bin", seed=1).actions, c.actions)
     assert c.actions.min() >= norm.action.lo.min() - 1e-4 and c.actions.max() <= norm.action.hi.max() + 1e-4

@@ -1,0 +1,75 @@
+"""A run's policy as a shipped checkpoint: float16 weights loaded back as float32, the served
+DDIM steps, and a model card that carries an evaluation only of these weights and sampling."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from cbfocus.config import preset
+from cbfocus.models.policy_net import FocusPolicyNet
+from cbfocus.policy.checkpoint import WEIGHTS_FILE, build_net, load_checkpoint, save_checkpoint, sha256_file
+from cbfocus.policy.normalizer import PolicyNormalizer
+from cbfocus.training.release import main, release
+
+
+def _run(tmp_path):
+    torch.manual_seed(0)
+    cfg = preset("tiny", diffusion=preset("tiny").diffusion.model_copy(update={"num_inference_steps": 2}))
+    net = FocusPolicyNet(cfg).eval()
+    rng = np.random.default_rng(0)
+    norm = PolicyNormalizer.fit(rng.normal(size=(50, 9)), rng.uniform(-1, 1, size=(50, 8)))
+    run = tmp_path / "run"
+    save_checkpoint(run / "checkpoint", net, cfg, norm, {"texts": ["a", "b"], "train": {"steps": 3}})
+    (run / "loss.csv").write_text("step,loss\n1,0.5\n")
+    return run, net
+
+
+def _results(tmp_path, sha, sampling):
+    res = tmp_path / "results"
+    res.mkdir(exist_ok=True)
+    (res / "table.json").write_text(json.dumps({"scene_graph": {
+        "single": {"cube_out_in": 0.9}, "composition": {"cube_out_in": 0.6}, "held_out": {}, "seeds": 10,
+        "checkpoint_sha256": sha, "sampling": sampling}}))
+    return res
+
+
+def test_release_float16_steps_and_card(tmp_path):
+    run, net = _run(tmp_path)
+    out = release(run, tmp_path / "ship", denoise_steps=1)
+    shipped = load_checkpoint(out)
+    assert shipped.config.diffusion.num_inference_steps == 1          # the served step count
+    assert load_checkpoint(run / "checkpoint").config.diffusion.num_inference_steps == 2   # the run keeps its own
+    from safetensors import safe_open
+    with safe_open(str(out / WEIGHTS_FILE), "pt") as f:
+        assert {f.get_tensor(k).dtype for k in f.keys() if k.startswith("net.") and f.get_tensor(k).is_floating_point()} \
+            == {torch.float16}
+        assert {f.get_tensor(k).dtype for k in f.keys() if k.startswith("normalizer.")} == {torch.float32}
+    loaded = build_net(shipped)
+    for (k, a), (_, b) in zip(net.state_dict().items(), loaded.state_dict().items()):
+        assert b.dtype == a.dtype, k
+        torch.testing.assert_close(b, a.half().to(a.dtype), rtol=0, atol=0)
+    card = (out / "MODEL_CARD.md").read_text()
+    assert "DDIM 1 steps" in card and "Not evaluated yet" in card and (out / "loss.csv").is_file()
+
+    sha = sha256_file(out / WEIGHTS_FILE)
+    # an evaluation of these weights with the served sampling goes into the card ...
+    release(run, out, results=_results(tmp_path, sha, "ddim 1 step(s)"), denoise_steps=1)
+    card = (out / "MODEL_CARD.md").read_text()
+    assert "| cube_out_in | 0.90 | 0.60 |" in card and "sampling ddim 1 step(s)" in card
+    assert sha256_file(out / WEIGHTS_FILE) == sha    # releasing again writes the same weights
+    # ... one with other sampling or of other weights does not
+    release(run, out, results=_results(tmp_path, sha, "ddim 2 step(s)"), denoise_steps=1)
+    assert "Not evaluated yet" in (out / "MODEL_CARD.md").read_text()
+    release(run, out, results=_results(tmp_path, "0" * 64, "ddim 1 step(s)"), denoise_steps=1)
+    assert "Not evaluated yet" in (out / "MODEL_CARD.md").read_text()
+
+
+def test_release_cli_refuses_zero_steps(tmp_path, capsys):
+    run, _ = _run(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        main([str(run), "--out", str(tmp_path / "ship"), "--denoise-steps", "0"])
+    assert exc.value.code == 2
+    assert "--denoise-steps must be at least 1" in capsys.readouterr().err
+    assert not (tmp_path / "ship").exists()
