@@ -15,9 +15,10 @@ import httpx
 import numpy as np
 
 from cbfocus import wire
-from cbfocus.graph.builder import FocusObject
+from cbfocus.graph.builder import FocusObject, infer_edges
 from cbfocus.graph.scene_graph import Edge, Node, SceneGraph
 from cbfocus.planner.completion import CompletionContext, CompletionResult
+from cbfocus.relations.base import RelationBackend
 from cbfocus.runner import Encoded, Observation, PolicyInfo, PredictOptions
 from services.common.protocol import MSGPACK_TYPES, ServiceError
 from services.common.settings import StackSettings
@@ -88,12 +89,16 @@ def _frames(obs: Observation) -> list[dict]:
 
 
 class HttpStages:
-    """The runner's stages over HTTP: perception, relations, graph and policy are services;
-    completion runs in the planner. One instance per request (it carries the request id)."""
+    """The runner's stages over HTTP: perception, graph and policy are services; completion
+    runs in the planner. Relations are the relations service's with the ``vlm`` backend (it
+    holds the model client and judges the image); the ``geometric`` backend is a cheap pure
+    function of the node points, so it runs here (``relations`` given) and the points do not
+    cross the wire a third time. One instance per request (it carries the request id)."""
 
     def __init__(self, down: Downstream, detector, settings: StackSettings, meta: "PolicyMeta",
-                 request_id: str | None = None) -> None:
+                 request_id: str | None = None, relations: RelationBackend | None = None) -> None:
         self.down, self.detector, self.settings, self.meta, self.rid = down, detector, settings, meta, request_id
+        self.relations = relations
 
     def info(self) -> PolicyInfo:
         return self.meta.get(self.down, self.rid)
@@ -110,6 +115,8 @@ class HttpStages:
         return [Node(n["name"], n["role"], n["points"], n["mask_area"], n.get("color")) for n in seg["nodes"]]
 
     def relate(self, nodes: list[Node], obs: Observation) -> list[Edge]:
+        if self.relations is not None:
+            return infer_edges(self.relations, nodes, obs.gripper, obs.goals).edges
         g = obs.gripper
         body = {"objects": [{"name": n.name, "points": n.points} for n in nodes if n.role.value != "gripper"],
                 "goals": {k: np.asarray(v, float).tolist() for k, v in obs.goals.items()},
@@ -156,7 +163,7 @@ class PolicyMeta:
                 self._meta = down.call("policy", "GET", "/metadata", request_id=rid)
             m = self._meta
         return PolicyInfo(m["checkpoint_id"], m["state_dim"], m["action_dim"], m["n_obs_steps"], m["n_action_steps"],
-                          m.get("obs_stride") or m["n_action_steps"], m["points_per_node"])
+                          m.get("obs_stride") or m["n_action_steps"], m["points_per_node"], m["sampler"], m["steps"])
 
     def check(self, service: str, checkpoint_id: str | None, down: Downstream, rid: str | None) -> None:
         want = self.get(down, rid).checkpoint_id

@@ -52,6 +52,8 @@ class PlannerMetadata(_M):
     n_action_steps: int
     obs_stride: int
     points_per_node: int
+    sampler: str                     # the served reverse diffusion (a request may ask for others)
+    denoise_steps: int
 
 
 class FocusNode(_M):

@@ -4,6 +4,8 @@
 
 from __future__ import annotations
 
+import asyncio
+
 import numpy as np
 
 from cbfocus.graph.builder import FocusError
@@ -11,6 +13,7 @@ from cbfocus.perception.segment import SegmentationError
 from cbfocus.planner.completion import CompletionChain, StepBudget, default_detector
 from cbfocus.planner.decompose import DecompositionError, RuleBasedDecomposer
 from cbfocus.relations.base import GripperState
+from cbfocus.relations.geometric import GeometricRelations
 from cbfocus.runner import (EpisodeRunner, EpisodeState, Observation, PredictOptions, RunnerError, StepOrderError,
                             new_episode)
 from services.common.app import InferenceExecutor, Metrics
@@ -63,16 +66,19 @@ class PlannerServing:
         self.executor = InferenceExecutor(settings.inference_workers, settings.inference_queue)
         self.meta = PolicyMeta()
         self.down = Downstream(settings)
-        self.local = None
+        self.local, self.relations = None, None
         if settings.planner_mode == "embedded":
             from services.planner.embedded import embedded_stages
             self.local, _ = embedded_stages(settings, self.detector)
             self.urls = dict.fromkeys(SERVICES, "embedded")
         else:
             self.urls = dict(self.down.urls)
+            if settings.relations_backend == "geometric":   # a pure function of the points: here, not over HTTP
+                self.relations = GeometricRelations()
+                self.urls["relations"] = "embedded"
 
     def runner(self, rid: str | None) -> EpisodeRunner:
-        stages = self.local or HttpStages(self.down, self.detector, self.settings, self.meta, rid)
+        stages = self.local or HttpStages(self.down, self.detector, self.settings, self.meta, rid, self.relations)
         return EpisodeRunner(stages, self.decomposer)
 
     async def _run(self, fn, *args):
@@ -119,15 +125,14 @@ class PlannerServing:
         obs = to_observation(req.observation)
         out = await self._run(self.runner(rid).act, st, req.step, obs,
                               PredictOptions(req.sampler, req.steps, req.seed))
-        key = out.graph_key
+        key, writes = out.graph_key, [self.episodes.put(st)]
         if self.local is not None and out.graph is not None:   # embedded: store the graph as the graph service would
-            with self.metrics.time_stage("graph_store", out.timings_ms):
-                key = graph_key(st.episode_id, req.step, out.sub_goal or "", out.graph.digest())
-                await self.redis.set(f"cbf:graph:{key}", out.graph.to_msgpack(), self.settings.cache_ttl_s)
-        with self.metrics.time_stage("state", out.timings_ms):
-            await self.episodes.put(st)
+            key = graph_key(st.episode_id, req.step, out.sub_goal or "", out.graph.digest())
+            writes.append(self.redis.set(f"cbf:graph:{key}", out.graph.to_msgpack(), self.settings.cache_ttl_s))
+        with self.metrics.time_stage("state", out.timings_ms):   # the episode state (and graph) writes, together
+            await asyncio.gather(*writes)
         for stage, ms in out.timings_ms.items():
-            if stage not in ("total", "state", "graph_store"):
+            if stage not in ("total", "state"):
                 self.metrics.stage.labels(stage).observe(ms / 1e3)
         focus = out.graph.summary() if out.graph is not None else {"nodes": [], "edges": []}
         return ActResponse(episode_id=st.episode_id, step=req.step, actions=out.actions, sub_goal_index=out.sub_goal_index,
@@ -142,7 +147,8 @@ class PlannerServing:
         return PlannerMetadata(mode=self.settings.planner_mode, decomposer=self.decomposer.name,
                                checkpoint_id=info.checkpoint_id, n_obs_steps=info.n_obs_steps,
                                n_action_steps=info.n_action_steps, obs_stride=info.obs_stride,
-                               points_per_node=info.points_per_node)
+                               points_per_node=info.points_per_node, sampler=info.sampler,
+                               denoise_steps=info.denoise_steps)
 
     async def close(self) -> None:
         self.down.close()

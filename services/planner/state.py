@@ -24,11 +24,11 @@ class EpisodeStore:
         return None if raw is None else EpisodeState.model_validate(wire.unpackb(raw))
 
     async def get(self, eid: str) -> EpisodeState | None:
-        a = self._load(await self.redis.get(self._key(eid)))
-        b = self._load(self.memory.get(eid))
-        if a is None or (b is not None and b.version > a.version):
-            return b
-        return a
+        raw, mine = await self.redis.get(self._key(eid)), self.memory.get(eid)
+        if raw is None or raw == mine:   # the usual case: one copy to decode
+            return self._load(raw if mine is None else mine)
+        a, b = self._load(raw), self._load(mine)
+        return b if b is not None and b.version > a.version else a
 
     async def put(self, st: EpisodeState) -> str:
         st.version += 1

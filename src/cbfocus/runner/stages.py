@@ -47,6 +47,8 @@ class PolicyInfo:
     n_action_steps: int
     obs_stride: int
     points_per_node: int
+    sampler: str = "ddim"          # the served reverse diffusion: sampler and step count
+    denoise_steps: int = 1
 
     def history_offsets(self) -> tuple[int, ...]:
         return history_offsets(self.n_obs_steps, self.obs_stride)   # the training sampler's
@@ -54,7 +56,7 @@ class PolicyInfo:
     @classmethod
     def of(cls, cfg, checkpoint_id: str) -> "PolicyInfo":
         return cls(checkpoint_id, cfg.state_dim, cfg.action_dim, cfg.n_obs_steps, cfg.n_action_steps, cfg.obs_stride,
-                   cfg.points_per_node)
+                   cfg.points_per_node, cfg.diffusion.sampler, cfg.diffusion.num_inference_steps)
 
 
 @dataclass
