@@ -49,7 +49,8 @@ train: dataset
 
 ## a run's policy as the checkpoint to ship (float16) with its model card
 release: venv
-	$(PY) -m cbfocus.training.release $(RUN) --out $(CKPT) --dataset $(DATA)/dataset.json --results results
+	$(PY) -m cbfocus.training.release $(RUN) --out $(CKPT) --dataset $(DATA)/dataset.json --results results \
+	  $(if $(DENOISE_STEPS),--denoise-steps $(DENOISE_STEPS))
 
 ## the scene-graph table: 13 atomic skills + 6 composition scenes x $(SEEDS) seeds, over HTTP -> results/
 eval: venv sim-setup

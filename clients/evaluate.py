@@ -82,13 +82,13 @@ def _init_worker(url: str, token: str | None, threads: int, verbose: bool = Fals
     _CLIENT["verbose"] = verbose
 
 
-def _episode(job: tuple[str, int, str | None, str, int | None, str]) -> dict:
+def _episode(job: tuple[str, int, str | None, str, int | None, str, str | None]) -> dict:
     import httpx
 
     from clients.client import FocusClientError
     from clients.sim import run_episode
 
-    env_id, seed, video, out, max_steps, checkpoint_id = job
+    env_id, seed, video, out, max_steps, checkpoint_id, sampling = job
     t0 = time.perf_counter()
 
     def say(text: str) -> None:
@@ -102,7 +102,7 @@ def _episode(job: tuple[str, int, str | None, str, int | None, str]) -> dict:
     except (FocusClientError, httpx.HTTPError) as exc:   # the stack could not serve: not the episode's outcome
         return {"env_id": env_id, "seed": seed, "unserved": f"{type(exc).__name__}: {exc}"}
     rec["wall_s"] = round(time.perf_counter() - t0, 2)
-    rec["checkpoint_id"], rec["max_steps"] = checkpoint_id, max_steps
+    rec["checkpoint_id"], rec["sampling"], rec["max_steps"] = checkpoint_id, sampling, max_steps
     if _CLIENT.get("verbose"):
         say(f"score {rec['score']:.2f} ({rec.get('ended', rec.get('error'))}), sub-skills {rec['sub_skills']}, "
             f"{rec.get('steps', 0)} steps in {rec['wall_s']:.0f} s")
@@ -117,8 +117,8 @@ def _episode(job: tuple[str, int, str | None, str, int | None, str]) -> dict:
 def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str | Path, workers: int = 2,
         videos: int = 0, token: str | None = None, threads: int = 1, progress: bool = True,
         max_steps: int | None = None, verbose: bool = False,
-        checkpoint_id: str | None = None) -> tuple[list[dict], int, list[dict]]:
-    """Every (scene, seed) episode not yet under ``out`` for this checkpoint and step limit;
+        checkpoint_id: str | None = None, sampling: str | None = None) -> tuple[list[dict], int, list[dict]]:
+    """Every (scene, seed) episode not yet under ``out`` for this checkpoint, sampling and step limit;
     returns the records of these scenes and seeds, how many ran now, and the unserved ones."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
@@ -131,11 +131,12 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
         for i, seed in enumerate(seeds):
             path = out / "episodes" / f"{env_id}.{seed}.json"
             old = json.loads(path.read_text()) if path.is_file() else None
-            if old and old.get("checkpoint_id") == checkpoint_id and old.get("max_steps") == max_steps:
+            if old and (old.get("checkpoint_id"), old.get("sampling"), old.get("max_steps")) == \
+                    (checkpoint_id, sampling, max_steps):
                 records.append(old)
             else:
                 jobs.append((env_id, seed, str(out / "videos") if i < videos else None, str(out), max_steps,
-                             checkpoint_id))
+                             checkpoint_id, sampling))
     bar = tqdm(total=len(jobs) + len(records), initial=len(records), desc="episodes", disable=not progress,
                dynamic_ncols=True)
     scores: list[float] = [r["score"] for r in records]
@@ -166,7 +167,8 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
 # ---- summaries ------------------------------------------------------------------------------
 
 def summarize(records: list[dict], scenes: list[tuple[str, str, str]], checkpoint_sha: str | None,
-              seeds: list[int], wall_s: float | None = None, ran: int | None = None) -> dict:
+              seeds: list[int], wall_s: float | None = None, ran: int | None = None,
+              sampling: str | None = None) -> dict:
     """Per scene and per family; ``ran`` episodes took ``wall_s`` (the episodes per hour)."""
     by_scene: dict[str, list[dict]] = {}
     for r in records:
@@ -195,7 +197,8 @@ def summarize(records: list[dict], scenes: list[tuple[str, str, str]], checkpoin
                 fams.setdefault(row["family"], []).append(row["score"])
         table[key] = {f: round(statistics.mean(v), 4) for f, v in fams.items()}
     held = {row["env_id"]: round(row["score"], 4) for row in rows if row["env_id"] in HELD_OUT}
-    out = {"scene_graph": {**table, "held_out": held, "seeds": len(seeds), "checkpoint_sha256": checkpoint_sha},
+    out = {"scene_graph": {**table, "held_out": held, "seeds": len(seeds), "checkpoint_sha256": checkpoint_sha,
+                           "sampling": sampling},
            "scenes": rows, "seed_range": [min(seeds), max(seeds)] if seeds else []}
     if wall_s and ran:
         out["episodes_per_hour"] = round(ran / wall_s * 3600, 1)
@@ -206,7 +209,9 @@ def markdown(summary: dict) -> str:
     sg = summary["scene_graph"]
     lines = [f"# Closed-loop evaluation over HTTP ({sg['seeds']} seeds per scene, seeds "
              f"{summary['seed_range'][0]}–{summary['seed_range'][1]})", "",
-             f"Checkpoint sha256: `{sg['checkpoint_sha256']}`. Score: the fraction of the episode's sub-skills "
+             f"Checkpoint sha256: `{sg['checkpoint_sha256']}`"
+             + (f", sampling {sg['sampling']}" if sg.get("sampling") else "")
+             + ". Score: the fraction of the episode's sub-skills "
              "completed under the step limits (the env's predicates), mean over seeds.", ""]
     if summary.get("episodes_per_hour"):
         lines += [f"Throughput: {summary['episodes_per_hour']} episodes per hour.", ""]
@@ -299,7 +304,8 @@ def main(argv=None) -> int:
 
     try:
         with FocusClient(args.url, args.token) as c:
-            served = c.metadata()["checkpoint_id"]
+            meta = c.metadata()
+        served, sampling = meta["checkpoint_id"], f"{meta['sampler']} {meta['denoise_steps']} step(s)"
     except (FocusClientError, OSError, httpx.HTTPError) as exc:
         print(f"error: the planner at {args.url} does not answer /metadata: {exc}", file=sys.stderr)
         return 1
@@ -314,8 +320,8 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     records, ran, unserved = run(args.url, chosen, seeds, args.out, args.workers, args.video, args.token, args.threads,
                                  max_steps=args.max_steps, verbose=args.verbose, progress=not args.verbose,
-                                 checkpoint_id=served)
-    summary = summarize(records, chosen, sha or served, seeds, time.perf_counter() - t0, ran)
+                                 checkpoint_id=served, sampling=sampling)
+    summary = summarize(records, chosen, sha or served, seeds, time.perf_counter() - t0, ran, sampling)
     summary["unserved"] = len(unserved)
     write(summary, args.out)
     print(markdown(summary))

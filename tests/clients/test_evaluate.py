@@ -35,14 +35,14 @@ def test_summary_scores_by_family():
             {"env_id": "CBF-CubeOutAndIn-v1", "seed": 2, "score": 1.0, "success": True,
              "sub_skills": {"take_out_of_bin": True, "put_into_bin": True}},
             {"env_id": "CBF-ObstacleAvoidanceBricks-v1", "seed": 1, "score": 0.5, "sub_skills": {}}]
-    s = summarize(recs, scenes, "abc", [1, 2], wall_s=3600.0, ran=5)
+    s = summarize(recs, scenes, "abc", [1, 2], wall_s=3600.0, ran=5, sampling="ddim 1 step(s)")
     sg = s["scene_graph"]
     assert sg["single"] == {"cube_out_in": 0.5} and sg["composition"] == {"cube_out_in": 0.75}
     assert sg["held_out"] == {"CBF-ObstacleAvoidanceBricks-v1": 0.5} and sg["checkpoint_sha256"] == "abc"
     assert s["episodes_per_hour"] == 5.0
     row = next(r for r in s["scenes"] if r["env_id"] == "CBF-CubeOutAndIn-v1")
     assert row["sub_skills"] == {"take_out_of_bin": 1.0, "put_into_bin": 0.5}
-    assert "| cube_out_in | 0.50 | 0.75 | 0.78 |" in markdown(s)
+    assert "| cube_out_in | 0.50 | 0.75 | 0.78 |" in markdown(s) and "sampling ddim 1 step(s)" in markdown(s)
 
 
 def test_evaluation_over_http(stack, tmp_path, capsys):
@@ -58,6 +58,7 @@ def test_evaluation_over_http(stack, tmp_path, capsys):
     with FocusClient(stack.s.url("planner")) as c:
         meta = c.metadata()
     assert rec["checkpoint_id"] == meta["checkpoint_id"] == "fresh-tiny-seed0" and meta["n_action_steps"] == 8
+    assert (meta["sampler"], meta["denoise_steps"]) == ("ddim", 1) and rec["sampling"] == "ddim 1 step(s)"
     table = json.loads((out / "table.json").read_text())["scene_graph"]
     assert table["seeds"] == 2 and set(table["composition"]) == {"cube_out_in"} and set(table["single"]) == {"cube_out_in"}
     assert (out / "scores.png").stat().st_size > 1000 and "| scene |" in (out / "results.md").read_text()
@@ -68,3 +69,7 @@ def test_evaluation_over_http(stack, tmp_path, capsys):
     assert capsys.readouterr().out.strip().splitlines()[-1].startswith("composition_mean: ")
     assert main([*args[:-4], "--max-steps", "8", *args[-4:]]) == 0   # another step limit: run again, not reused
     assert json.loads((out / "episodes" / f"CBF-PutIntoBin-v1.{EVAL_SEED_BASE}.json").read_text())["steps"] == 8
+    path = out / "episodes" / f"CBF-PutIntoBin-v1.{EVAL_SEED_BASE}.json"   # other sampling: not reused either
+    path.write_text(json.dumps(json.loads(path.read_text()) | {"sampling": "ddim 2 step(s)"}))
+    assert main([*args[:-4], "--max-steps", "8", *args[-4:]]) == 0
+    assert json.loads(path.read_text())["sampling"] == "ddim 1 step(s)"

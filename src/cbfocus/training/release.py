@@ -1,12 +1,14 @@
 """A training run's policy as a checkpoint to ship, with its model card.
 
     python -m cbfocus.training.release runs/cbf-cpu --out checkpoints/cbf-cpu-13skills \\
-        [--dataset data/dataset.json] [--results results/] [--command "..."]
+        [--dataset data/dataset.json] [--results results/] [--command "..."] [--denoise-steps N]
 
 Writes ``<out>/`` (the EMA weights in float16, which halves the file; loading casts them back to
 float32), ``<out>/loss.png``, ``<out>/loss.csv`` and ``<out>/MODEL_CARD.md``: the training command,
 the data set (skills, demonstrations, seeds, frame stride), the steps, the loss curve, and the
-evaluation numbers of ``results/table.json`` when given.
+evaluation numbers of ``results/table.json`` when given (only an evaluation of these weights with
+this sampling). ``--denoise-steps`` sets the DDIM steps the checkpoint is served with (a serving
+setting, not a trained one: ``bench/denoiser_choice.py`` chooses it).
 """
 
 from __future__ import annotations
@@ -64,7 +66,8 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
     if results:
         sg = results["scene_graph"]
         lines += ["## Evaluation (closed loop over HTTP, `python -m clients.evaluate`)", "",
-                  f"{sg['seeds']} seeds per scene, disjoint from the demonstrations' seeds.", "",
+                  f"{sg['seeds']} seeds per scene, disjoint from the demonstrations' seeds; sampling "
+                  f"{sg.get('sampling') or 'not recorded'}.", "",
                   "| family | single | composition |", "|---|---|---|"]
         for fam in sorted(set(sg.get("single", {})) | set(sg.get("composition", {}))):
             s, c = sg["single"].get(fam), sg["composition"].get(fam)
@@ -78,13 +81,16 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
 
 
 def release(run: str | Path, out: str | Path, dataset: str | Path | None = None, results: str | Path | None = None,
-            command: str | None = None) -> Path:
+            command: str | None = None, denoise_steps: int | None = None) -> Path:
     from cbfocus.policy.checkpoint import WEIGHTS_FILE, build_net, load_checkpoint, save_checkpoint, sha256_file
 
     run, out = Path(run), Path(out)
     ckpt = load_checkpoint(run / "checkpoint")
     net = build_net(ckpt)
-    save_checkpoint(out, net, ckpt.config, ckpt.normalizer, ckpt.meta, weights_dtype=torch.float16)
+    cfg = ckpt.config
+    if denoise_steps is not None:
+        cfg = cfg.model_copy(update={"diffusion": cfg.diffusion.model_copy(update={"num_inference_steps": denoise_steps})})
+    save_checkpoint(out, net, cfg, ckpt.normalizer, ckpt.meta, weights_dtype=torch.float16)
     shipped = load_checkpoint(out)
     for name in ("loss.png", "loss.csv"):
         if (run / name).is_file():
@@ -93,8 +99,10 @@ def release(run: str | Path, out: str | Path, dataset: str | Path | None = None,
     res = None
     if results and (Path(results) / "table.json").is_file():
         res = json.loads((Path(results) / "table.json").read_text())
-        if res.get("scene_graph", {}).get("checkpoint_sha256") != sha256_file(out / WEIGHTS_FILE):
-            res = None   # an evaluation of other weights: not this checkpoint's numbers
+        sg = res.get("scene_graph", {})
+        served = f"{cfg.diffusion.sampler} {cfg.diffusion.num_inference_steps} step(s)"
+        if sg.get("checkpoint_sha256") != sha256_file(out / WEIGHTS_FILE) or sg.get("sampling") != served:
+            res = None   # an evaluation of other weights or sampling: not this checkpoint's numbers
     (out / "MODEL_CARD.md").write_text(model_card(shipped, run, ds, res, command))
     return out
 
@@ -107,8 +115,11 @@ def main(argv=None) -> int:
     ap.add_argument("--dataset", default="data/dataset.json")
     ap.add_argument("--results", help="an evaluation's folder (its table.json goes into the card)")
     ap.add_argument("--command", help="the training command, for the card (default: made from the run's settings)")
+    ap.add_argument("--denoise-steps", type=int, help="DDIM steps to serve with (default: the run's)")
     args = ap.parse_args(argv)
-    print(release(args.run, args.out, args.dataset, args.results, args.command))
+    if args.denoise_steps is not None and args.denoise_steps < 1:
+        ap.error("--denoise-steps must be at least 1")
+    print(release(args.run, args.out, args.dataset, args.results, args.command, args.denoise_steps))
     return 0
 
 
