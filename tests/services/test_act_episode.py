@@ -53,6 +53,9 @@ def test_full_episode(planner, stack):
     assert 'cbf_graph_cache_total{cache="feature",result="hit"}' in metrics
     meta = httpx.get(stack.s.url("policy") + "/metadata").json()
     assert meta["fresh"] is True and meta["preset"] == "tiny" and meta["n_action_steps"] == 8
+    # geometric relations ran in the planner: the points went perception -> planner -> graph only
+    assert 'route="/segment"' in httpx.get(stack.s.url("perception") + "/metrics").text
+    assert 'route="/relations"' not in httpx.get(stack.s.url("relations") + "/metrics").text
 
 
 def test_json_and_msgpack_agree(planner):
