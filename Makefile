@@ -18,6 +18,8 @@ sim-setup:
 DATA ?= data
 RUN ?= runs/cbf-cpu
 CKPT ?= checkpoints/cbf-cpu-13skills
+# DDIM steps the released checkpoint is served with (bench/denoiser_choice.py's choice)
+DENOISE_STEPS ?= 1
 STEPS ?= 9000
 SEEDS ?= 50
 DEMO_SEEDS ?= 3
@@ -50,7 +52,7 @@ train: dataset
 ## a run's policy as the checkpoint to ship (float16) with its model card
 release: venv
 	$(PY) -m cbfocus.training.release $(RUN) --out $(CKPT) --dataset $(DATA)/dataset.json --results results \
-	  $(if $(DENOISE_STEPS),--denoise-steps $(DENOISE_STEPS))
+	  --denoise-steps $(DENOISE_STEPS)
 
 ## the scene-graph table: 13 atomic skills + 6 composition scenes x $(SEEDS) seeds, over HTTP -> results/
 eval: venv sim-setup

@@ -305,6 +305,10 @@ def main(argv=None) -> int:
     try:
         with FocusClient(args.url, args.token) as c:
             meta = c.metadata()
+        if not {"checkpoint_id", "sampler", "denoise_steps"} <= set(meta):
+            print(f"error: the planner at {args.url} does not name its checkpoint and sampling in /metadata "
+                  "(an older stack?)", file=sys.stderr)
+            return 1
         served, sampling = meta["checkpoint_id"], f"{meta['sampler']} {meta['denoise_steps']} step(s)"
     except (FocusClientError, OSError, httpx.HTTPError) as exc:
         print(f"error: the planner at {args.url} does not answer /metadata: {exc}", file=sys.stderr)

@@ -13,6 +13,10 @@ from services.planner.downstream import SERVICES
 from services.planner.serving import PlannerServing
 
 
+READY_PROBE_S = 2.5
+IN_PROCESS = "in process"   # a stage the planner runs itself (embedded mode, geometric relations)
+
+
 def make_app(settings: StackSettings):
     metrics = Metrics("planner")
     serving = PlannerServing(settings, metrics)
@@ -39,13 +43,14 @@ def make_app(settings: StackSettings):
         req = parse(ActRequest, await body(request))
         return encode(await serving.act(req, request.state.request_id), request)
 
-    # Readiness probes run concurrently, with the planner's own request timeout: on a loaded
-    # machine a dependency can take more than a second to answer and is still ready.
-    probe = httpx.AsyncClient(timeout=settings.request_timeout_s, headers=serving.down.headers)
+    # Readiness probes run concurrently, each allowed READY_PROBE_S: on a loaded machine a ready
+    # dependency can take more than a second to answer, and the whole answer must still come
+    # within the callers' timeouts (compose's healthcheck 3 s, the launcher 5 s).
+    probe = httpx.AsyncClient(timeout=READY_PROBE_S, headers=serving.down.headers)
 
     async def probe_one(name: str) -> str:
         if serving.urls[name] == "embedded":
-            return "ready"
+            return IN_PROCESS
         try:
             r = await probe.get(serving.urls[name] + "/readyz")
             return "ready" if r.status_code == 200 else f"status {r.status_code}"
@@ -55,7 +60,7 @@ def make_app(settings: StackSettings):
     async def ready():
         redis_ok, *states = await asyncio.gather(serving.redis.ping(), *(probe_one(s) for s in SERVICES))
         deps = dict(zip(SERVICES, states))
-        ok = all(v == "ready" for v in deps.values())
+        ok = all(v in ("ready", IN_PROCESS) for v in deps.values())
         return ok, {"dependencies": deps, "redis": "up" if redis_ok else "down", "degraded": not redis_ok}
 
     async def shutdown():

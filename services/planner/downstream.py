@@ -115,7 +115,11 @@ class HttpStages:
         return [Node(n["name"], n["role"], n["points"], n["mask_area"], n.get("color")) for n in seg["nodes"]]
 
     def relate(self, nodes: list[Node], obs: Observation) -> list[Edge]:
-        if self.relations is not None:
+        if self.relations is not None:   # checked as the relations service checks them
+            names = {n.name for n in nodes if n.role.value != "gripper"}
+            for k in obs.goals:
+                if k not in names:
+                    raise ServiceError(422, f"relations: goal for {k!r} must name an object", f"goals.{k}")
             return infer_edges(self.relations, nodes, obs.gripper, obs.goals).edges
         g = obs.gripper
         body = {"objects": [{"name": n.name, "points": n.points} for n in nodes if n.role.value != "gripper"],
@@ -142,6 +146,8 @@ class HttpStages:
             "features": features.astype(np.float32), "states": states.astype(np.float32), "text": text,
             "sampler": options.sampler, "steps": options.steps, "seed": options.seed}, self.rid)
         self.meta.check("policy", pred.get("checkpoint_id"), self.down, self.rid)
+        if options.sampler is None and options.steps is None:   # the policy's defaults: are they the cached ones?
+            self.meta.check_sampling(pred.get("sampler"), pred.get("steps"))
         return pred["executable"]
 
     def complete(self, ctx: CompletionContext) -> CompletionResult:
@@ -164,6 +170,14 @@ class PolicyMeta:
             m = self._meta
         return PolicyInfo(m["checkpoint_id"], m["state_dim"], m["action_dim"], m["n_obs_steps"], m["n_action_steps"],
                           m.get("obs_stride") or m["n_action_steps"], m["points_per_node"], m["sampler"], m["steps"])
+
+    def check_sampling(self, sampler: str | None, steps: int | None) -> None:
+        """A policy service restarted on the same weights with other default sampling (a
+        re-release with another step count keeps the weights' id): re-read its metadata."""
+        with self._lock:
+            m = self._meta
+            if m is not None and (m["sampler"], m["steps"]) != (sampler, steps):
+                self._meta = None
 
     def check(self, service: str, checkpoint_id: str | None, down: Downstream, rid: str | None) -> None:
         want = self.get(down, rid).checkpoint_id

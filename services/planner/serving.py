@@ -1,6 +1,7 @@
 """Serving logic of the planner: the library's episode runner (:mod:`cbfocus.runner`) behind
 ``/episodes`` and ``/act``, its state in Redis. The stages run over HTTP on the other services
-(``CBF_PLANNER_MODE=http``) or in this process (``embedded``)."""
+(``CBF_PLANNER_MODE=http``; geometric relations, a pure function of the node points, run here
+even then) or all in this process (``embedded``)."""
 
 from __future__ import annotations
 
@@ -125,11 +126,14 @@ class PlannerServing:
         obs = to_observation(req.observation)
         out = await self._run(self.runner(rid).act, st, req.step, obs,
                               PredictOptions(req.sampler, req.steps, req.seed))
-        key, writes = out.graph_key, [self.episodes.put(st)]
+        key, graph_bytes = out.graph_key, None
         if self.local is not None and out.graph is not None:   # embedded: store the graph as the graph service would
             key = graph_key(st.episode_id, req.step, out.sub_goal or "", out.graph.digest())
-            writes.append(self.redis.set(f"cbf:graph:{key}", out.graph.to_msgpack(), self.settings.cache_ttl_s))
+            graph_bytes = out.graph.to_msgpack()
         with self.metrics.time_stage("state", out.timings_ms):   # the episode state (and graph) writes, together
+            writes = [self.episodes.put(st)]   # RedisStore never raises: a write that fails is dropped, degraded
+            if graph_bytes is not None:
+                writes.append(self.redis.set(f"cbf:graph:{key}", graph_bytes, self.settings.cache_ttl_s))
             await asyncio.gather(*writes)
         for stage, ms in out.timings_ms.items():
             if stage not in ("total", "state"):

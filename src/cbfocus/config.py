@@ -7,9 +7,9 @@ Presets:
   edges really reach the attention (``edge_dim``), which the published code omits.
 * ``cpu`` (the default): the same graph encoder with LayerNorm (DP3's own default) and a role
   embedding, a U-Net of [64, 128, 256] that predicts the clean action chunk (DP3's choice), and
-  DDIM with 2 steps at inference (chosen in ``bench/denoiser_choice.py``: on held-out benchmark
-  demonstrations 2 steps come within about 10 % of 16 steps' error, and noise prediction is 20x worse
-  at the same training budget).
+  DDIM with 1 step at inference, from t = 99 ("trailing" spacing; chosen in
+  ``bench/denoiser_choice.py``: on held-out benchmark demonstrations 1 step has the lowest error of
+  every row, and noise prediction is 20-30x worse at the same training budget).
 * ``tiny``: a very small network for tests and quick experiments (the same diffusion settings as
   ``cpu``).
 """

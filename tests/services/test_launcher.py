@@ -159,10 +159,10 @@ def test_launcher_restarts_the_dead_and_dies_with_all_when_killed(tmp_path):
         assert "redis | exited with code -9 (SIGKILL); restarting in" in _out(tmp_path)
 
         # a service dies: it comes back and the planner is ready again
-        os.kill(pids["relations"], signal.SIGKILL)
-        _until(lambda: "relations | restarted (restart 1)" in _out(tmp_path) and planner_ready(),
-               "relations back, planner ready", tmp_path, planner_alive)
-        assert "relations | exited with code -9 (SIGKILL)" in _out(tmp_path)
+        os.kill(pids["graph"], signal.SIGKILL)   # one the planner's readiness depends on
+        _until(lambda: "graph | restarted (restart 1)" in _out(tmp_path) and planner_ready(),
+               "graph back, planner ready", tmp_path, planner_alive)
+        assert "graph | exited with code -9 (SIGKILL)" in _out(tmp_path)
         assert p.poll() is None  # the launcher kept running through both
 
         # the launcher is killed hard: every child goes with it

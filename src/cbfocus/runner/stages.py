@@ -47,8 +47,8 @@ class PolicyInfo:
     n_action_steps: int
     obs_stride: int
     points_per_node: int
-    sampler: str = "ddim"          # the served reverse diffusion: sampler and step count
-    denoise_steps: int = 1
+    sampler: str                   # the served reverse diffusion: sampler and step count
+    denoise_steps: int
 
     def history_offsets(self) -> tuple[int, ...]:
         return history_offsets(self.n_obs_steps, self.obs_stride)   # the training sampler's

@@ -89,6 +89,8 @@ def release(run: str | Path, out: str | Path, dataset: str | Path | None = None,
     net = build_net(ckpt)
     cfg = ckpt.config
     if denoise_steps is not None:
+        if not 1 <= denoise_steps <= cfg.diffusion.num_train_timesteps:
+            raise ValueError(f"denoise_steps must be 1..{cfg.diffusion.num_train_timesteps}, got {denoise_steps}")
         cfg = cfg.model_copy(update={"diffusion": cfg.diffusion.model_copy(update={"num_inference_steps": denoise_steps})})
     save_checkpoint(out, net, cfg, ckpt.normalizer, ckpt.meta, weights_dtype=torch.float16)
     shipped = load_checkpoint(out)
@@ -119,7 +121,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.denoise_steps is not None and args.denoise_steps < 1:
         ap.error("--denoise-steps must be at least 1")
-    print(release(args.run, args.out, args.dataset, args.results, args.command, args.denoise_steps))
+    try:
+        print(release(args.run, args.out, args.dataset, args.results, args.command, args.denoise_steps))
+    except ValueError as exc:
+        ap.error(str(exc))
     return 0
 
 
