@@ -22,6 +22,7 @@ from cbfocus.relations.base import RelationBackend
 from cbfocus.runner import Encoded, Observation, PolicyInfo, PredictOptions
 from services.common.protocol import MSGPACK_TYPES, ServiceError
 from services.common.settings import StackSettings
+from services.relations.serving import check_goals
 
 MSGPACK = MSGPACK_TYPES[0]
 SERVICES = ("perception", "relations", "graph", "policy")
@@ -115,12 +116,9 @@ class HttpStages:
         return [Node(n["name"], n["role"], n["points"], n["mask_area"], n.get("color")) for n in seg["nodes"]]
 
     def relate(self, nodes: list[Node], obs: Observation) -> list[Edge]:
-        if self.relations is not None:   # checked as the relations service checks them
-            names = {n.name for n in nodes if n.role.value != "gripper"}
-            for k in obs.goals:
-                if k not in names:
-                    raise ServiceError(422, f"relations: goal for {k!r} must name an object", f"goals.{k}")
-            return infer_edges(self.relations, nodes, obs.gripper, obs.goals).edges
+        if self.relations is not None:   # goals checked as the relations service checks them
+            goals = check_goals(obs.goals, {n.name for n in nodes if n.role.value != "gripper"})
+            return infer_edges(self.relations, nodes, obs.gripper, goals).edges
         g = obs.gripper
         body = {"objects": [{"name": n.name, "points": n.points} for n in nodes if n.role.value != "gripper"],
                 "goals": {k: np.asarray(v, float).tolist() for k, v in obs.goals.items()},

@@ -14,7 +14,6 @@ from cbfocus.perception.segment import SegmentationError
 from cbfocus.planner.completion import CompletionChain, StepBudget, default_detector
 from cbfocus.planner.decompose import DecompositionError, RuleBasedDecomposer
 from cbfocus.relations.base import GripperState
-from cbfocus.relations.geometric import GeometricRelations
 from cbfocus.runner import (EpisodeRunner, EpisodeState, Observation, PredictOptions, RunnerError, StepOrderError,
                             new_episode)
 from services.common.app import InferenceExecutor, Metrics
@@ -29,6 +28,7 @@ from services.planner.protocol import (
     PlannerMetadata,
 )
 from services.planner.state import EpisodeStore
+from services.relations.serving import make_backend
 
 def make_backends(s: StackSettings):
     """(decomposer, completion detector) from the settings."""
@@ -75,7 +75,7 @@ class PlannerServing:
         else:
             self.urls = dict(self.down.urls)
             if settings.relations_backend == "geometric":   # a pure function of the points: here, not over HTTP
-                self.relations = GeometricRelations()
+                self.relations = make_backend(settings)
                 self.urls["relations"] = "embedded"
 
     def runner(self, rid: str | None) -> EpisodeRunner:

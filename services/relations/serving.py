@@ -20,6 +20,16 @@ def make_backend(s: StackSettings) -> RelationBackend:
     return GeometricRelations()
 
 
+def check_goals(goals: dict, names) -> dict[str, np.ndarray]:
+    """Straight-line goals: each names one of ``names`` and is 3 finite numbers (else a 422)."""
+    out = {}
+    for k, v in goals.items():
+        if k not in names or len(v) != 3 or not np.isfinite(v).all():
+            raise ServiceError(422, f"goal for {k!r} must name an object and be 3 finite numbers", f"goals.{k}")
+        out[k] = np.asarray(v, np.float32)
+    return out
+
+
 class RelationsServing:
     def __init__(self, settings: StackSettings) -> None:
         self.backend = make_backend(settings)
@@ -40,11 +50,7 @@ class RelationsServing:
                 raise ServiceError(422, "contains NaN or inf", "gripper.position")
             gripper = GripperState(np.asarray(req.gripper.position), req.gripper.width, req.gripper.closing)
             nodes.insert(0, Node("gripper", Role.GRIPPER, np.asarray([req.gripper.position], np.float32)))
-        goals = {}
-        for k, v in req.goals.items():
-            if k not in names or len(v) != 3 or not np.isfinite(v).all():
-                raise ServiceError(422, f"goal for {k!r} must name an object and be 3 finite numbers", f"goals.{k}")
-            goals[k] = np.asarray(v, np.float32)
+        goals = check_goals(req.goals, names)
         rgb = None
         if req.rgb is not None:
             rgb = check_array(req.rgb, "rgb", dtypes=("uint8",), shape=(None, None, 3))
