@@ -9,8 +9,10 @@ bricks included), ``single``, ``composition``, or ``--scenes`` by id. Seeds star
 ``EVAL_SEED_BASE`` (10000), apart from the demonstrations' (which count from 0); with ``--dataset``
 (a data set's ``dataset.json``) an overlap is refused. Episodes run in ``--workers`` processes,
 each with its own client and scene. Per episode a JSON file under ``<out>/episodes/``, with the
-served checkpoint's id (the planner's ``/metadata``); an interrupted run resumes, skipping the
-episodes already there of the same checkpoint and step limit. An episode the stack could not
+served checkpoint's id, sampling and text conditioning (the planner's ``/metadata``); an
+interrupted run resumes, skipping the episodes already there of the same checkpoint, sampling,
+conditioning and step limit. Every chunk's diffusion noise is seeded from the episode's seed, so
+an episode replays exactly on the same machine. An episode the stack could not
 serve (it was down, refused the client, or a worker died) is not recorded, and the command
 exits 1 after the others. Then ``<out>/results.md`` (scores per
 scene and per sub-skill, the env's predicates), ``<out>/table.json`` (per family, the paper's
@@ -88,7 +90,7 @@ def _episode(job: tuple[str, int, str | None, str, int | None, str, str | None])
     from clients.client import FocusClientError
     from clients.sim import run_episode
 
-    env_id, seed, video, out, max_steps, checkpoint_id, sampling = job
+    env_id, seed, video, out, max_steps, checkpoint_id, sampling, conditioning = job
     t0 = time.perf_counter()
 
     def say(text: str) -> None:
@@ -98,11 +100,12 @@ def _episode(job: tuple[str, int, str | None, str, int | None, str, str | None])
         say("started")
     try:
         rec = run_episode(_CLIENT["c"], env_id, seed, max_steps, video=video,
-                          on_event=say if _CLIENT.get("verbose") else None)
+                          on_event=say if _CLIENT.get("verbose") else None, sample_seed=seed)
     except (FocusClientError, httpx.HTTPError) as exc:   # the stack could not serve: not the episode's outcome
         return {"env_id": env_id, "seed": seed, "unserved": f"{type(exc).__name__}: {exc}"}
     rec["wall_s"] = round(time.perf_counter() - t0, 2)
     rec["checkpoint_id"], rec["sampling"], rec["max_steps"] = checkpoint_id, sampling, max_steps
+    rec["conditioning"], rec["sample_seed"] = conditioning, seed
     if _CLIENT.get("verbose"):
         say(f"score {rec['score']:.2f} ({rec.get('ended', rec.get('error'))}), sub-skills {rec['sub_skills']}, "
             f"{rec.get('steps', 0)} steps in {rec['wall_s']:.0f} s")
@@ -117,8 +120,10 @@ def _episode(job: tuple[str, int, str | None, str, int | None, str, str | None])
 def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str | Path, workers: int = 2,
         videos: int = 0, token: str | None = None, threads: int = 1, progress: bool = True,
         max_steps: int | None = None, verbose: bool = False,
-        checkpoint_id: str | None = None, sampling: str | None = None) -> tuple[list[dict], int, list[dict]]:
-    """Every (scene, seed) episode not yet under ``out`` for this checkpoint, sampling and step limit;
+        checkpoint_id: str | None = None, sampling: str | None = None,
+        conditioning: str | None = None) -> tuple[list[dict], int, list[dict]]:
+    """Every (scene, seed) episode not yet under ``out`` for this checkpoint, sampling, text
+    conditioning and step limit;
     returns the records of these scenes and seeds, how many ran now, and the unserved ones."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
@@ -131,12 +136,12 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
         for i, seed in enumerate(seeds):
             path = out / "episodes" / f"{env_id}.{seed}.json"
             old = json.loads(path.read_text()) if path.is_file() else None
-            if old and (old.get("checkpoint_id"), old.get("sampling"), old.get("max_steps")) == \
-                    (checkpoint_id, sampling, max_steps):
+            if old and (old.get("checkpoint_id"), old.get("sampling"), old.get("conditioning"), old.get("max_steps")) \
+                    == (checkpoint_id, sampling, conditioning, max_steps):
                 records.append(old)
             else:
                 jobs.append((env_id, seed, str(out / "videos") if i < videos else None, str(out), max_steps,
-                             checkpoint_id, sampling))
+                             checkpoint_id, sampling, conditioning))
     bar = tqdm(total=len(jobs) + len(records), initial=len(records), desc="episodes", disable=not progress,
                dynamic_ncols=True)
     scores: list[float] = [r["score"] for r in records]
@@ -168,7 +173,7 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
 
 def summarize(records: list[dict], scenes: list[tuple[str, str, str]], checkpoint_sha: str | None,
               seeds: list[int], wall_s: float | None = None, ran: int | None = None,
-              sampling: str | None = None) -> dict:
+              sampling: str | None = None, conditioning: str | None = None) -> dict:
     """Per scene and per family; ``ran`` episodes took ``wall_s`` (the episodes per hour)."""
     by_scene: dict[str, list[dict]] = {}
     for r in records:
@@ -198,7 +203,7 @@ def summarize(records: list[dict], scenes: list[tuple[str, str, str]], checkpoin
         table[key] = {f: round(statistics.mean(v), 4) for f, v in fams.items()}
     held = {row["env_id"]: round(row["score"], 4) for row in rows if row["env_id"] in HELD_OUT}
     out = {"scene_graph": {**table, "held_out": held, "seeds": len(seeds), "checkpoint_sha256": checkpoint_sha,
-                           "sampling": sampling},
+                           "sampling": sampling, "conditioning": conditioning},
            "scenes": rows, "seed_range": [min(seeds), max(seeds)] if seeds else []}
     if wall_s and ran:
         out["episodes_per_hour"] = round(ran / wall_s * 3600, 1)
@@ -211,6 +216,7 @@ def markdown(summary: dict) -> str:
              f"{summary['seed_range'][0]}–{summary['seed_range'][1]})", "",
              f"Checkpoint sha256: `{sg['checkpoint_sha256']}`"
              + (f", sampling {sg['sampling']}" if sg.get("sampling") else "")
+             + (f", conditioned on the {sg['conditioning']}" if sg.get("conditioning") else "")
              + ". Score: the fraction of the episode's sub-skills "
              "completed under the step limits (the env's predicates), mean over seeds.", ""]
     if summary.get("episodes_per_hour"):
@@ -310,6 +316,7 @@ def main(argv=None) -> int:
                   "(an older stack?)", file=sys.stderr)
             return 1
         served, sampling = meta["checkpoint_id"], f"{meta['sampler']} {meta['denoise_steps']} step(s)"
+        conditioning = meta.get("conditioning", "sub-goal text")
     except (FocusClientError, OSError, httpx.HTTPError) as exc:
         print(f"error: the planner at {args.url} does not answer /metadata: {exc}", file=sys.stderr)
         return 1
@@ -324,8 +331,8 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     records, ran, unserved = run(args.url, chosen, seeds, args.out, args.workers, args.video, args.token, args.threads,
                                  max_steps=args.max_steps, verbose=args.verbose, progress=not args.verbose,
-                                 checkpoint_id=served, sampling=sampling)
-    summary = summarize(records, chosen, sha or served, seeds, time.perf_counter() - t0, ran, sampling)
+                                 checkpoint_id=served, sampling=sampling, conditioning=conditioning)
+    summary = summarize(records, chosen, sha or served, seeds, time.perf_counter() - t0, ran, sampling, conditioning)
     summary["unserved"] = len(unserved)
     write(summary, args.out)
     print(markdown(summary))

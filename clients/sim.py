@@ -41,13 +41,17 @@ def observation(env, obs: dict) -> dict:
             "gripper": {"tcp_pose": tcp, "width": float(g.width), "closing": bool(g.closing)}}
 
 
+SEED_STRIDE = 1_000_000   # request seeds of one episode: sample_seed * SEED_STRIDE + step
+
+
 def run_episode(client: FocusClient, env_id: str, seed: int, max_steps: int | None = None,
                 video: str | Path | None = None, env_kwargs: dict | None = None, expert: bool = False,
-                on_event=None, **act_kwargs: Any) -> dict:
+                on_event=None, sample_seed: int | None = None, **act_kwargs: Any) -> dict:
     """One episode of ``env_id`` driven by the stack behind ``client``; returns its record.
     ``expert``: execute the scripted expert's recorded actions, chunk by chunk, in place of the
     returned chunks (a stand-in for a trained policy: the planning, focus and completion are the
-    stack's)."""
+    stack's). ``sample_seed``: seed every chunk's diffusion noise (request seed
+    ``sample_seed * 1,000,000 + step``), so the episode replays exactly on the same machine."""
     from cbfocus.sim.episodes import Chunk, agreement, drive, expert_actions, make_env
 
     env = make_env(env_id, env_kwargs, render=bool(video))
@@ -60,7 +64,8 @@ def run_episode(client: FocusClient, env_id: str, seed: int, max_steps: int | No
 
     def act(step, obs):
         try:
-            r = client.act(ep["episode_id"], step, observation(env, obs), **act_kwargs)
+            seed = {} if sample_seed is None else {"seed": sample_seed * SEED_STRIDE + step}
+            r = client.act(ep["episode_id"], step, observation(env, obs), **seed, **act_kwargs)
         except FocusClientError as exc:
             if exc.status != 422:   # the stack is down or refuses the client: not the episode's fault
                 raise

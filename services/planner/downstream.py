@@ -167,7 +167,8 @@ class PolicyMeta:
                 self._meta = down.call("policy", "GET", "/metadata", request_id=rid)
             m = self._meta
         return PolicyInfo(m["checkpoint_id"], m["state_dim"], m["action_dim"], m["n_obs_steps"], m["n_action_steps"],
-                          m.get("obs_stride") or m["n_action_steps"], m["points_per_node"], m["sampler"], m["steps"])
+                          m.get("obs_stride") or m["n_action_steps"], m["points_per_node"], m["sampler"], m["steps"],
+                          m.get("skill_texts") or {})
 
     def check_sampling(self, sampler: str | None, steps: int | None) -> None:
         """A policy service restarted on the same weights with other default sampling (a

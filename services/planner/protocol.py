@@ -54,6 +54,10 @@ class PlannerMetadata(_M):
     points_per_node: int
     sampler: str                     # the served reverse diffusion (a request may ask for others)
     denoise_steps: int
+    # the text each atomic skill was trained with: a sub-goal of one of these skills is conditioned
+    # on it (its own objects reach the policy as the focus); other sub-goals on their own text
+    skill_texts: dict[str, str] = Field(default_factory=dict)
+    conditioning: str = "sub-goal text"   # "skill text" when skill_texts is not empty
 
 
 class FocusNode(_M):

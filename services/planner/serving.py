@@ -152,7 +152,8 @@ class PlannerServing:
                                checkpoint_id=info.checkpoint_id, n_obs_steps=info.n_obs_steps,
                                n_action_steps=info.n_action_steps, obs_stride=info.obs_stride,
                                points_per_node=info.points_per_node, sampler=info.sampler,
-                               denoise_steps=info.denoise_steps)
+                               denoise_steps=info.denoise_steps, skill_texts=dict(info.skill_texts),
+                               conditioning=info.conditioning)
 
     async def close(self) -> None:
         self.down.close()

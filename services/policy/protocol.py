@@ -47,3 +47,5 @@ class Metadata(_M):
     points_per_node: int
     obs_stride: int
     text_encoder: str
+    skill_texts: dict[str, str] = Field(default_factory=dict, description=(
+        "the text each atomic skill was trained with; the planner conditions a sub-goal of that skill on it"))

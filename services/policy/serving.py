@@ -24,7 +24,7 @@ class PolicyServing:
                         graph_feature_dim=c.gat.out_dim, horizon=c.horizon, n_obs_steps=c.n_obs_steps,
                         n_action_steps=c.n_action_steps, obs_stride=c.obs_stride, max_nodes=c.gat.max_nodes,
                         points_per_node=c.points_per_node,
-                        text_encoder=c.text.encoder)
+                        text_encoder=c.text.encoder, skill_texts=self.policy.skill_texts)
 
     def predict(self, req: PredictRequest) -> PredictResponse:
         c = self.policy.cfg

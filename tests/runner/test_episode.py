@@ -21,11 +21,12 @@ CFG = preset("tiny", state_dim=1, action_dim=1)
 class RecordingStages:
     """Stages over a scripted scene: the robot state is the step, the cube hides on request."""
 
-    def __init__(self, cfg=CFG, hidden_at=()):
+    def __init__(self, cfg=CFG, hidden_at=(), skill_texts=None):
         self.cfg, self.hidden_at, self.seen, self.step = cfg, set(hidden_at), [], 0
+        self.skill_texts, self.texts = skill_texts, []
 
     def info(self):
-        return PolicyInfo.of(self.cfg, "test")
+        return PolicyInfo.of(self.cfg, "test", self.skill_texts)
 
     def perceive(self, obs, objects):
         nodes = [Node("gripper", Role.GRIPPER, np.zeros((4, 3)))]
@@ -43,6 +44,7 @@ class RecordingStages:
 
     def predict(self, features, states, text, options):
         self.seen.append(states[:, 0].astype(int).tolist())
+        self.texts.append(text)
         return np.zeros((self.cfg.n_action_steps, self.cfg.action_dim), np.float32)
 
     def complete(self, ctx):
@@ -114,3 +116,22 @@ def test_memory_starts_from_the_planning_scene():
     st = serve(RecordingStages(hidden_at={0}), [0], new_episode("test", plan, scene=scene))
     assert st.memory["objects"]["red cube"]["age"] == 1
     assert np.allclose(SceneGraph.from_dict(st.start_graph).node("red cube").points, 0.5)
+
+
+def test_policy_conditioned_on_the_skills_training_text():
+    """A sub-goal binding other objects than the skill's demonstrations (the blue cube where
+    the red one was trained) is conditioned on the skill's training text: the binding reaches
+    the policy as the focus. A policy that records no texts gets the sub-goal's own."""
+    trained = {"put_into_bin": "put the red cube into the bin"}
+    plan = Plan(instruction="t", sub_goals=[make_sub_goal("put_into_bin", obj="blue cube", bin="bin")])
+    assert plan.sub_goals[0].text == "put the blue cube into the bin"
+    stages = RecordingStages(skill_texts=trained)
+    serve(stages, [0, CFG.n_action_steps], new_episode("t", plan))
+    assert stages.texts == [trained["put_into_bin"]] * 2
+    assert stages.info().conditioning == "skill text"
+    plain = RecordingStages()
+    serve(plain, [0], new_episode("t", plan))
+    assert plain.texts == ["put the blue cube into the bin"] and plain.info().conditioning == "sub-goal text"
+    other = RecordingStages(skill_texts={"stack_cube": "stack the purple cube on the red cube"})
+    serve(other, [0], new_episode("t", plan))
+    assert other.texts == ["put the blue cube into the bin"]   # a skill the policy was not trained on

@@ -28,6 +28,9 @@ def test_store_append_reopen_and_contents(tmp_path):
         bad.graph.robot_state = np.zeros(5, np.float32)
         s.add_episode([bad], EpisodeInfo("x"))
     assert EpisodeStore(tmp_path / "d").n_episodes == 2  # the failed append recorded nothing
+    assert r.skill_texts() == {"reach": "skill 3", "push": "skill 2"}
+    s.add_episode([frame(t, n_nodes=2) for t in range(2)], EpisodeInfo("reach"))   # a second text for reach
+    assert EpisodeStore(tmp_path / "d").skill_texts() == {"push": "skill 2"}   # no one training text: left out
     with pytest.raises(FileNotFoundError):
         EpisodeStore(tmp_path / "nothing")
 

@@ -14,24 +14,25 @@ from cbfocus.policy.normalizer import PolicyNormalizer
 from cbfocus.training.release import main, release
 
 
-def _run(tmp_path):
+def _run(tmp_path, store=None):
     torch.manual_seed(0)
     cfg = preset("tiny", diffusion=preset("tiny").diffusion.model_copy(update={"num_inference_steps": 2}))
     net = FocusPolicyNet(cfg).eval()
     rng = np.random.default_rng(0)
     norm = PolicyNormalizer.fit(rng.normal(size=(50, 9)), rng.uniform(-1, 1, size=(50, 8)))
     run = tmp_path / "run"
-    save_checkpoint(run / "checkpoint", net, cfg, norm, {"texts": ["a", "b"], "train": {"steps": 3}})
+    meta = {"texts": ["a", "b"], "train": {"steps": 3}, **({"store": store} if store else {})}
+    save_checkpoint(run / "checkpoint", net, cfg, norm, meta)
     (run / "loss.csv").write_text("step,loss\n1,0.5\n")
     return run, net
 
 
-def _results(tmp_path, sha, sampling):
+def _results(tmp_path, sha, sampling, conditioning="sub-goal text"):
     res = tmp_path / "results"
     res.mkdir(exist_ok=True)
     (res / "table.json").write_text(json.dumps({"scene_graph": {
         "single": {"cube_out_in": 0.9}, "composition": {"cube_out_in": 0.6}, "held_out": {}, "seeds": 10,
-        "checkpoint_sha256": sha, "sampling": sampling}}))
+        "checkpoint_sha256": sha, "sampling": sampling, "conditioning": conditioning}}))
     return res
 
 
@@ -64,6 +65,28 @@ def test_release_float16_steps_and_card(tmp_path):
     assert "Not evaluated yet" in (out / "MODEL_CARD.md").read_text()
     release(run, out, results=_results(tmp_path, "0" * 64, "ddim 1 step(s)"), denoise_steps=1)
     assert "Not evaluated yet" in (out / "MODEL_CARD.md").read_text()
+    # ... nor one that conditioned the policy on other text than this checkpoint is served with
+    release(run, out, results=_results(tmp_path, sha, "ddim 1 step(s)", "skill text"), denoise_steps=1)
+    assert "Not evaluated yet" in (out / "MODEL_CARD.md").read_text()
+
+
+def test_release_records_the_skills_training_texts(tmp_path):
+    """A run trained before the trainer recorded each skill's text gets them from its store;
+    the shipped policy then conditions on them."""
+    from cbfocus.policy.policy import FocusPolicy
+    from cbfocus.training.dataset import EpisodeInfo, EpisodeStore
+    from tests.training.test_dataset import frame
+
+    store = EpisodeStore(tmp_path / "store", "a", max_nodes=4, points_per_node=8, state_dim=2, action_dim=3)
+    store.add_episode([frame(t) for t in range(3)], EpisodeInfo("put_into_bin"))
+    run, _ = _run(tmp_path, store=str(store.path))
+    out = release(run, tmp_path / "ship")
+    assert load_checkpoint(out).meta["skill_texts"] == {"put_into_bin": "skill 3"}
+    assert FocusPolicy.from_checkpoint(out).skill_texts == {"put_into_bin": "skill 3"}
+    assert "training text of the sub-goal's atomic skill (1 skills" in (out / "MODEL_CARD.md").read_text()
+    sha = sha256_file(out / WEIGHTS_FILE)
+    release(run, out, results=_results(tmp_path, sha, "ddim 2 step(s)", "skill text"))
+    assert "conditioned on the skill text" in (out / "MODEL_CARD.md").read_text()
 
 
 def test_release_cli_refuses_zero_steps(tmp_path, capsys):

@@ -17,7 +17,7 @@ from cbfocus.graph.tensors import graph_arrays
 from cbfocus.lru import LRU
 from cbfocus.models.text import TextEncoder, make_text_encoder
 from cbfocus.policy.backends import OnnxBackend, TorchBackend, checkpoint_onnx_dir, export_onnx
-from cbfocus.policy.checkpoint import build_net, load_checkpoint
+from cbfocus.policy.checkpoint import CheckpointError, build_net, load_checkpoint
 from cbfocus.policy.diffusion import SchedulerCache
 from cbfocus.policy.normalizer import PolicyNormalizer
 
@@ -44,15 +44,29 @@ def stack_graphs(graphs: Sequence[SceneGraph], cfg: PolicyConfig) -> dict[str, n
     return {k: np.stack([a[k] for a in arrs]) for k in arrs[0]}
 
 
+def skill_texts_of(meta: dict) -> dict[str, str]:
+    """A checkpoint's ``{atomic skill: the text its demonstrations carried}`` (empty for a
+    checkpoint trained before it was recorded, or on texts that name no skill)."""
+    st = meta.get("skill_texts") or {}
+    if not isinstance(st, dict) or not all(isinstance(k, str) and isinstance(v, str) and v.strip()
+                                           for k, v in st.items()):
+        raise CheckpointError("checkpoint meta 'skill_texts' must map skill names to non-empty texts")
+    return dict(st)
+
+
 class FocusPolicy:
     def __init__(self, cfg: PolicyConfig, normalizer: PolicyNormalizer, backend, text_encoder: TextEncoder | None = None,
-                 checkpoint_id: str = "untrained", feature_cache: int = 64) -> None:
+                 checkpoint_id: str = "untrained", feature_cache: int = 64,
+                 skill_texts: dict[str, str] | None = None) -> None:
         """``text_encoder=None`` makes the configured one on first use (a graph-feature-only
         user never loads it). ``feature_cache``: GAT features kept by graph digest, so the
-        previous frame of the observation history is not encoded again (0: off)."""
+        previous frame of the observation history is not encoded again (0: off).
+        ``skill_texts``: the text each atomic skill was trained with (the checkpoint's
+        ``meta["skill_texts"]``), which the episode runner conditions on."""
         self.cfg, self.normalizer, self.backend = cfg, normalizer, backend
         self._text_encoder = text_encoder
         self.checkpoint_id = checkpoint_id
+        self.skill_texts = dict(skill_texts or {})
         self.schedulers = SchedulerCache(cfg.diffusion)
         self._te_lock = threading.Lock()
         self.feature_cache = feature_cache
@@ -82,7 +96,8 @@ class FocusPolicy:
         if text_encoder is not None and text_encoder.dim != ck.config.text.embed_dim:
             raise ValueError(f"text encoder gives {text_encoder.dim}-d embeddings, "
                              f"the checkpoint expects {ck.config.text.embed_dim}")
-        return cls(ck.config, ck.normalizer, be, text_encoder, ck.checkpoint_id)
+        return cls(ck.config, ck.normalizer, be, text_encoder, ck.checkpoint_id,
+                   skill_texts=skill_texts_of(ck.meta))
 
     @classmethod
     def fresh(cls, preset_name: str = "cpu", backend: str = "torch", seed: int = 0, work_dir: str | None = None,

@@ -204,7 +204,8 @@ class EpisodeRunner:
         window = history_window(st.history, step, info)
         with self._timed("policy", timings):
             actions = self.stages.predict(np.stack([h["feature"] for h in window]),
-                                          np.stack([h["state"] for h in window]), sg.text, options or PredictOptions())
+                                          np.stack([h["state"] for h in window]), info.conditioning_text(sg),
+                                          options or PredictOptions())
         oldest = step + min(info.history_offsets())
         keep = [h for h in st.history if h["step"] >= oldest]
         older = [h for h in st.history if h["step"] < oldest]

@@ -2,7 +2,7 @@
 
 perceive (segment, lift, sample: nodes) -> relate (typed edges) -> encode (GAT feature of the
 focused graph) -> predict (action chunk from the feature history, the robot states and the
-sub-goal text) -> complete (is the sub-goal achieved?). :class:`~cbfocus.runner.episode.EpisodeRunner`
+atomic skill's text) -> complete (is the sub-goal achieved?). :class:`~cbfocus.runner.episode.EpisodeRunner`
 runs them; :class:`LocalStages` calls the library in this process, and the planner service has
 an implementation that calls the other services over HTTP.
 """
@@ -10,7 +10,7 @@ an implementation that calls the other services over HTTP.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -49,14 +49,28 @@ class PolicyInfo:
     points_per_node: int
     sampler: str                   # the served reverse diffusion: sampler and step count
     denoise_steps: int
+    # the text each atomic skill was trained with; a sub-goal of a skill found here is
+    # conditioned on it, whatever objects the sub-goal binds (the focus carries the binding)
+    skill_texts: Mapping[str, str] = field(default_factory=dict)
 
     def history_offsets(self) -> tuple[int, ...]:
         return history_offsets(self.n_obs_steps, self.obs_stride)   # the training sampler's
 
+    @property
+    def conditioning(self) -> str:
+        """What the policy's text input is: ``"skill text"`` or ``"sub-goal text"``."""
+        return "skill text" if self.skill_texts else "sub-goal text"
+
+    def conditioning_text(self, sub_goal) -> str:
+        """The text the policy is conditioned on for ``sub_goal``: its atomic skill's training
+        text when the policy knows the skill, else the sub-goal's own text."""
+        return self.skill_texts.get(sub_goal.skill, sub_goal.text)
+
     @classmethod
-    def of(cls, cfg, checkpoint_id: str) -> "PolicyInfo":
+    def of(cls, cfg, checkpoint_id: str, skill_texts: Mapping[str, str] | None = None) -> "PolicyInfo":
         return cls(checkpoint_id, cfg.state_dim, cfg.action_dim, cfg.n_obs_steps, cfg.n_action_steps, cfg.obs_stride,
-                   cfg.points_per_node, cfg.diffusion.sampler, cfg.diffusion.num_inference_steps)
+                   cfg.points_per_node, cfg.diffusion.sampler, cfg.diffusion.num_inference_steps,
+                   dict(skill_texts or {}))
 
 
 @dataclass
@@ -103,7 +117,7 @@ class LocalStages:
         self.detector = detector or default_detector()
 
     def info(self) -> PolicyInfo:
-        return PolicyInfo.of(self.policy.cfg, self.policy.checkpoint_id)
+        return PolicyInfo.of(self.policy.cfg, self.policy.checkpoint_id, self.policy.skill_texts)
 
     def perceive(self, obs: Observation, objects: list[FocusObject] | None) -> list[Node]:
         width = obs.gripper.width if obs.gripper is not None else 0.08

@@ -113,6 +113,18 @@ class EpisodeStore:
     def episodes(self) -> list[dict[str, Any]]:
         return list(self.root.attrs["episodes"])
 
+    def skill_texts(self) -> dict[str, str]:
+        """``{atomic skill: the text its demonstrations carry}``, for the skills whose episodes
+        all carry one text (what a policy trained here is conditioned on for that skill)."""
+        if not self.n_episodes:
+            return {}
+        starts = np.r_[0, self.episode_ends[:-1]]
+        ids = np.asarray(self.root["text_id"].oindex[starts])
+        seen: dict[str, set[str]] = {}
+        for ep, tid in zip(self.episodes, ids):
+            seen.setdefault(ep["skill"], set()).add(self.texts[int(tid)])
+        return {k: next(iter(v)) for k, v in seen.items() if len(v) == 1}
+
     @property
     def n_episodes(self) -> int:
         return len(self.root.attrs["episode_ends"])

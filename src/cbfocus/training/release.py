@@ -37,6 +37,14 @@ def _ranges(seeds: list[int]) -> str:
     return ", ".join(out)
 
 
+def _text_input(meta: dict) -> str:
+    st = meta.get("skill_texts") or {}
+    if not st:
+        return "the sub-goal's own text"
+    return (f"the training text of the sub-goal's atomic skill ({len(st)} skills; the objects a sub-goal binds "
+            "reach the policy as its focus, not as words)")
+
+
 def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, command: str | None) -> str:
     meta, cfg = ckpt.meta, ckpt.config
     train = meta.get("train", {})
@@ -53,7 +61,8 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
               f"precision {meta.get('precision', 'float32')}",
               f"- history: {cfg.n_obs_steps} frames {cfg.obs_stride} steps apart; chunk: horizon {cfg.horizon}, "
               f"{cfg.n_action_steps} executed; {cfg.points_per_node} points per node; "
-              f"{cfg.diffusion.prediction_type} prediction, DDIM {cfg.diffusion.num_inference_steps} steps", ""]
+              f"{cfg.diffusion.prediction_type} prediction, DDIM {cfg.diffusion.num_inference_steps} steps",
+              f"- text input: {_text_input(meta)}", ""]
     if dataset:
         lines += ["## Data", "", f"`python -m cbfocus.sim dataset`: {dataset['demos_per_skill']} scripted-expert "
                   f"demonstrations per skill in its plain training scene, every {dataset['frame_stride']}th step "
@@ -67,7 +76,8 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
         sg = results["scene_graph"]
         lines += ["## Evaluation (closed loop over HTTP, `python -m clients.evaluate`)", "",
                   f"{sg['seeds']} seeds per scene, disjoint from the demonstrations' seeds; sampling "
-                  f"{sg.get('sampling') or 'not recorded'}.", "",
+                  f"{sg.get('sampling') or 'not recorded'}; conditioned on the {sg.get('conditioning') or 'sub-goal text'}.",
+                  "",
                   "| family | single | composition |", "|---|---|---|"]
         for fam in sorted(set(sg.get("single", {})) | set(sg.get("composition", {}))):
             s, c = sg["single"].get(fam), sg["composition"].get(fam)
@@ -83,6 +93,8 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
 def release(run: str | Path, out: str | Path, dataset: str | Path | None = None, results: str | Path | None = None,
             command: str | None = None, denoise_steps: int | None = None) -> Path:
     from cbfocus.policy.checkpoint import WEIGHTS_FILE, build_net, load_checkpoint, save_checkpoint, sha256_file
+    from cbfocus.policy.policy import skill_texts_of
+    from cbfocus.runner import PolicyInfo
 
     run, out = Path(run), Path(out)
     ckpt = load_checkpoint(run / "checkpoint")
@@ -92,7 +104,12 @@ def release(run: str | Path, out: str | Path, dataset: str | Path | None = None,
         if not 1 <= denoise_steps <= cfg.diffusion.num_train_timesteps:
             raise ValueError(f"denoise_steps must be 1..{cfg.diffusion.num_train_timesteps}, got {denoise_steps}")
         cfg = cfg.model_copy(update={"diffusion": cfg.diffusion.model_copy(update={"num_inference_steps": denoise_steps})})
-    save_checkpoint(out, net, cfg, ckpt.normalizer, ckpt.meta, weights_dtype=torch.float16)
+    meta = dict(ckpt.meta)
+    if "skill_texts" not in meta and meta.get("store") and Path(meta["store"]).is_dir():
+        from cbfocus.training.dataset import EpisodeStore   # a run trained before the trainer recorded them
+
+        meta["skill_texts"] = EpisodeStore(meta["store"]).skill_texts()
+    save_checkpoint(out, net, cfg, ckpt.normalizer, meta, weights_dtype=torch.float16)
     shipped = load_checkpoint(out)
     for name in ("loss.png", "loss.csv"):
         if (run / name).is_file():
@@ -103,8 +120,10 @@ def release(run: str | Path, out: str | Path, dataset: str | Path | None = None,
         res = json.loads((Path(results) / "table.json").read_text())
         sg = res.get("scene_graph", {})
         served = f"{cfg.diffusion.sampler} {cfg.diffusion.num_inference_steps} step(s)"
-        if sg.get("checkpoint_sha256") != sha256_file(out / WEIGHTS_FILE) or sg.get("sampling") != served:
-            res = None   # an evaluation of other weights or sampling: not this checkpoint's numbers
+        conditioning = PolicyInfo.of(cfg, shipped.checkpoint_id, skill_texts_of(shipped.meta)).conditioning
+        if sg.get("checkpoint_sha256") != sha256_file(out / WEIGHTS_FILE) or sg.get("sampling") != served \
+                or sg.get("conditioning") != conditioning:
+            res = None   # an evaluation of other weights, sampling or text input: not this checkpoint's numbers
     (out / "MODEL_CARD.md").write_text(model_card(shipped, run, ds, res, command))
     return out
 

@@ -200,7 +200,7 @@ class Trainer:
                                       num_training_steps=tcfg.num_steps)
         self.noise_sched = training_scheduler(cfg.diffusion)
         self.step = 0
-        self.meta = {"texts": self.texts, "store": str(store.path),
+        self.meta = {"texts": self.texts, "skill_texts": store.skill_texts(), "store": str(store.path),
                      "episodes": store.n_episodes if episodes is None else [int(e) for e in episodes],
                      "train": json.loads(tcfg.model_dump_json()), "processes": self.dist.world,
                      "precision": str(self.amp).replace("torch.", "") if self.amp else "float32"}

@@ -1,0 +1,46 @@
+"""The shipped checkpoint through the running stack (every service its own uvicorn process, as
+`make up` starts it): one composition episode of the benchmark, driven by the simulated robot
+client and scored by the env's own predicates."""
+
+import json
+
+import httpx
+import pytest
+
+from clients import FocusClient
+from clients.evaluate import EVAL_SEED_BASE
+from clients.sim import run_episode
+from services.common.settings import SHIPPED_CHECKPOINT, StackSettings
+from services.launch import Stack
+from tests.stack import PORT_VARS, free_ports
+
+
+def test_composition_episode_with_the_shipped_checkpoint(tmp_path, monkeypatch):
+    shipped = json.loads((SHIPPED_CHECKPOINT / "config.json").read_text())
+    for k, v in zip(PORT_VARS, map(str, free_ports(len(PORT_VARS)))):
+        monkeypatch.setenv(k, v)
+    monkeypatch.delenv("CBF_CHECKPOINT", raising=False)      # the default: the shipped checkpoint
+    monkeypatch.delenv("CBF_POINTS_PER_NODE", raising=False)
+    monkeypatch.setenv("CBF_PLANNER_MODE", "http")
+    monkeypatch.setenv("CBF_TORCH_THREADS", "1")
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    st = Stack(StackSettings(), log=open(tmp_path / "stack.log", "w"))
+    try:
+        st.start()
+        policy = httpx.get(st.s.url("policy") + "/metadata").json()
+        with FocusClient(st.s.url("planner"), timeout=120) as c:
+            meta = c.metadata()
+            rec = run_episode(c, "CBF-CubeOutAndIn-v1", EVAL_SEED_BASE, sample_seed=EVAL_SEED_BASE)
+    finally:
+        st.stop()
+    assert policy["fresh"] is False and policy["checkpoint_id"] == meta["checkpoint_id"] == shipped["checkpoint_id"]
+    assert meta["mode"] == "http" and meta["conditioning"] == "skill text"
+    assert meta["skill_texts"] == shipped["meta"]["skill_texts"] and len(meta["skill_texts"]) == 13
+    assert rec["plan"] == rec["expected_plan"] == [["take_out_of_bin", ["red cube", "bin"]],
+                                                   ["put_into_bin", ["blue cube", "bin"]]]
+    subs = rec["sub_skills"]
+    assert set(subs) == {"take_out_of_bin", "put_into_bin"}
+    assert rec["score"] == pytest.approx(sum(subs.values()) / len(subs))   # the paper's score: the env's predicates
+    # the policy does the first sub-skill (10 of 10 seeds in results/, 20 of 20 in its single scene)
+    assert subs["take_out_of_bin"], rec
+    assert [r["skill"] for r in rec["planner"]][:1] == ["take_out_of_bin"] and rec["planner"][0]["success"]
