@@ -21,12 +21,14 @@ CKPT ?= checkpoints/cbf-cpu-13skills
 # DDIM steps the released checkpoint is served with (bench/denoiser_choice.py's choice)
 DENOISE_STEPS ?= 1
 STEPS ?= 9000
+# STOP_AT=N stops (and saves) at step N of the STEPS schedule; the same command without it resumes
 SEEDS ?= 50
 DEMO_SEEDS ?= 3
 DEMO_SCENE ?= CBF-CubeOutAndIn-v1
 # one process serves every stage (embedded planner), the sim client's episodes run beside it
 STACK_ENV = CBF_CHECKPOINT=$(CKPT) CBF_PLANNER_MODE=embedded CBF_TORCH_THREADS=1
-TRAIN_CMD = $(PY) -m cbfocus.training --store $(DATA)/skills.zarr --out $(RUN) --preset cpu --steps $(STEPS) --batch-size 64
+TRAIN_CMD = $(PY) -m cbfocus.training --store $(DATA)/skills.zarr --out $(RUN) --preset cpu --steps $(STEPS) --batch-size 64 \
+  $(if $(STOP_AT),--stop-at $(STOP_AT))
 
 ## install + main job: the shipped checkpoint behind the whole stack; composition episodes of one family
 ## driven over HTTP by the simulated robot client; sub-goal outcomes as they happen, an mp4 per episode,

@@ -28,6 +28,7 @@ class ActResult:
     sub_goal: str | None
     sub_goal_done: bool
     episode_done: bool
+    policy_text: str | None = None   # the text the policy was conditioned on (the atomic skill's training text)
     graph_key: str | None = None
     completion: str | None = None
     focus: list[dict] = field(default_factory=list)        # nodes: name, role, centroid (world, m), points

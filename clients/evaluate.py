@@ -11,7 +11,7 @@ bricks included), ``single``, ``composition``, or ``--scenes`` by id. Seeds star
 each with its own client and scene. Per episode a JSON file under ``<out>/episodes/``, with the
 served checkpoint's id, sampling and text conditioning (the planner's ``/metadata``); an
 interrupted run resumes, skipping the episodes already there of the same checkpoint, sampling,
-conditioning and step limit. Every chunk's diffusion noise is seeded from the episode's seed, so
+conditioning and step limit whose noise was seeded as now. Every chunk's diffusion noise is seeded from the episode's seed, so
 an episode replays exactly on the same machine. An episode the stack could not
 serve (it was down, refused the client, or a worker died) is not recorded, and the command
 exits 1 after the others. Then ``<out>/results.md`` (scores per
@@ -84,7 +84,7 @@ def _init_worker(url: str, token: str | None, threads: int, verbose: bool = Fals
     _CLIENT["verbose"] = verbose
 
 
-def _episode(job: tuple[str, int, str | None, str, int | None, str, str | None]) -> dict:
+def _episode(job: tuple[str, int, str | None, str, int | None, str | None, str | None, str | None]) -> dict:
     import httpx
 
     from clients.client import FocusClientError
@@ -136,8 +136,8 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
         for i, seed in enumerate(seeds):
             path = out / "episodes" / f"{env_id}.{seed}.json"
             old = json.loads(path.read_text()) if path.is_file() else None
-            if old and (old.get("checkpoint_id"), old.get("sampling"), old.get("conditioning"), old.get("max_steps")) \
-                    == (checkpoint_id, sampling, conditioning, max_steps):
+            if old and (old.get("checkpoint_id"), old.get("sampling"), old.get("conditioning"), old.get("max_steps"),
+                        old.get("sample_seed")) == (checkpoint_id, sampling, conditioning, max_steps, seed):
                 records.append(old)
             else:
                 jobs.append((env_id, seed, str(out / "videos") if i < videos else None, str(out), max_steps,

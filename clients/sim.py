@@ -54,6 +54,9 @@ def run_episode(client: FocusClient, env_id: str, seed: int, max_steps: int | No
     ``sample_seed * 1,000,000 + step``), so the episode replays exactly on the same machine."""
     from cbfocus.sim.episodes import Chunk, agreement, drive, expert_actions, make_env
 
+    if sample_seed is not None and "seed" in act_kwargs:
+        raise ValueError("give sample_seed or a fixed request seed, not both")
+
     env = make_env(env_id, env_kwargs, render=bool(video))
     recorded = expert_actions(env_id, seed, env_kwargs)[0] if expert else None
     ep: dict = {}
@@ -64,8 +67,8 @@ def run_episode(client: FocusClient, env_id: str, seed: int, max_steps: int | No
 
     def act(step, obs):
         try:
-            seed = {} if sample_seed is None else {"seed": sample_seed * SEED_STRIDE + step}
-            r = client.act(ep["episode_id"], step, observation(env, obs), **seed, **act_kwargs)
+            noise = {} if sample_seed is None else {"seed": sample_seed * SEED_STRIDE + step}
+            r = client.act(ep["episode_id"], step, observation(env, obs), **noise, **act_kwargs)
         except FocusClientError as exc:
             if exc.status != 422:   # the stack is down or refuses the client: not the episode's fault
                 raise

@@ -20,6 +20,7 @@ from cbfocus.graph.scene_graph import Edge, Node, SceneGraph
 from cbfocus.planner.completion import CompletionContext, CompletionResult
 from cbfocus.relations.base import RelationBackend
 from cbfocus.runner import Encoded, Observation, PolicyInfo, PredictOptions
+from cbfocus.runner.stages import texts_digest
 from services.common.protocol import MSGPACK_TYPES, ServiceError
 from services.common.settings import StackSettings
 from services.relations.serving import check_goals
@@ -145,7 +146,7 @@ class HttpStages:
             "sampler": options.sampler, "steps": options.steps, "seed": options.seed}, self.rid)
         self.meta.check("policy", pred.get("checkpoint_id"), self.down, self.rid)
         if options.sampler is None and options.steps is None:   # the policy's defaults: are they the cached ones?
-            self.meta.check_sampling(pred.get("sampler"), pred.get("steps"))
+            self.meta.check_sampling(pred.get("sampler"), pred.get("steps"), pred.get("texts_digest", ""))
         return pred["executable"]
 
     def complete(self, ctx: CompletionContext) -> CompletionResult:
@@ -170,12 +171,13 @@ class PolicyMeta:
                           m.get("obs_stride") or m["n_action_steps"], m["points_per_node"], m["sampler"], m["steps"],
                           m.get("skill_texts") or {})
 
-    def check_sampling(self, sampler: str | None, steps: int | None) -> None:
-        """A policy service restarted on the same weights with other default sampling (a
-        re-release with another step count keeps the weights' id): re-read its metadata."""
+    def check_sampling(self, sampler: str | None, steps: int | None, digest: str = "") -> None:
+        """A policy service restarted on the same weights with other default sampling or skill
+        texts (a re-release keeps the weights' id): re-read its metadata."""
         with self._lock:
             m = self._meta
-            if m is not None and (m["sampler"], m["steps"]) != (sampler, steps):
+            if m is not None and ((m["sampler"], m["steps"]) != (sampler, steps)
+                                  or texts_digest(m.get("skill_texts") or {}) != digest):
                 self._meta = None
 
     def check(self, service: str, checkpoint_id: str | None, down: Downstream, rid: str | None) -> None:

@@ -82,6 +82,7 @@ class ActResponse(_M):
     sub_goal: str | None
     sub_goal_done: bool              # a sub-goal ended at this step
     episode_done: bool
+    policy_text: str | None = None   # the text the policy was conditioned on: the atomic skill's training text
     graph_key: str | None = None
     completion: str | None = None    # why the last sub-goal ended
     history_steps: list[int] = []    # the steps of the frames the policy saw (oldest first)

@@ -141,6 +141,7 @@ class PlannerServing:
         focus = out.graph.summary() if out.graph is not None else {"nodes": [], "edges": []}
         return ActResponse(episode_id=st.episode_id, step=req.step, actions=out.actions, sub_goal_index=out.sub_goal_index,
                            sub_goal=out.sub_goal, sub_goal_done=out.sub_goal_done, episode_done=out.episode_done,
+                           policy_text=out.policy_text,
                            graph_key=key, completion=out.completion, history_steps=out.history_steps,
                            feature_cached=out.feature_cached, focus=[FocusNode(**n) for n in focus["nodes"]],
                            focus_edges=[FocusEdge(**e) for e in focus["edges"]], timing_ms=out.timings_ms)

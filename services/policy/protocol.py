@@ -26,6 +26,7 @@ class PredictResponse(_M):
     sampler: str
     steps: int
     checkpoint_id: str
+    texts_digest: str = ""           # of the skill texts the planner conditions on (Metadata.skill_texts)
     timing_ms: dict[str, float] = {}
 
 

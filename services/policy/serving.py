@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from cbfocus.policy.policy import PolicyInputError
+from cbfocus.runner.stages import texts_digest
 from services.common.model import load_policy
 from services.common.protocol import ServiceError, check_array
 from services.common.settings import StackSettings
@@ -39,4 +40,5 @@ class PolicyServing:
         except PolicyInputError as exc:
             raise ServiceError(422, str(exc), None) from None
         return PredictResponse(actions=chunk.actions, executable=chunk.executable, sampler=chunk.sampler,
-                               steps=chunk.steps, checkpoint_id=self.policy.checkpoint_id, timing_ms=chunk.timings_ms)
+                               steps=chunk.steps, checkpoint_id=self.policy.checkpoint_id,
+                               texts_digest=texts_digest(self.policy.skill_texts), timing_ms=chunk.timings_ms)

@@ -15,6 +15,23 @@ from services.launch import Stack
 from tests.stack import PORT_VARS, free_ports
 
 
+SWAPPED_SEED = EVAL_SEED_BASE + 4   # a ToolsUsage seed whose plan pulls the green cube back
+
+
+def first_chunk_of(client, env_id: str, seed: int):
+    from clients.sim import observation
+    from cbfocus.sim.episodes import make_env
+
+    env = make_env(env_id)
+    try:
+        obs, _ = env.reset(seed=seed)
+        o = observation(env, obs)
+        ep = client.new_episode(env.unwrapped.instruction, observation=o)
+        return client.act(ep["episode_id"], 0, o, seed=0)
+    finally:
+        env.close()
+
+
 def test_composition_episode_with_the_shipped_checkpoint(tmp_path, monkeypatch):
     shipped = json.loads((SHIPPED_CHECKPOINT / "config.json").read_text())
     for k, v in zip(PORT_VARS, map(str, free_ports(len(PORT_VARS)))):
@@ -31,8 +48,15 @@ def test_composition_episode_with_the_shipped_checkpoint(tmp_path, monkeypatch):
         with FocusClient(st.s.url("planner"), timeout=120) as c:
             meta = c.metadata()
             rec = run_episode(c, "CBF-CubeOutAndIn-v1", EVAL_SEED_BASE, sample_seed=EVAL_SEED_BASE)
+            swapped = first_chunk_of(c, "CBF-ToolsUsage-v1", SWAPPED_SEED)
     finally:
         st.stop()
+    # a sub-goal binding the green cube where the skill's demonstrations pulled the blue one: the
+    # policy over HTTP is conditioned on the skill's training text, the binding reaches it as the focus
+    assert swapped.sub_goal == "pull back the green cube with the red tool"
+    assert swapped.policy_text == shipped["meta"]["skill_texts"]["pull_cube_with_tool"] \
+        == "pull back the blue cube with the red tool"
+    assert {n["name"] for n in swapped.focus} == {"gripper", "green cube", "red tool"}
     assert policy["fresh"] is False and policy["checkpoint_id"] == meta["checkpoint_id"] == shipped["checkpoint_id"]
     assert meta["mode"] == "http" and meta["conditioning"] == "skill text"
     assert meta["skill_texts"] == shipped["meta"]["skill_texts"] and len(meta["skill_texts"]) == 13

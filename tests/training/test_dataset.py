@@ -31,6 +31,8 @@ def test_store_append_reopen_and_contents(tmp_path):
     assert r.skill_texts() == {"reach": "skill 3", "push": "skill 2"}
     s.add_episode([frame(t, n_nodes=2) for t in range(2)], EpisodeInfo("reach"))   # a second text for reach
     assert EpisodeStore(tmp_path / "d").skill_texts() == {"push": "skill 2"}   # no one training text: left out
+    assert EpisodeStore(tmp_path / "d").skill_texts([0, 1]) == {"reach": "skill 3", "push": "skill 2"}   # a subset
+    assert EpisodeStore(tmp_path / "d").skill_texts([]) == {}
     with pytest.raises(FileNotFoundError):
         EpisodeStore(tmp_path / "nothing")
 

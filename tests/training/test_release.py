@@ -32,7 +32,8 @@ def _results(tmp_path, sha, sampling, conditioning="sub-goal text"):
     res.mkdir(exist_ok=True)
     (res / "table.json").write_text(json.dumps({"scene_graph": {
         "single": {"cube_out_in": 0.9}, "composition": {"cube_out_in": 0.6}, "held_out": {}, "seeds": 10,
-        "checkpoint_sha256": sha, "sampling": sampling, "conditioning": conditioning}}))
+        "checkpoint_sha256": sha, "sampling": sampling,
+        **({"conditioning": conditioning} if conditioning else {})}}))
     return res
 
 
@@ -60,6 +61,9 @@ def test_release_float16_steps_and_card(tmp_path):
     card = (out / "MODEL_CARD.md").read_text()
     assert "| cube_out_in | 0.90 | 0.60 |" in card and "sampling ddim 1 step(s)" in card
     assert sha256_file(out / WEIGHTS_FILE) == sha    # releasing again writes the same weights
+    # a table written before evaluations named the text input was conditioned on the sub-goal's
+    release(run, out, results=_results(tmp_path, sha, "ddim 1 step(s)", None), denoise_steps=1)
+    assert "| cube_out_in | 0.90 | 0.60 |" in (out / "MODEL_CARD.md").read_text()
     # ... one with other sampling or of other weights does not
     release(run, out, results=_results(tmp_path, sha, "ddim 2 step(s)"), denoise_steps=1)
     assert "Not evaluated yet" in (out / "MODEL_CARD.md").read_text()

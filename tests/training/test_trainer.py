@@ -31,3 +31,21 @@ def test_resume_gives_the_same_weights(tmp_path, minilm):
     data = store.load()
     np.testing.assert_allclose(ck.normalizer.action.lo, data["action"].min(0))
     np.testing.assert_allclose(ck.normalizer.state.hi, data["state"].max(0))
+
+
+def test_stop_at_a_step_of_the_schedule(tmp_path, minilm):
+    """``stop_at`` saves the state and policy at that step of the full schedule; the same run
+    resumed from there ends with the weights of one that never stopped."""
+    cfg = task_config()
+    store = make_dataset(str(tmp_path / "data"), 4, True, cfg)
+    tc = TrainConfig(num_steps=6, batch_size=8, warmup_steps=2, checkpoint_every=100, log_every=1)
+    full = Trainer(store, cfg, tc, tmp_path / "full", minilm, progress=False)
+    full.train()
+    stopped = Trainer(store, cfg, tc, tmp_path / "stopped", minilm, progress=False)
+    stopped.train(stop_at=4)
+    assert stopped.step == 4 and load_checkpoint(tmp_path / "stopped" / "checkpoint").meta["step"] == 4
+    resumed = Trainer(store, cfg, tc, tmp_path / "stopped", minilm, progress=False)
+    resumed.train()
+    assert resumed.step == 6
+    for (k, a), (_, b) in zip(full.net.state_dict().items(), resumed.net.state_dict().items()):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-6, msg=k)

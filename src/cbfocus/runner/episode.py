@@ -91,6 +91,7 @@ class ActOutcome:
     history_steps: list[int] = field(default_factory=list)   # the steps of the frames the policy saw
     feature_cached: bool | None = None    # the graph's feature came from a cache (the same graph seen before)
     timings_ms: dict[str, float] = field(default_factory=dict)
+    policy_text: str | None = None        # the text the policy was conditioned on (the skill's, see PolicyInfo)
 
 
 class EpisodeRunner:
@@ -202,17 +203,17 @@ class EpisodeRunner:
             enc = self.stages.encode(graph)
         st.history.append({"step": step, "feature": np.asarray(enc.feature, np.float32), "state": state})
         window = history_window(st.history, step, info)
+        text = info.conditioning_text(sg)
         with self._timed("policy", timings):
             actions = self.stages.predict(np.stack([h["feature"] for h in window]),
-                                          np.stack([h["state"] for h in window]), info.conditioning_text(sg),
-                                          options or PredictOptions())
+                                          np.stack([h["state"] for h in window]), text, options or PredictOptions())
         oldest = step + min(info.history_offsets())
         keep = [h for h in st.history if h["step"] >= oldest]
         older = [h for h in st.history if h["step"] < oldest]
         st.history = older[-1:] + keep   # the frame at the window's edge may still be needed next time
         timings["total"] = round((time.perf_counter() - t0) * 1e3, 3)
         return ActOutcome(np.asarray(actions, np.float32), st.index, sg.text, sub_goal_done, False, completion, graph,
-                          enc.key, [int(h["step"]) for h in window], enc.cached, timings)
+                          enc.key, [int(h["step"]) for h in window], enc.cached, timings, text)
 
     @staticmethod
     def _finish(st: EpisodeState, step: int, success: bool, reason: str) -> str:

@@ -9,6 +9,8 @@ an implementation that calls the other services over HTTP.
 
 from __future__ import annotations
 
+import hashlib
+import json
 from dataclasses import dataclass, field
 from typing import Mapping, Protocol, runtime_checkable
 
@@ -36,6 +38,15 @@ class Observation:
         return self.frames[0].rgb if self.frames else None
 
 
+def texts_digest(skill_texts: Mapping[str, str]) -> str:
+    """A short digest of a policy's skill texts ("" for none): the planner compares it with the
+    policy's answers, so a policy re-released on the same weights with other texts is noticed."""
+    if not skill_texts:
+        return ""
+    doc = json.dumps(dict(sorted(skill_texts.items())), ensure_ascii=False, separators=(",", ":"))
+    return hashlib.sha256(doc.encode()).hexdigest()[:12]
+
+
 @dataclass(frozen=True)
 class PolicyInfo:
     """What the runner needs to know of the policy behind the stages."""
@@ -55,6 +66,10 @@ class PolicyInfo:
 
     def history_offsets(self) -> tuple[int, ...]:
         return history_offsets(self.n_obs_steps, self.obs_stride)   # the training sampler's
+
+    @property
+    def texts_digest(self) -> str:
+        return texts_digest(self.skill_texts)
 
     @property
     def conditioning(self) -> str:

@@ -32,6 +32,8 @@ def main(argv=None) -> int:
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default=TrainConfig().precision)
     ap.add_argument("--warmup-steps", type=int, default=TrainConfig().warmup_steps)
     ap.add_argument("--fresh", action="store_true", help="discard an existing training state in --out")
+    ap.add_argument("--stop-at", type=int, help="stop (and save) at this step of the --steps schedule; "
+                                               "a later run with the same --steps resumes from it")
     args = ap.parse_args(argv)
     store = EpisodeStore(args.store)
     cfg = preset(args.preset, state_dim=store.state_dim, action_dim=store.action_dim,
@@ -41,7 +43,10 @@ def main(argv=None) -> int:
     tc = TrainConfig(num_steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                      checkpoint_every=args.checkpoint_every, seed=args.seed, device=args.device,
                      precision=args.precision, warmup_steps=args.warmup_steps, log_every=args.log_every)
-    path = Trainer(store, cfg, tc, args.out, make_text_encoder(cfg.text), fresh=args.fresh).train(resume=True)
+    if args.stop_at is not None and args.stop_at < 1:
+        ap.error("--stop-at must be at least 1")
+    path = Trainer(store, cfg, tc, args.out, make_text_encoder(cfg.text), fresh=args.fresh).train(
+        resume=True, stop_at=args.stop_at)
     print(f"checkpoint: {path}")
     return 0
 

@@ -113,16 +113,19 @@ class EpisodeStore:
     def episodes(self) -> list[dict[str, Any]]:
         return list(self.root.attrs["episodes"])
 
-    def skill_texts(self) -> dict[str, str]:
-        """``{atomic skill: the text its demonstrations carry}``, for the skills whose episodes
-        all carry one text (what a policy trained here is conditioned on for that skill)."""
-        if not self.n_episodes:
+    def skill_texts(self, episodes: Sequence[int] | None = None) -> dict[str, str]:
+        """``{atomic skill: the text its demonstrations carry}`` over ``episodes`` (default: all),
+        for the skills whose episodes all carry one text (what a policy trained on them is
+        conditioned on for that skill)."""
+        chosen = range(self.n_episodes) if episodes is None else [int(e) for e in episodes]
+        if not len(chosen):
             return {}
-        starts = np.r_[0, self.episode_ends[:-1]]
+        starts = np.r_[0, self.episode_ends[:-1]][list(chosen)]
         ids = np.asarray(self.root["text_id"].oindex[starts])
+        eps, texts = self.episodes, self.texts
         seen: dict[str, set[str]] = {}
-        for ep, tid in zip(self.episodes, ids):
-            seen.setdefault(ep["skill"], set()).add(self.texts[int(tid)])
+        for e, tid in zip(chosen, ids):
+            seen.setdefault(eps[e]["skill"], set()).add(texts[int(tid)])
         return {k: next(iter(v)) for k, v in seen.items() if len(v) == 1}
 
     @property

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import torch
@@ -91,7 +92,7 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
 
 
 def release(run: str | Path, out: str | Path, dataset: str | Path | None = None, results: str | Path | None = None,
-            command: str | None = None, denoise_steps: int | None = None) -> Path:
+            command: str | None = None, denoise_steps: int | None = None, store: str | Path | None = None) -> Path:
     from cbfocus.policy.checkpoint import WEIGHTS_FILE, build_net, load_checkpoint, save_checkpoint, sha256_file
     from cbfocus.policy.policy import skill_texts_of
     from cbfocus.runner import PolicyInfo
@@ -105,10 +106,16 @@ def release(run: str | Path, out: str | Path, dataset: str | Path | None = None,
             raise ValueError(f"denoise_steps must be 1..{cfg.diffusion.num_train_timesteps}, got {denoise_steps}")
         cfg = cfg.model_copy(update={"diffusion": cfg.diffusion.model_copy(update={"num_inference_steps": denoise_steps})})
     meta = dict(ckpt.meta)
-    if "skill_texts" not in meta and meta.get("store") and Path(meta["store"]).is_dir():
-        from cbfocus.training.dataset import EpisodeStore   # a run trained before the trainer recorded them
+    if "skill_texts" not in meta:   # a run trained before the trainer recorded them: read its store
+        store = store or meta.get("store")
+        if store and Path(store).is_dir():
+            from cbfocus.training.dataset import EpisodeStore
 
-        meta["skill_texts"] = EpisodeStore(meta["store"]).skill_texts()
+            eps = meta.get("episodes")
+            meta["skill_texts"] = EpisodeStore(store).skill_texts(eps if isinstance(eps, list) else None)
+        else:
+            print(f"warning: the run records no skill texts and its store {store!r} is not here (--store): "
+                  "the checkpoint is conditioned on each sub-goal's own text", file=sys.stderr)
     save_checkpoint(out, net, cfg, ckpt.normalizer, meta, weights_dtype=torch.float16)
     shipped = load_checkpoint(out)
     for name in ("loss.png", "loss.csv"):
@@ -122,7 +129,7 @@ def release(run: str | Path, out: str | Path, dataset: str | Path | None = None,
         served = f"{cfg.diffusion.sampler} {cfg.diffusion.num_inference_steps} step(s)"
         conditioning = PolicyInfo.of(cfg, shipped.checkpoint_id, skill_texts_of(shipped.meta)).conditioning
         if sg.get("checkpoint_sha256") != sha256_file(out / WEIGHTS_FILE) or sg.get("sampling") != served \
-                or sg.get("conditioning") != conditioning:
+                or sg.get("conditioning", "sub-goal text") != conditioning:
             res = None   # an evaluation of other weights, sampling or text input: not this checkpoint's numbers
     (out / "MODEL_CARD.md").write_text(model_card(shipped, run, ds, res, command))
     return out
@@ -137,11 +144,13 @@ def main(argv=None) -> int:
     ap.add_argument("--results", help="an evaluation's folder (its table.json goes into the card)")
     ap.add_argument("--command", help="the training command, for the card (default: made from the run's settings)")
     ap.add_argument("--denoise-steps", type=int, help="DDIM steps to serve with (default: the run's)")
+    ap.add_argument("--store", help="the run's episode store, for the skill texts of a run that did not record them "
+                                    "(default: the store the run names)")
     args = ap.parse_args(argv)
     if args.denoise_steps is not None and args.denoise_steps < 1:
         ap.error("--denoise-steps must be at least 1")
     try:
-        print(release(args.run, args.out, args.dataset, args.results, args.command, args.denoise_steps))
+        print(release(args.run, args.out, args.dataset, args.results, args.command, args.denoise_steps, args.store))
     except ValueError as exc:
         ap.error(str(exc))
     return 0

@@ -200,7 +200,7 @@ class Trainer:
                                       num_training_steps=tcfg.num_steps)
         self.noise_sched = training_scheduler(cfg.diffusion)
         self.step = 0
-        self.meta = {"texts": self.texts, "skill_texts": store.skill_texts(), "store": str(store.path),
+        self.meta = {"texts": self.texts, "skill_texts": store.skill_texts(episodes), "store": str(store.path),
                      "episodes": store.n_episodes if episodes is None else [int(e) for e in episodes],
                      "train": json.loads(tcfg.model_dump_json()), "processes": self.dist.world,
                      "precision": str(self.amp).replace("torch.", "") if self.amp else "float32"}
@@ -269,8 +269,11 @@ class Trainer:
                 "roles": torch.from_numpy(b["roles"]).to(dev), "edges": torch.from_numpy(b["edges"]).to(dev),
                 "state": torch.from_numpy(b["state"]).to(dev), "action": torch.from_numpy(b["action"]).to(dev)}
 
-    def train(self, resume: bool = True) -> Path:
+    def train(self, resume: bool = True, stop_at: int | None = None) -> Path:
+        """Train to ``num_steps`` (resuming a saved state), or only to ``stop_at``: the state and
+        policy at that step of the ``num_steps`` schedule, as an uninterrupted run passes it."""
         tc = self.tcfg
+        end = tc.num_steps if stop_at is None else min(int(stop_at), tc.num_steps)
         if resume:
             self.load_state()
         main = self.dist.main
@@ -286,7 +289,7 @@ class Trainer:
         bar = tqdm(total=tc.num_steps, initial=self.step, desc="train", disable=not self.progress, dynamic_ncols=True)
         running = []
         try:
-            while self.step < tc.num_steps:
+            while self.step < end:
                 rng = np.random.default_rng([tc.seed, self.step])
                 gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
                 # the global batch's rows (the draw of SequenceSampler.sample), noise and timesteps, the
@@ -307,7 +310,7 @@ class Trainer:
                     self.ema.step(self.net.parameters())
                 self.step += 1
                 running.append(self.dist.mean(loss.detach()))
-                if main and (self.step % tc.log_every == 0 or self.step == tc.num_steps):
+                if main and (self.step % tc.log_every == 0 or self.step == end):
                     writer.writerow([self.step, float(np.mean(running)), self.lr_sched.get_last_lr()[0],
                                      round(time.time() - t0, 2)])
                     logf.flush()

@@ -63,13 +63,14 @@ class FakePolicyService:
     """The policy service's /metadata, restarted on the same weights with another step count."""
 
     def __init__(self):
-        self.steps, self.reads = 1, 0
+        self.steps, self.reads, self.skill_texts = 1, 0, None
 
     def call(self, service, method, path, body=None, request_id=None):
         assert (service, method, path) == ("policy", "GET", "/metadata")
         self.reads += 1
         return {"checkpoint_id": "abc", "state_dim": 9, "action_dim": 8, "n_obs_steps": 2, "n_action_steps": 8,
-                "obs_stride": 8, "points_per_node": 100, "sampler": "ddim", "steps": self.steps}
+                "obs_stride": 8, "points_per_node": 100, "sampler": "ddim", "steps": self.steps,
+                **({"skill_texts": self.skill_texts} if self.skill_texts is not None else {})}
 
 
 def test_policy_metadata_follows_a_new_default_step_count():
@@ -82,3 +83,22 @@ def test_policy_metadata_follows_a_new_default_step_count():
     down.steps = 2                                    # restarted: /predict now answers 2 steps
     meta.check_sampling("ddim", 2)
     assert (meta.get(down).denoise_steps, down.reads) == (2, 2)
+
+
+def test_policy_metadata_follows_new_skill_texts_on_the_same_weights():
+    """An older policy service names no skill texts: the sub-goal's own text. Re-released on the
+    same weights with texts, its /predict answers their digest and the planner re-reads them."""
+    from cbfocus.runner.stages import texts_digest
+    from services.planner.downstream import PolicyMeta
+
+    down, meta = FakePolicyService(), PolicyMeta()
+    assert meta.get(down).conditioning == "sub-goal text" and meta.get(down).skill_texts == {}
+    meta.check_sampling("ddim", 1, "")                # the same: the cache stays
+    assert down.reads == 1
+    down.skill_texts = {"put_into_bin": "put the blue cube into the bin"}
+    meta.check_sampling("ddim", 1, texts_digest(down.skill_texts))
+    info = meta.get(down)
+    assert down.reads == 2 and info.conditioning == "skill text" and info.skill_texts == down.skill_texts
+    assert info.texts_digest == texts_digest(down.skill_texts) != ""
+    meta.check_sampling("ddim", 1, info.texts_digest)
+    assert down.reads == 2
