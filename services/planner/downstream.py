@@ -160,12 +160,14 @@ class PolicyMeta:
 
     def __init__(self) -> None:
         self._meta: dict | None = None
+        self._digest = ""
         self._lock = threading.Lock()
 
     def get(self, down: Downstream, rid: str | None = None) -> PolicyInfo:
         with self._lock:
             if self._meta is None:
                 self._meta = down.call("policy", "GET", "/metadata", request_id=rid)
+                self._digest = texts_digest(self._meta.get("skill_texts") or {})   # checked on every chunk
             m = self._meta
         return PolicyInfo(m["checkpoint_id"], m["state_dim"], m["action_dim"], m["n_obs_steps"], m["n_action_steps"],
                           m.get("obs_stride") or m["n_action_steps"], m["points_per_node"], m["sampler"], m["steps"],
@@ -177,7 +179,7 @@ class PolicyMeta:
         with self._lock:
             m = self._meta
             if m is not None and ((m["sampler"], m["steps"]) != (sampler, steps)
-                                  or texts_digest(m.get("skill_texts") or {}) != digest):
+                                  or self._digest != digest):
                 self._meta = None
 
     def check(self, service: str, checkpoint_id: str | None, down: Downstream, rid: str | None) -> None:

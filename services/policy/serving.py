@@ -14,6 +14,7 @@ class PolicyServing:
     def __init__(self, settings: StackSettings, policy=None) -> None:
         self.settings = settings
         self.policy, self.fresh = policy or load_policy(settings)
+        self.texts_digest = texts_digest(self.policy.skill_texts)   # answered with every chunk: computed once
         self.policy.text_encoder  # noqa: B018 - load the text encoder now, not on the first request
 
     def metadata(self) -> Metadata:
@@ -41,4 +42,4 @@ class PolicyServing:
             raise ServiceError(422, str(exc), None) from None
         return PredictResponse(actions=chunk.actions, executable=chunk.executable, sampler=chunk.sampler,
                                steps=chunk.steps, checkpoint_id=self.policy.checkpoint_id,
-                               texts_digest=texts_digest(self.policy.skill_texts), timing_ms=chunk.timings_ms)
+                               texts_digest=self.texts_digest, timing_ms=chunk.timings_ms)
