@@ -61,11 +61,12 @@ def check_array(a: np.ndarray, field: str, *, dtypes: Iterable[str] | None = Non
     return a
 
 
-_KINDS = {"float": np.floating, "int": np.signedinteger, "uint": np.unsignedinteger, "bool": np.bool_}
+_KIND_CODES = {"float": "f", "int": "i", "uint": "u", "bool": "b"}   # numpy's dtype.kind of each
 
 
 def _dtype_ok(dt: np.dtype, kind: str) -> bool:
-    return bool(np.issubdtype(dt, _KINDS[kind])) if kind in _KINDS else np.dtype(dt) == np.dtype(kind)
+    code = _KIND_CODES.get(kind)
+    return np.dtype(dt).kind == code if code is not None else np.dtype(dt) == np.dtype(kind)
 
 
 def wants_msgpack(request: Request) -> bool:

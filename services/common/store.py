@@ -50,6 +50,15 @@ class RedisStore:
     async def set(self, key: str, value: bytes, ttl_s: int) -> bool:
         return bool(await self._guard(lambda: self.client.set(key, value, ex=ttl_s), False))
 
+    async def set_many(self, items: list[tuple[str, bytes, int]]) -> bool:
+        """``(key, value, ttl_s)`` writes in one round trip (not a transaction)."""
+        async def op():
+            async with self.client.pipeline(transaction=False) as pipe:
+                for key, value, ttl_s in items:
+                    pipe.set(key, value, ex=ttl_s)
+                return all(await pipe.execute())
+        return bool(await self._guard(op, False))
+
     async def ping(self) -> bool:
         return bool(await self._guard(self.client.ping, False, skip=False))
 

@@ -67,6 +67,14 @@ class SegmentResponse(_M):
     timing_ms: dict[str, float] = {}
 
 
+_K_ROW, _T_ROW, _I3 = np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 0.0, 1.0]), np.eye(3)
+
+
+def _off(a: np.ndarray, b: np.ndarray) -> float:
+    """max |a - b| (the inputs are finite, checked before)."""
+    return float(np.abs(a - b).max())
+
+
 def _row(a: np.ndarray) -> str:
     return "[" + ", ".join(f"{v:.6g}" for v in a) + "]"
 
@@ -77,7 +85,7 @@ def check_intrinsics(K: np.ndarray, field: str) -> np.ndarray:
     fx, fy = float(K[0, 0]), float(K[1, 1])
     if not (fx > 0 and fy > 0):
         raise ServiceError(422, f"focal lengths must be positive, got fx={fx:.6g}, fy={fy:.6g}", field)
-    if not np.allclose(K[2], (0.0, 0.0, 1.0), rtol=0, atol=K_TOL) or abs(float(K[1, 0])) > K_TOL:
+    if _off(K[2], _K_ROW) > K_TOL or abs(float(K[1, 0])) > K_TOL:
         raise ServiceError(422, "not an OpenCV camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]: "
                                 f"row 1 is {_row(K[1])}, row 2 is {_row(K[2])}", field)
     return K
@@ -88,10 +96,10 @@ def check_rigid(T: np.ndarray, field: str) -> np.ndarray:
     block with ``R^T R = I`` and ``det R = +1`` within :data:`RIGID_TOL`; anything else (a
     scale, a shear, a reflection, a projective row) is a 422 naming ``field``."""
     T = np.asarray(T, np.float64)
-    if not np.allclose(T[3], (0.0, 0.0, 0.0, 1.0), rtol=0, atol=RIGID_TOL):
+    if _off(T[3], _T_ROW) > RIGID_TOL:
         raise ServiceError(422, f"not a rigid transform: the last row is {_row(T[3])}, expected [0, 0, 0, 1]", field)
     R = T[:3, :3]
-    ortho = float(np.abs(R.T @ R - np.eye(3)).max())
+    ortho = _off(R.T @ R, _I3)
     det = float(np.linalg.det(R))
     if ortho > RIGID_TOL or abs(det - 1.0) > RIGID_TOL:
         raise ServiceError(422, "not a rigid transform: the rotation block must be orthonormal with determinant +1 "

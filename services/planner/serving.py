@@ -5,7 +5,6 @@ even then) or all in this process (``embedded``)."""
 
 from __future__ import annotations
 
-import asyncio
 
 import numpy as np
 
@@ -108,8 +107,8 @@ class PlannerServing:
             "edges": [[e.src, e.relation.value, e.dst] for e in scene.edges]}
         return EpisodeResponse(episode_id=st.episode_id, plan=st.plan, scene=described)
 
-    async def _state(self, eid: str) -> EpisodeState:
-        st = await self.episodes.get(eid)
+    async def _state(self, eid: str, take: bool = False) -> EpisodeState:
+        st = await (self.episodes.take(eid) if take else self.episodes.get(eid))
         if st is None:
             raise ServiceError(404, f"unknown episode {eid!r}", "episode_id")
         return st
@@ -122,7 +121,7 @@ class PlannerServing:
 
     # ---- act ----------------------------------------------------------------------------
     async def act(self, req: ActRequest, rid: str) -> ActResponse:
-        st = await self._state(req.episode_id)
+        st = await self._state(req.episode_id, take=True)
         obs = to_observation(req.observation)
         out = await self._run(self.runner(rid).act, st, req.step, obs,
                               PredictOptions(req.sampler, req.steps, req.seed))
@@ -130,11 +129,9 @@ class PlannerServing:
         if self.local is not None and out.graph is not None:   # embedded: store the graph as the graph service would
             key = graph_key(st.episode_id, req.step, out.sub_goal or "", out.graph.digest())
             graph_bytes = out.graph.to_msgpack()
-        with self.metrics.time_stage("state", out.timings_ms):   # the episode state (and graph) writes, together
-            writes = [self.episodes.put(st)]   # RedisStore never raises: a write that fails is dropped, degraded
-            if graph_bytes is not None:
-                writes.append(self.redis.set(f"cbf:graph:{key}", graph_bytes, self.settings.cache_ttl_s))
-            await asyncio.gather(*writes)
+        with self.metrics.time_stage("state", out.timings_ms):   # the episode state (and graph): one round trip
+            also = [] if graph_bytes is None else [(f"cbf:graph:{key}", graph_bytes, self.settings.cache_ttl_s)]
+            await self.episodes.put(st, also)   # RedisStore never raises: a write that fails is dropped, degraded
         for stage, ms in out.timings_ms.items():
             if stage not in ("total", "state"):
                 self.metrics.stage.labels(stage).observe(ms / 1e3)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import base64
 import json
+import math
 from typing import Any
 
 import msgpack
@@ -50,7 +51,7 @@ def check_array(dtype: Any, shape: Any, nbytes: int, max_elements: int) -> tuple
     if (not isinstance(shape, (list, tuple)) or len(shape) > MAX_NDIM
             or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)):
         raise WireError(f"ndarray shape {shape!r} must be a list of at most {MAX_NDIM} non-negative ints")
-    n = int(np.prod(shape, dtype=np.int64)) if shape else 1
+    n = math.prod(shape)   # exact Python ints: no overflow
     if n > max_elements:
         raise WireError(f"ndarray with {n} elements exceeds the limit of {max_elements}")
     dt = np.dtype(dtype)

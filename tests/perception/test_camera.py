@@ -68,3 +68,21 @@ def test_bad_inputs():
         Camera(np.full((3, 3), np.nan), np.eye(4))
     with pytest.raises(ValueError):
         fuse_points([np.zeros((2, 2))], [cam, cam])
+
+
+def test_masked_lift_is_the_masked_subset_of_the_whole_lift(rng):
+    """Lifting only a mask's pixels gives the same points, in the same order, as lifting the
+    whole image and keeping the mask's valid pixels (float metres and integer millimetres)."""
+    cam = look_at_camera([0.5, 0.3, 0.6], size=48)
+    depth = rng.uniform(0.2, 1.5, (48, 48)).astype(np.float32)
+    depth[rng.random((48, 48)) < 0.2] = 0.0
+    depth[rng.random((48, 48)) < 0.05] = np.nan
+    mask = rng.random((48, 48)) < 0.3
+    for d in (depth, np.nan_to_num(depth * 1000).astype(np.uint16)):
+        whole = depth_to_points(d, cam)
+        keep = np.isfinite(depth) & (depth > 0)
+        if d.dtype == np.uint16:
+            keep = d > 0
+        order = np.flatnonzero(keep)
+        sel = np.isin(order, np.flatnonzero(mask & keep))
+        np.testing.assert_array_equal(depth_to_points(d, cam, mask), whole[sel])

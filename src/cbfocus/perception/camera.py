@@ -29,17 +29,25 @@ class Camera:
             raise ValueError(f"camera {self.name!r}: focal lengths must be positive")
 
 
-def depth_in_metres(depth: np.ndarray) -> np.ndarray:
+def _depth_2d(depth: np.ndarray) -> np.ndarray:
     depth = np.asarray(depth)
     if depth.ndim == 3 and depth.shape[-1] == 1:
         depth = depth[..., 0]
     if depth.ndim != 2:
         raise ValueError(f"depth must be (H, W) or (H, W, 1), got {depth.shape}")
-    if np.issubdtype(depth.dtype, np.integer):
-        return depth.astype(np.float32) / 1000.0
-    if np.issubdtype(depth.dtype, np.floating):
-        return depth.astype(np.float32, copy=False)
-    raise ValueError(f"depth dtype {depth.dtype} is neither float metres nor integer millimetres")
+    if not (np.issubdtype(depth.dtype, np.integer) or np.issubdtype(depth.dtype, np.floating)):
+        raise ValueError(f"depth dtype {depth.dtype} is neither float metres nor integer millimetres")
+    return depth
+
+
+def _metres(values: np.ndarray) -> np.ndarray:
+    if np.issubdtype(values.dtype, np.integer):
+        return values.astype(np.float32) / 1000.0
+    return values.astype(np.float32, copy=False)
+
+
+def depth_in_metres(depth: np.ndarray) -> np.ndarray:
+    return _metres(_depth_2d(depth))
 
 
 def valid_depth(depth_m: np.ndarray, far: float) -> np.ndarray:
@@ -48,16 +56,22 @@ def valid_depth(depth_m: np.ndarray, far: float) -> np.ndarray:
 
 
 def depth_to_points(depth: np.ndarray, camera: Camera, mask: np.ndarray | None = None) -> np.ndarray:
-    """World-frame points (N, 3) float32 of the valid pixels (inside ``mask`` if given)."""
-    d = depth_in_metres(depth)
-    keep = valid_depth(d, camera.far)
-    if mask is not None:
+    """World-frame points (N, 3) float32 of the valid pixels (inside ``mask`` if given), in
+    row-major pixel order. With a mask, only its pixels are converted and checked."""
+    d = _depth_2d(depth)
+    if mask is None:
+        m = _metres(d)
+        v, u = np.nonzero(valid_depth(m, camera.far))
+        z = m[v, u]
+    else:
         mask = np.asarray(mask, dtype=bool)
         if mask.shape != d.shape:
             raise ValueError(f"mask shape {mask.shape} differs from depth shape {d.shape}")
-        keep &= mask
-    v, u = np.nonzero(keep)
-    z = d[v, u].astype(np.float64)
+        v, u = np.nonzero(mask)
+        z = _metres(d[v, u])
+        ok = valid_depth(z, camera.far)
+        v, u, z = v[ok], u[ok], z[ok]
+    z = z.astype(np.float64)
     K = camera.intrinsics
     x = (u - K[0, 2]) * z / K[0, 0]
     y = (v - K[1, 2]) * z / K[1, 1]
