@@ -2,6 +2,7 @@
 DDIM steps, and a model card that carries an evaluation only of these weights and sampling."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -100,3 +101,28 @@ def test_release_cli_refuses_zero_steps(tmp_path, capsys):
     assert exc.value.code == 2
     assert "--denoise-steps must be at least 1" in capsys.readouterr().err
     assert not (tmp_path / "ship").exists()
+
+
+def test_card_only_rewrites_the_evaluation_of_the_shipped_weights(tmp_path, capsys):
+    """A new evaluation of shipped weights (more seeds) replaces the card's evaluation section
+    without the training run; one of other weights is refused, naming why, and the card is kept."""
+    run, _ = _run(tmp_path)
+    out = release(run, tmp_path / "ship", denoise_steps=1)
+    sha = sha256_file(out / WEIGHTS_FILE)
+    release(run, out, results=_results(tmp_path, sha, "ddim 1 step(s)"), denoise_steps=1)
+    before = (out / "MODEL_CARD.md").read_text()
+    (tmp_path / "more").mkdir()
+    res = _results(tmp_path / "more", sha, "ddim 1 step(s)")
+    table = json.loads((Path(res) / "table.json").read_text())
+    table["scene_graph"]["seeds"], table["scene_graph"]["composition"]["cube_out_in"] = 50, 0.81
+    (Path(res) / "table.json").write_text(json.dumps(table))
+    assert main(["--card-only", "--out", str(out), "--results", str(res)]) == 0
+    card = (out / "MODEL_CARD.md").read_text()
+    assert "| cube_out_in | 0.90 | 0.81 |" in card and "50 seeds per scene" in card
+    assert card.count("## Evaluation") == 1 and card.split("## Evaluation")[0] == before.split("## Evaluation")[0]
+    (tmp_path / "other").mkdir()
+    other = _results(tmp_path / "other", "0" * 64, "ddim 1 step(s)")
+    with pytest.raises(SystemExit) as exc:
+        main(["--card-only", "--out", str(out), "--results", str(other)])
+    assert exc.value.code == 2 and "other weights" in capsys.readouterr().err
+    assert (out / "MODEL_CARD.md").read_text() == card

@@ -2,13 +2,15 @@
 
     python -m cbfocus.training.release runs/cbf-cpu --out checkpoints/cbf-cpu-13skills \\
         [--dataset data/dataset.json] [--results results/] [--command "..."] [--denoise-steps N]
+    python -m cbfocus.training.release --card-only --out checkpoints/cbf-cpu-13skills --results results/
 
 Writes ``<out>/`` (the EMA weights in float16, which halves the file; loading casts them back to
 float32), ``<out>/loss.png``, ``<out>/loss.csv`` and ``<out>/MODEL_CARD.md``: the training command,
 the data set (skills, demonstrations, seeds, frame stride), the steps, the loss curve, and the
 evaluation numbers of ``results/table.json`` when given (only an evaluation of these weights with
 this sampling). ``--denoise-steps`` sets the DDIM steps the checkpoint is served with (a serving
-setting, not a trained one: ``bench/denoiser_choice.py`` chooses it).
+setting, not a trained one: ``bench/denoiser_choice.py`` chooses it). ``--card-only`` rewrites
+only the evaluation section of a shipped card from a new evaluation of those weights.
 """
 
 from __future__ import annotations
@@ -73,29 +75,74 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
             lines.append(f"| {skill} | {len(seeds)} | {_ranges(seeds)} |")
         lines.append("")
     lines += ["## Loss", "", "![loss](loss.png)", ""]
-    if results:
-        sg = results["scene_graph"]
-        lines += ["## Evaluation (closed loop over HTTP, `python -m clients.evaluate`)", "",
-                  f"{sg['seeds']} seeds per scene, disjoint from the demonstrations' seeds; sampling "
-                  f"{sg.get('sampling') or 'not recorded'}; conditioned on the {sg.get('conditioning') or 'sub-goal text'}.",
-                  "",
-                  "| family | single | composition |", "|---|---|---|"]
-        for fam in sorted(set(sg.get("single", {})) | set(sg.get("composition", {}))):
-            s, c = sg["single"].get(fam), sg["composition"].get(fam)
-            lines.append(f"| {fam} | {'—' if s is None else f'{s:.2f}'} | {'—' if c is None else f'{c:.2f}'} |")
-        for env_id, v in sg.get("held_out", {}).items():
-            lines.append(f"| held out: {env_id} | | {v:.2f} |")
-        lines.append("")
-    else:
-        lines += ["## Evaluation", "", "Not evaluated yet.", ""]
+    lines += evaluation_section(results)
     return "\n".join(lines)
+
+
+EVALUATION_HEAD = "## Evaluation"
+
+
+def evaluation_section(results: dict | None) -> list[str]:
+    """The card's last section: the evaluation table of ``results`` (a ``table.json``), or "not evaluated"."""
+    if not results:
+        return [EVALUATION_HEAD, "", "Not evaluated yet.", ""]
+    sg = results["scene_graph"]
+    lines = [f"{EVALUATION_HEAD} (closed loop over HTTP, `python -m clients.evaluate`)", "",
+             f"{sg['seeds']} seeds per scene, disjoint from the demonstrations' seeds; sampling "
+             f"{sg.get('sampling') or 'not recorded'}; conditioned on the {sg.get('conditioning') or 'sub-goal text'}.",
+             "",
+             "| family | single | composition |", "|---|---|---|"]
+    for fam in sorted(set(sg.get("single", {})) | set(sg.get("composition", {}))):
+        s, c = sg["single"].get(fam), sg["composition"].get(fam)
+        lines.append(f"| {fam} | {'—' if s is None else f'{s:.2f}'} | {'—' if c is None else f'{c:.2f}'} |")
+    for env_id, v in sg.get("held_out", {}).items():
+        lines.append(f"| held out: {env_id} | | {v:.2f} |")
+    lines.append("")
+    return lines
+
+
+def _results_of(out: Path, results: str | Path | None) -> tuple[dict | None, str]:
+    """``results/table.json`` when it evaluated the checkpoint in ``out`` (its weights, sampling and
+    text input), else None; and why not."""
+    from cbfocus.policy.checkpoint import WEIGHTS_FILE, load_checkpoint, sha256_file
+    from cbfocus.policy.policy import skill_texts_of
+    from cbfocus.runner import PolicyInfo
+
+    if not results or not (Path(results) / "table.json").is_file():
+        return None, f"no table.json in {results!r}"
+    res = json.loads((Path(results) / "table.json").read_text())
+    sg = res.get("scene_graph", {})
+    shipped = load_checkpoint(out)
+    cfg = shipped.config
+    served = f"{cfg.diffusion.sampler} {cfg.diffusion.num_inference_steps} step(s)"
+    conditioning = PolicyInfo.of(cfg, shipped.checkpoint_id, skill_texts_of(shipped.meta)).conditioning
+    if sg.get("checkpoint_sha256") != sha256_file(out / WEIGHTS_FILE):
+        return None, "it evaluated other weights (checkpoint_sha256)"
+    if sg.get("sampling") != served:
+        return None, f"it sampled {sg.get('sampling')!r}, the checkpoint is served with {served!r}"
+    if sg.get("conditioning", "sub-goal text") != conditioning:
+        return None, f"it conditioned on the {sg.get('conditioning', 'sub-goal text')}, the checkpoint on the {conditioning}"
+    return res, ""
+
+
+def refresh_card(out: str | Path, results: str | Path) -> Path:
+    """Rewrite the evaluation section of a shipped checkpoint's card from a new evaluation of it
+    (more seeds, say), keeping the rest; the training run is not needed."""
+    out = Path(out)
+    card = out / "MODEL_CARD.md"
+    res, why = _results_of(out, results)
+    if res is None:
+        raise ValueError(f"{results}/table.json is not an evaluation of {out}: {why}")
+    text = card.read_text()
+    head = text.find("\n" + EVALUATION_HEAD)
+    kept = text if head < 0 else text[:head + 1]
+    card.write_text(kept.rstrip("\n") + "\n\n" + "\n".join(evaluation_section(res)))
+    return card
 
 
 def release(run: str | Path, out: str | Path, dataset: str | Path | None = None, results: str | Path | None = None,
             command: str | None = None, denoise_steps: int | None = None, store: str | Path | None = None) -> Path:
-    from cbfocus.policy.checkpoint import WEIGHTS_FILE, build_net, load_checkpoint, save_checkpoint, sha256_file
-    from cbfocus.policy.policy import skill_texts_of
-    from cbfocus.runner import PolicyInfo
+    from cbfocus.policy.checkpoint import build_net, load_checkpoint, save_checkpoint
 
     run, out = Path(run), Path(out)
     ckpt = load_checkpoint(run / "checkpoint")
@@ -122,15 +169,7 @@ def release(run: str | Path, out: str | Path, dataset: str | Path | None = None,
         if (run / name).is_file():
             shutil.copy(run / name, out / name)
     ds = json.loads(Path(dataset).read_text()) if dataset and Path(dataset).is_file() else None
-    res = None
-    if results and (Path(results) / "table.json").is_file():
-        res = json.loads((Path(results) / "table.json").read_text())
-        sg = res.get("scene_graph", {})
-        served = f"{cfg.diffusion.sampler} {cfg.diffusion.num_inference_steps} step(s)"
-        conditioning = PolicyInfo.of(cfg, shipped.checkpoint_id, skill_texts_of(shipped.meta)).conditioning
-        if sg.get("checkpoint_sha256") != sha256_file(out / WEIGHTS_FILE) or sg.get("sampling") != served \
-                or sg.get("conditioning", "sub-goal text") != conditioning:
-            res = None   # an evaluation of other weights, sampling or text input: not this checkpoint's numbers
+    res, _ = _results_of(out, results)   # an evaluation of other weights, sampling or text input is left out
     (out / "MODEL_CARD.md").write_text(model_card(shipped, run, ds, res, command))
     return out
 
@@ -138,7 +177,7 @@ def release(run: str | Path, out: str | Path, dataset: str | Path | None = None,
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m cbfocus.training.release", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("run", help="a training run's folder (holds checkpoint/)")
+    ap.add_argument("run", nargs="?", help="a training run's folder (holds checkpoint/)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--dataset", default="data/dataset.json")
     ap.add_argument("--results", help="an evaluation's folder (its table.json goes into the card)")
@@ -146,7 +185,19 @@ def main(argv=None) -> int:
     ap.add_argument("--denoise-steps", type=int, help="DDIM steps to serve with (default: the run's)")
     ap.add_argument("--store", help="the run's episode store, for the skill texts of a run that did not record them "
                                     "(default: the store the run names)")
+    ap.add_argument("--card-only", action="store_true",
+                    help="only rewrite the evaluation section of --out's card from --results (no run needed)")
     args = ap.parse_args(argv)
+    if args.card_only:
+        if not args.results:
+            ap.error("--card-only needs --results")
+        try:
+            print(refresh_card(args.out, args.results))
+        except ValueError as exc:
+            ap.error(str(exc))
+        return 0
+    if args.run is None:
+        ap.error("the run's folder is needed (or --card-only)")
     if args.denoise_steps is not None and args.denoise_steps < 1:
         ap.error("--denoise-steps must be at least 1")
     try:
