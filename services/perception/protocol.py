@@ -85,7 +85,7 @@ def check_intrinsics(K: np.ndarray, field: str) -> np.ndarray:
     fx, fy = float(K[0, 0]), float(K[1, 1])
     if not (fx > 0 and fy > 0):
         raise ServiceError(422, f"focal lengths must be positive, got fx={fx:.6g}, fy={fy:.6g}", field)
-    if _off(K[2], _K_ROW) > K_TOL or abs(float(K[1, 0])) > K_TOL:
+    if not (_off(K[2], _K_ROW) <= K_TOL and abs(float(K[1, 0])) <= K_TOL):   # NaN fails too
         raise ServiceError(422, "not an OpenCV camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]: "
                                 f"row 1 is {_row(K[1])}, row 2 is {_row(K[2])}", field)
     return K
@@ -96,12 +96,12 @@ def check_rigid(T: np.ndarray, field: str) -> np.ndarray:
     block with ``R^T R = I`` and ``det R = +1`` within :data:`RIGID_TOL`; anything else (a
     scale, a shear, a reflection, a projective row) is a 422 naming ``field``."""
     T = np.asarray(T, np.float64)
-    if _off(T[3], _T_ROW) > RIGID_TOL:
+    if not _off(T[3], _T_ROW) <= RIGID_TOL:   # NaN fails too
         raise ServiceError(422, f"not a rigid transform: the last row is {_row(T[3])}, expected [0, 0, 0, 1]", field)
     R = T[:3, :3]
     ortho = _off(R.T @ R, _I3)
     det = float(np.linalg.det(R))
-    if ortho > RIGID_TOL or abs(det - 1.0) > RIGID_TOL:
+    if not (ortho <= RIGID_TOL and abs(det - 1.0) <= RIGID_TOL):
         raise ServiceError(422, "not a rigid transform: the rotation block must be orthonormal with determinant +1 "
                                 f"(max |R^T R - I| = {ortho:.3g}, det R = {det:.6g}); no scale, shear or reflection",
                            field)
