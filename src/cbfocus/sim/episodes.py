@@ -28,7 +28,15 @@ def observation(env, obs: dict) -> Observation:
     return Observation(camera_frames(env, obs), robot_state(env), gripper, tcp)
 
 
+# SAPIEN frees its render engine, and with it the lookup tables it builds for the first picture
+# (15-30 s of lavapipe work on this machine), once the last env holding it is collected. An
+# episode per env would pay that every time: the last env made is kept (closed or not), so the
+# next one in this process starts in about half a second.
+_LAST_ENV: list = []
+
+
 def make_env(env_id: str, env_kwargs: dict | None = None, render: bool = False):
+    """A benchmark scene with the cameras on (``obs_mode`` rgb+depth+segmentation unless given)."""
     import gymnasium as gym
 
     import cbfocus.sim.tasks  # noqa: F401  (registers the scenes)
@@ -37,7 +45,9 @@ def make_env(env_id: str, env_kwargs: dict | None = None, render: bool = False):
     kw.setdefault("obs_mode", "rgb+depth+segmentation")
     if render:
         kw["render_mode"] = "rgb_array"
-    return gym.make(env_id, **kw)
+    env = gym.make(env_id, **kw)
+    _LAST_ENV[:] = [env]   # the previous one goes only now, after the new one holds the engine
+    return env
 
 
 def step_physics(env, action) -> tuple[dict, bool]:
