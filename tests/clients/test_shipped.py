@@ -67,4 +67,7 @@ def test_composition_episode_with_the_shipped_checkpoint(tmp_path, monkeypatch):
     assert rec["score"] == pytest.approx(sum(subs.values()) / len(subs))   # the paper's score: the env's predicates
     # the policy does the first sub-skill (10 of 10 seeds in results/, 20 of 20 in its single scene)
     assert subs["take_out_of_bin"], rec
+    held = rec["first_held"]   # when each sub-skill's predicate first held, beside its value at the end
+    assert set(held) == set(subs) and 0 < held["take_out_of_bin"] <= rec["steps"]
+    assert all(h is not None for s, h in held.items() if subs[s])
     assert [r["skill"] for r in rec["planner"]][:1] == ["take_out_of_bin"] and rec["planner"][0]["success"]

@@ -134,7 +134,7 @@ def drive(env, seed: int, start: Callable[[dict], dict], act: Callable[[int, dic
     plan = start(obs)
     say = on_event or (lambda _text: None)
     goals = [g["skill"] for g in plan["sub_goals"]]
-    env_done: set[str] = set()
+    env_done: dict[str, int] = {}   # skill -> the step its predicate first held
     view = None
     limit = max_steps or env.spec.max_episode_steps or 1000
     frames: list[np.ndarray] = []
@@ -161,7 +161,7 @@ def drive(env, seed: int, start: Callable[[dict], dict], act: Callable[[int, dic
                 frames.append(_video_frame(env, chunk.sub_goal, view))
             for skill in goals:
                 if skill not in env_done and skill in info and bool(info[skill][0]):
-                    env_done.add(skill)
+                    env_done[skill] = steps
                     say(f"step {steps:4d}: env predicate holds: {skill}")
             if final is None and bool(info["success"][0]):
                 final, grace = u.evaluate(), grace_steps
@@ -190,7 +190,10 @@ def drive(env, seed: int, start: Callable[[dict], dict], act: Callable[[int, dic
         "success": bool(ev["success"][0]), "sub_skills": {s: bool(ev[s][0]) for s in u.episode_skills()},
         "expected_plan": [[s, [u.episode_bindings()[s][slot] for slot, _ in SKILLS[s].roles]] for s in u.episode_skills()],
         "plan": [[g["skill"], [o["name"] for o in g["objects"]]] for g in plan["sub_goals"]],
-        "steps": steps, "requests": requests, "ended": ended}
+        "steps": steps, "requests": requests, "ended": ended,
+        # when each sub-skill's predicate first held (None: never), beside its value at the end:
+        # a later sub-goal can undo an earlier one (the score counts it only if it still holds)
+        "first_held": {s: env_done.get(s) for s in u.episode_skills()}}
     if video and frames:
         import imageio.v2 as imageio
 
