@@ -5,7 +5,6 @@ even then) or all in this process (``embedded``)."""
 
 from __future__ import annotations
 
-
 import numpy as np
 
 from cbfocus.graph.builder import FocusError

@@ -36,11 +36,9 @@ class EpisodeStore:
 
     async def _read(self, eid: str, take: bool) -> EpisodeState | None:
         raw, mine = await self.redis.get(self._key(eid)), self.memory.get(eid)
+        kept = self.decoded.pop(eid, None) if take else self.decoded.get(eid)   # set and dropped with ``mine``
         if raw is None or raw == mine:   # the usual case: Redis holds what this process wrote (or is down)
-            kept = self.decoded.pop(eid, None) if take else self.decoded.get(eid)
-            if kept is not None and mine is not None:
-                return kept
-            return self._load(raw if mine is None else mine)
+            return kept if kept is not None else self._load(raw if mine is None else mine)
         a, b = self._load(raw), self._load(mine)
         return b if b is not None and b.version > a.version else a
 

@@ -101,10 +101,10 @@ def evaluation_section(results: dict | None) -> list[str]:
     return lines
 
 
-def _results_of(out: Path, results: str | Path | None) -> tuple[dict | None, str]:
-    """``results/table.json`` when it evaluated the checkpoint in ``out`` (its weights, sampling and
-    text input), else None; and why not."""
-    from cbfocus.policy.checkpoint import WEIGHTS_FILE, load_checkpoint, sha256_file
+def _results_of(shipped, out: Path, results: str | Path | None) -> tuple[dict | None, str]:
+    """``results/table.json`` when it evaluated ``shipped``, the checkpoint loaded from ``out``
+    (its weights, sampling and text input), else None; and why not."""
+    from cbfocus.policy.checkpoint import WEIGHTS_FILE, sha256_file
     from cbfocus.policy.policy import skill_texts_of
     from cbfocus.runner import PolicyInfo
 
@@ -112,7 +112,6 @@ def _results_of(out: Path, results: str | Path | None) -> tuple[dict | None, str
         return None, f"no table.json in {results!r}"
     res = json.loads((Path(results) / "table.json").read_text())
     sg = res.get("scene_graph", {})
-    shipped = load_checkpoint(out)
     cfg = shipped.config
     served = f"{cfg.diffusion.sampler} {cfg.diffusion.num_inference_steps} step(s)"
     conditioning = PolicyInfo.of(cfg, shipped.checkpoint_id, skill_texts_of(shipped.meta)).conditioning
@@ -128,9 +127,11 @@ def _results_of(out: Path, results: str | Path | None) -> tuple[dict | None, str
 def refresh_card(out: str | Path, results: str | Path) -> Path:
     """Rewrite the evaluation section of a shipped checkpoint's card from a new evaluation of it
     (more seeds, say), keeping the rest; the training run is not needed."""
+    from cbfocus.policy.checkpoint import load_checkpoint
+
     out = Path(out)
     card = out / "MODEL_CARD.md"
-    res, why = _results_of(out, results)
+    res, why = _results_of(load_checkpoint(out), out, results)
     if res is None:
         raise ValueError(f"{results}/table.json is not an evaluation of {out}: {why}")
     text = card.read_text()
@@ -169,7 +170,7 @@ def release(run: str | Path, out: str | Path, dataset: str | Path | None = None,
         if (run / name).is_file():
             shutil.copy(run / name, out / name)
     ds = json.loads(Path(dataset).read_text()) if dataset and Path(dataset).is_file() else None
-    res, _ = _results_of(out, results)   # an evaluation of other weights, sampling or text input is left out
+    res, _ = _results_of(shipped, out, results)   # an evaluation of other weights, sampling or text input is left out
     (out / "MODEL_CARD.md").write_text(model_card(shipped, run, ds, res, command))
     return out
 

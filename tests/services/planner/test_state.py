@@ -3,25 +3,27 @@ by the next one without a decode; a request that failed after taking it, another
 newer write and Redis going down each mean the stored bytes decide, never a stale object."""
 
 import asyncio
-import subprocess
 
 import pytest
 
 from cbfocus.planner.decompose import RuleBasedDecomposer
 from cbfocus.runner import new_episode
+from services.common.settings import StackSettings
 from services.common.store import RedisStore
-from services.launch import redis_server_binary
+from services.launch import Stack
 from services.planner.state import EpisodeStore
 from tests.stack import free_ports
 
 
 @pytest.fixture
-def redis_url():
-    port = free_ports(1)[0]
-    proc = subprocess.Popen([redis_server_binary(), "--port", str(port), "--bind", "127.0.0.1", "--save", "",
-                             "--appendonly", "no"], stdout=subprocess.DEVNULL)
-    url = f"redis://127.0.0.1:{port}/0"
+def redis_url(tmp_path):
+    """A redis-server as the launcher starts it; yields its URL and the Stack that can stop it."""
+    log = open(tmp_path / "stack.log", "w")
+    st = Stack(StackSettings(redis_port=free_ports(1)[0]), log=log)
+    url = st.s.redis()
     try:
+        st.start_redis()
+
         async def up():
             store = RedisStore(url)
             for _ in range(100):
@@ -30,10 +32,10 @@ def redis_url():
                 await asyncio.sleep(0.05)
             await store.close()
         asyncio.run(up())
-        yield url, proc
+        yield url, st
     finally:
-        proc.terminate()
-        proc.wait(10)
+        st.stop()
+        log.close()
 
 
 def episode(eid="e1"):
@@ -77,14 +79,13 @@ def test_another_replicas_newer_write_wins(redis_url):
 
 
 def test_redis_down_keeps_the_process_copy(redis_url):
-    url, proc = redis_url
+    url, stack = redis_url
 
     async def go():
         a = EpisodeStore(RedisStore(url), 60)
         st = episode()
         await a.put(st)
-        proc.terminate()
-        proc.wait(10)
+        stack.stop("redis")
         st2 = await a.take("e1")
         assert st2 is st
         st2.last_step = 3
