@@ -33,6 +33,21 @@ def test_inside_on_above_next_to():
     assert ("red cube", "next_to", "bin") not in r  # inside wins over next_to
 
 
+
+def test_on_a_cube_seen_as_a_sliver_under_another():
+    """A cube under another, its top hidden, shows the camera only a strip of its side: the upper
+    cube's centroid lies just outside that strip, the strip's centroid under the upper cube (the
+    StackingGame layout of seed 10044). Side by side on the table, no such edge."""
+    g = GeometricRelations()
+    sliver = box("red cube", [-0.101, 0.097, 0.0], [-0.090, 0.137, 0.038])
+    upper = box("green cube", [-0.100, 0.096, 0.041], [-0.060, 0.136, 0.081])
+    assert not upper.points[:, 0].mean() <= -0.090 + 0.005   # outside the strip's footprint + margin
+    r = rels(g.infer(RelationQuery([sliver, upper])))
+    assert ("green cube", "on", "red cube") in r and ("red cube", "on", "green cube") not in r
+    beside = box("blue cube", [-0.100, 0.096, 0.0], [-0.060, 0.136, 0.04])
+    r = rels(g.infer(RelationQuery([sliver, beside])))
+    assert not {rel for _, rel, _ in r} & {"on", "above", "inside"}
+
 def test_grasping_needs_closing_fingers_on_the_object():
     g = GeometricRelations()
     cube = box("cube", [-0.02, -0.02, 0.0], [0.02, 0.02, 0.04])

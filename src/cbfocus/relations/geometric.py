@@ -9,11 +9,12 @@ z up. Thresholds (metres) are fields of :class:`GeometricThresholds`:
 * ``inside(a, b)``: a's centroid is inside b's footprint shrunk by ``inside_margin``, a's
   bottom is no lower than ``contact_tol`` below b's bottom, a's centroid is below b's top,
   and b's footprint is larger than a's.
-* ``on(a, b)``: a's centroid is over b's footprint grown by ``on_margin`` and a's bottom
+* ``on(a, b)``: a's centroid is over b's footprint grown by ``on_margin`` (or b's over a's:
+  a lower object mostly hidden by the one on it shows only a sliver) and a's bottom
   is within ``contact_tol`` plus ``contact_rel_tol`` of a's visible height of b's top (not
   inside). The relative part is for round objects seen from above: a camera does not see the
   lower part of a resting sphere, so its lowest visible point lies above the surface.
-* ``above(a, b)``: a's centroid is over b's footprint grown by ``on_margin`` and a's bottom
+* ``above(a, b)``: the same footprint test as ``on`` and a's bottom
   is more than ``contact_tol`` above b's top.
 * ``next_to(a, b)`` (both directions): the horizontal gap between the AABBs is below
   ``next_to_gap`` and their vertical extents overlap, none of the above holding.
@@ -89,7 +90,9 @@ class GeometricRelations:
         if (b.over(a.c[:2], -th.inside_margin) and a.lo[2] >= b.lo[2] - th.contact_tol
                 and a.c[2] < b.hi[2] and b.area > a.area):
             return Relation.INSIDE
-        if b.over(a.c[:2], th.on_margin):
+        # over each other: a's centroid over b's footprint, or b's over a's (b seen as a sliver
+        # under a, its top hidden by a, has a footprint a's centroid may miss by a hair)
+        if b.over(a.c[:2], th.on_margin) or a.over(b.c[:2], th.on_margin):
             tol = th.contact_tol + th.contact_rel_tol * float(a.hi[2] - a.lo[2])
             if abs(a.lo[2] - b.hi[2]) <= tol:
                 return Relation.ON
