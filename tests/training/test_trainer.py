@@ -1,6 +1,7 @@
 import csv
 
 import numpy as np
+import pytest
 import torch
 
 from cbfocus.config import TrainConfig
@@ -49,3 +50,26 @@ def test_stop_at_a_step_of_the_schedule(tmp_path, minilm):
     assert resumed.step == 6
     for (k, a), (_, b) in zip(full.net.state_dict().items(), resumed.net.state_dict().items()):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-6, msg=k)
+
+
+def test_init_from_a_checkpoint(tmp_path, minilm):
+    """``init_from`` starts the weights from a policy checkpoint (fine-tuning): before the first
+    step the network is that policy; the normalizer is fitted on the new store; a checkpoint of
+    another architecture is refused, naming what differs."""
+    cfg = task_config()
+    store = make_dataset(str(tmp_path / "data"), 4, True, cfg)
+    tc = TrainConfig(num_steps=3, batch_size=8, warmup_steps=1, checkpoint_every=100, log_every=1)
+    base = Trainer(store, cfg, tc, tmp_path / "base", minilm, progress=False)
+    path = base.train()
+    src = load_checkpoint(path)
+    other = make_dataset(str(tmp_path / "other"), 3, True, cfg, seed=7)
+    tuned = Trainer(other, cfg, tc, tmp_path / "tuned", minilm, progress=False, init_from=path)
+    for k, v in tuned.net.state_dict().items():
+        torch.testing.assert_close(v, src.state_dict[k], rtol=0, atol=0, msg=k)
+    tuned.train()
+    ck = load_checkpoint(tmp_path / "tuned" / "checkpoint")
+    assert ck.meta["init_from"]["checkpoint_id"] == src.checkpoint_id and ck.meta["init_from"]["step"] == 3
+    np.testing.assert_allclose(ck.normalizer.action.lo, other.load()["action"].min(0))
+    wider = cfg.model_copy(update={"unet": cfg.unet.model_copy(update={"diffusion_step_embed_dim": 16})})
+    with pytest.raises(ValueError, match="unet"):
+        Trainer(store, wider, tc, tmp_path / "bad", minilm, progress=False, init_from=path)

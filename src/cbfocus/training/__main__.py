@@ -32,6 +32,8 @@ def main(argv=None) -> int:
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default=TrainConfig().precision)
     ap.add_argument("--warmup-steps", type=int, default=TrainConfig().warmup_steps)
     ap.add_argument("--fresh", action="store_true", help="discard an existing training state in --out")
+    ap.add_argument("--init-from", help="a policy checkpoint to start the weights from (fine-tuning); "
+                                        "the optimizer, schedule and normalizer start anew")
     ap.add_argument("--stop-at", type=int, help="stop (and save) at this step of the --steps schedule; "
                                                "a later run with the same --steps resumes from it")
     args = ap.parse_args(argv)
@@ -45,7 +47,8 @@ def main(argv=None) -> int:
                      precision=args.precision, warmup_steps=args.warmup_steps, log_every=args.log_every)
     if args.stop_at is not None and args.stop_at < 1:
         ap.error("--stop-at must be at least 1")
-    path = Trainer(store, cfg, tc, args.out, make_text_encoder(cfg.text), fresh=args.fresh).train(
+    path = Trainer(store, cfg, tc, args.out, make_text_encoder(cfg.text), fresh=args.fresh,
+                   init_from=args.init_from).train(
         resume=True, stop_at=args.stop_at)
     print(f"checkpoint: {path}")
     return 0

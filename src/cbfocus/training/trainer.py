@@ -156,10 +156,14 @@ def make_optimizer(net: torch.nn.Module, lr: float, weight_decay: float, betas: 
 class Trainer:
     def __init__(self, store: EpisodeStore, cfg: PolicyConfig, tcfg: TrainConfig, out_dir: str | os.PathLike,
                  text_encoder: TextEncoder, progress: bool = True, episodes: Sequence[int] | None = None,
-                 fresh: bool = False) -> None:
+                 fresh: bool = False, init_from: str | os.PathLike | None = None) -> None:
         """``episodes``: train on these episodes of the store only (default: all), e.g. to hold
         some out for :func:`cbfocus.training.evaluate.chunk_error`. ``fresh``: discard a training
-        state in ``out_dir`` (rank 0 deletes it, the others wait)."""
+        state in ``out_dir`` (rank 0 deletes it, the others wait). ``init_from``: a policy
+        checkpoint whose weights the network starts from (fine-tuning, e.g. on a new data set);
+        its architecture must be ``cfg``'s. The optimizer, the schedule and the normalizer start
+        anew (the normalizer is fitted on this store); a training state in ``out_dir`` still wins
+        on resume."""
         if store.max_nodes > cfg.gat.max_nodes or store.points_per_node != cfg.points_per_node:
             raise ValueError(f"store (max_nodes={store.max_nodes}, points={store.points_per_node}) does not fit "
                              f"the config (max_nodes={cfg.gat.max_nodes}, points={cfg.points_per_node})")
@@ -189,6 +193,7 @@ class Trainer:
         self.text_table = torch.as_tensor(text_encoder.encode(self.texts), dtype=torch.float32, device=self.device)
         torch.manual_seed(tcfg.seed)
         self.net = FocusPolicyNet(cfg).to(self.device)
+        start = self._load_init(init_from) if init_from is not None else None
         self.model = self.net   # what the loss runs: DDP's wrapper under torchrun
         if self.dist.world > 1:
             from torch.nn.parallel import DistributedDataParallel
@@ -204,6 +209,22 @@ class Trainer:
                      "episodes": store.n_episodes if episodes is None else [int(e) for e in episodes],
                      "train": json.loads(tcfg.model_dump_json()), "processes": self.dist.world,
                      "precision": str(self.amp).replace("torch.", "") if self.amp else "float32"}
+        if start is not None:
+            self.meta["init_from"] = start
+
+    def _load_init(self, path: str | os.PathLike) -> dict:
+        """Copy a policy checkpoint's weights into the network; what the card records of it."""
+        from cbfocus.policy.checkpoint import load_checkpoint
+
+        ck = load_checkpoint(path)
+        inference = {"diffusion": {"sampler", "num_inference_steps"}}   # how it is served, not what it learned
+        mine, theirs = self.cfg.model_dump(exclude=inference), ck.config.model_dump(exclude=inference)
+        if mine != theirs:
+            diff = sorted(k for k in mine if mine[k] != theirs.get(k))
+            raise ValueError(f"{path}: its policy config differs from this run's in {', '.join(diff)}")
+        self.net.load_state_dict({k: v.to(self.device) for k, v in ck.state_dict.items()})
+        return {"checkpoint_id": ck.checkpoint_id, "step": ck.meta.get("step"), "store": ck.meta.get("store"),
+                "path": str(path)}
 
     # ---- state ---------------------------------------------------------------------------
     def save_state(self) -> None:
