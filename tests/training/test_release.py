@@ -94,6 +94,17 @@ def test_release_records_the_skills_training_texts(tmp_path):
     assert "conditioned on the skill text" in (out / "MODEL_CARD.md").read_text()
 
 
+
+def test_card_names_the_policy_a_fine_tuned_run_started_from(tmp_path):
+    run, _ = _run(tmp_path)
+    card = (release(run, tmp_path / "ship") / "MODEL_CARD.md").read_text()
+    assert "started from" not in card
+    ck = load_checkpoint(run / "checkpoint")
+    save_checkpoint(run / "checkpoint", build_net(ck), ck.config, ck.normalizer,
+                    {**ck.meta, "init_from": {"checkpoint_id": "7c5182415e75cead", "step": 22000, "store": "data/x"}})
+    card = (release(run, tmp_path / "ship") / "MODEL_CARD.md").read_text()
+    assert "weights started from policy `7c5182415e75cead` (22000 steps on data/x)" in card
+
 def test_release_cli_refuses_zero_steps(tmp_path, capsys):
     run, _ = _run(tmp_path)
     with pytest.raises(SystemExit) as exc:

@@ -65,7 +65,12 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
               f"- history: {cfg.n_obs_steps} frames {cfg.obs_stride} steps apart; chunk: horizon {cfg.horizon}, "
               f"{cfg.n_action_steps} executed; {cfg.points_per_node} points per node; "
               f"{cfg.diffusion.prediction_type} prediction, DDIM {cfg.diffusion.num_inference_steps} steps",
-              f"- text input: {_text_input(meta)}", ""]
+              f"- text input: {_text_input(meta)}"]
+    if meta.get("init_from"):
+        src = meta["init_from"]
+        lines.append(f"- weights started from policy `{src.get('checkpoint_id')}` ({src.get('step')} steps on "
+                     f"{src.get('store')}); optimizer, schedule and normalizer started anew on this run's data")
+    lines.append("")
     if dataset:
         lines += ["## Data", "", f"`python -m cbfocus.sim dataset`: {dataset['demos_per_skill']} scripted-expert "
                   f"demonstrations per skill in its plain training scene, every {dataset['frame_stride']}th step "
