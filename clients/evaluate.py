@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
 import statistics
 import sys
 import time
@@ -74,10 +75,28 @@ def check_disjoint(seeds: list[int], manifest: str | Path | None) -> None:
 _CLIENT: dict[str, Any] = {}
 
 
-def _init_worker(url: str, token: str | None, threads: int, verbose: bool = False) -> None:
+def _die_with_parent(parent_pid: int) -> None:
+    """Ask the kernel to end this process when the evaluation that started it ends, even when that
+    is killed hard (``PR_SET_PDEATHSIG``, Linux only): otherwise a worker runs its episode to the
+    end against a stack that is gone."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import os
+    import signal
+
+    ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)   # 1: PR_SET_PDEATHSIG
+    if os.getppid() != parent_pid:   # it died before the call took effect
+        os._exit(1)
+
+
+def _init_worker(url: str, token: str | None, threads: int, verbose: bool = False, parent_pid: int | None = None) -> None:
     import torch
 
     from clients.client import FocusClient
+
+    if parent_pid is not None:
+        _die_with_parent(parent_pid)
 
     torch.set_num_threads(threads)
     _CLIENT["c"] = FocusClient(url, token, timeout=300)
@@ -149,7 +168,7 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
         # a worker that dies (a simulator crash, the OOM killer) breaks the pool: its episodes are
         # reported unserved instead of waited for
         with ProcessPoolExecutor(max(1, workers), mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                 initargs=(url, token, threads, verbose)) as pool:
+                                 initargs=(url, token, threads, verbose, os.getpid())) as pool:
             futures = {pool.submit(_episode, j): j for j in jobs}
             for fut in as_completed(futures):
                 try:

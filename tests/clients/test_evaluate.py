@@ -73,3 +73,49 @@ def test_evaluation_over_http(stack, tmp_path, capsys):
     path.write_text(json.dumps(json.loads(path.read_text()) | {"sampling": "ddim 2 step(s)"}))
     assert main([*args[:-4], "--max-steps", "8", *args[-4:]]) == 0
     assert json.loads(path.read_text())["sampling"] == "ddim 1 step(s)"
+
+
+_ORPHAN = """
+import multiprocessing as mp, os, sys, time
+from concurrent.futures import ProcessPoolExecutor
+from clients.evaluate import _init_worker
+pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                           initargs=("http://127.0.0.1:9", None, 1, False, os.getpid()))
+pool.submit(time.sleep, 0).result()      # the worker is up and initialised
+print(*pool._processes, flush=True)
+pool.submit(time.sleep, 600)             # an episode that would outlive the evaluation
+time.sleep(600)
+"""
+
+
+def test_workers_end_with_the_evaluation(tmp_path):
+    """An evaluation killed hard (the launcher's SIGKILL, the OOM killer) takes its episode
+    processes with it instead of leaving them to run their episodes to the end."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    parent = subprocess.Popen([sys.executable, "-c", _ORPHAN], cwd=root, stdout=subprocess.PIPE, text=True)
+    try:
+        worker = int(parent.stdout.readline())
+        os.kill(worker, 0)                     # alive while the evaluation is
+    finally:
+        parent.kill()
+        parent.wait()
+    for _ in range(600):                       # a hang guard, not a time bound: the kernel signals at once
+        try:
+            os.kill(worker, 0)
+        except ProcessLookupError:
+            break
+        try:
+            os.waitpid(worker, os.WNOHANG)     # not our child: ChildProcessError
+        except ChildProcessError:
+            pass
+        time.sleep(0.1)
+    else:
+        os.kill(worker, signal.SIGKILL)
+        raise AssertionError("the episode process outlived the evaluation")
