@@ -63,10 +63,6 @@ OBSTACLE_SKILLS = ("pull_around_obstacle_left", "pull_around_obstacle_right", "p
 # the side each family-5 stroke moves its cube to, along y (+1: left, as seen from the robot)
 SIDEWAYS = {"pull_around_obstacle_left": 1.0, "pull_around_obstacle_right": -1.0, "push_past_obstacle": 1.0}
 OBSTACLE_HALF = (0.015, 0.04, 0.02)      # a block lying across the path
-# sideways positions (y, metres) of the cube in a tool skill's training scene: they span where the
-# composition scenes put it (a pulled cube at y in [-0.14, -0.02], a pushed one in [0.06, 0.16])
-PULL_Y = (-0.14, 0.08)
-PUSH_Y = (-0.08, 0.16)
 BRICK_HALF = 0.012                       # the held-out shape: three bricks in a row
 PULL_OBSTACLE_BEHIND = 0.22              # how far behind the pulled cube the block lies
 PUSH_OBSTACLE_AHEAD = 0.09               # how far in front of the pushed cube
@@ -162,10 +158,10 @@ class ToolsEnv(FocusTableEnv):
         if pull_cube in o:
             # with obstacles, a pull to the left needs room on its left, one to the right on its right
             y = ((_u(n, -0.14, -0.06) if side == "left" else _u(n, -0.08, -0.02)) if obstacles else _u(n, -0.12, -0.04)) \
-                if both else _u(n, *PULL_Y)
+                if both else _u(n, -0.08, 0.08)
             set_xy(o[pull_cube], torch.stack([_u(n, 0.14, 0.2), y], 1), CUBE_HALF, _u(n, -0.3, 0.3))
         if push_cube in o:
-            y = (_u(n, 0.1, 0.16) if obstacles else _u(n, 0.06, 0.14)) if both else _u(n, *PUSH_Y)
+            y = (_u(n, 0.1, 0.16) if obstacles else _u(n, 0.06, 0.14)) if both else _u(n, -0.08, 0.08)
             set_xy(o[push_cube], torch.stack([_u(n, -0.06, 0.02), y], 1), CUBE_HALF, _u(n, -0.3, 0.3))
         if "pull obstacle" in o:   # where the handle (left) or the cube and handle (right) would hit it
             c = o[pull_cube].pose.p[:, :2]
