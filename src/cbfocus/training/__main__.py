@@ -13,6 +13,7 @@ import argparse
 
 from cbfocus.config import PRESETS, TrainConfig, preset
 from cbfocus.models.text import make_text_encoder
+from cbfocus.policy.checkpoint import CheckpointError
 from cbfocus.training.dataset import EpisodeStore
 from cbfocus.training.trainer import Trainer
 
@@ -47,9 +48,12 @@ def main(argv=None) -> int:
                      precision=args.precision, warmup_steps=args.warmup_steps, log_every=args.log_every)
     if args.stop_at is not None and args.stop_at < 1:
         ap.error("--stop-at must be at least 1")
-    path = Trainer(store, cfg, tc, args.out, make_text_encoder(cfg.text), fresh=args.fresh,
-                   init_from=args.init_from).train(
-        resume=True, stop_at=args.stop_at)
+    try:
+        trainer = Trainer(store, cfg, tc, args.out, make_text_encoder(cfg.text), fresh=args.fresh,
+                          init_from=args.init_from)
+    except (CheckpointError, ValueError) as exc:   # a missing or mismatched --init-from, a store that does not fit
+        ap.error(str(exc))
+    path = trainer.train(resume=True, stop_at=args.stop_at)
     print(f"checkpoint: {path}")
     return 0
 
