@@ -33,10 +33,11 @@ def _stroke(obj: str, direction) -> Predicate:
 
 
 def _around(direction, side):
-    """Family 5: the cube moved along ``direction`` and sideways to ``side``, the obstacle left in place."""
+    """Family 5: the cube moved along ``direction`` and sideways to ``side``, the obstacle left in
+    place, the tool let go (as the env's check)."""
     return lambda obj, tool, obstacle: AllOf(of=[
         _stroke(obj, direction), DisplacedPredicate(node=obj, direction=side, distance=LATERAL),
-        StillPredicate(node=obstacle, tolerance=STILL)])
+        StillPredicate(node=obstacle, tolerance=STILL), _released(tool)])
 
 
 @dataclass(frozen=True)
@@ -85,10 +86,10 @@ SKILLS: dict[str, AtomicSkill] = {s.name: s for s in [
     # 4. tools usage
     _s("pull_cube_with_tool", "tools", "pull back the {obj} with the {tool}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL)],
-       lambda obj, tool: _stroke(obj, TOWARDS_ROBOT), 500),
+       lambda obj, tool: AllOf(of=[_stroke(obj, TOWARDS_ROBOT), _released(tool)]), 500),
     _s("push_cube_with_stick", "tools", "push away the {obj} with the {tool}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL)],
-       lambda obj, tool: _stroke(obj, AWAY_FROM_ROBOT), 500),
+       lambda obj, tool: AllOf(of=[_stroke(obj, AWAY_FROM_ROBOT), _released(tool)]), 500),
     # 5. obstacle avoidance
     _s("pull_around_obstacle_left", "obstacles", "pull back the {obj} with the {tool} around the left of the {obstacle}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)], _around(TOWARDS_ROBOT, LEFT), 500),

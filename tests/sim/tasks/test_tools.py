@@ -207,3 +207,46 @@ def test_env_and_planner_predicates_agree_on_expert_episodes(env_id, skill):
     finally:
         cam.close()
         run.close()
+
+
+@pytest.mark.parametrize("env_id,skill", [("CBF-PullCubeWithTool-v1", "pull_cube_with_tool"),
+                                          ("CBF-PushPastObstacle-v1", "push_past_obstacle")])
+def test_a_tool_skill_ends_when_the_tool_is_put_down(env_id, skill):
+    """The stroke alone does not finish a tool skill. In a real expert episode, at the last step
+    where the hand still holds the tool closed (the stroke done, the cube moved far enough, the
+    tool carried back), the env's check and the planner's predicate both say not done: a next
+    sub-goal would start with this tool in the hand. Once the expert has let go, both say done."""
+    from cbfocus.planner.predicates import AllOf
+    from cbfocus.sim.episodes import expert_actions
+
+    actions, ok = expert_actions(env_id, 0)
+    assert ok == {skill: True}
+    cam = gym.make(env_id, obs_mode="rgb+depth+segmentation")
+    run = gym.make(env_id, obs_mode="state")
+    try:
+        obs, _ = cam.reset(seed=0)
+        run.reset(seed=0)
+        u, r = cam.unwrapped, run.unwrapped
+        b = u.episode_bindings()[skill]
+        start = skill_graph(cam, obs, skill, b)
+        pred = SKILLS[skill].predicate(**b)
+        assert isinstance(pred, AllOf)
+        moved = AllOf(of=pred.of[:-1])            # everything but the tool's release
+        held, opened = None, None
+        for i, a in enumerate(actions):
+            run.step(a)
+            if a[-1] < 0 and bool(r.agent.is_grasping(r.objects[b["tool"]])[0]):
+                held = r.get_state_dict()         # the hand closed on the tool
+            elif held is not None and opened is None:
+                opened = i
+        assert held is not None and opened is not None and opened < len(actions) - 5
+        u.set_state_dict(held)
+        g = skill_graph(cam, u.get_obs(), skill, b)
+        assert moved.holds(g, start), "the stroke is done"
+        assert not pred.holds(g, start) and not bool(u.sub_skill_success()[skill][0])
+        u.set_state_dict(r.get_state_dict())
+        g = skill_graph(cam, u.get_obs(), skill, b)
+        assert pred.holds(g, start) and bool(u.sub_skill_success()[skill][0])
+    finally:
+        cam.close()
+        run.close()

@@ -12,7 +12,9 @@ Atomic skills and their training scenes:
   with the yellow stick.
 
 Success: the cube moved at least ``DISPLACEMENT`` along its direction (-x for pulls, +x for
-pushes) from where it started, and rests on the table.
+pushes) from where it started and rests on the table, and the hand has let go of the tool, which
+lies still (the expert puts it back where it was taken). Without the release, a composition's
+next sub-goal began with this tool in the hand, and the pulled cube was dragged on with it.
 
 Composition scene ``CBF-ToolsUsage-v1``: both tools and both cubes; "pull back the blue cube
 with red tool and push away the green cube with yellow tool", or, drawn from the seed, the
@@ -188,7 +190,7 @@ class ToolsEnv(FocusTableEnv):
     def skill_success(self, skill: str, b: dict[str, str]) -> torch.Tensor:
         """``skill``'s success check with the objects ``b`` (any skill of the family, not only the
         episode's: a left pull's objects checked as a right pull, say)."""
-        ok = self.displaced(b["obj"], -1.0 if skill in PULL_SKILLS else 1.0)
+        ok = self.displaced(b["obj"], -1.0 if skill in PULL_SKILLS else 1.0) & self.released(self.objects[b["tool"]])
         if skill in OBSTACLE_SKILLS:
             ok = ok & self.lateral(b["obj"], SIDEWAYS[skill]) & self.still(b["obstacle"])
         return ok
