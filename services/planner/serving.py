@@ -25,7 +25,7 @@ from services.planner.protocol import (
     ActRequest, ActResponse, EpisodeRequest, EpisodeResponse, EpisodeStatus, FocusEdge, FocusNode, ObservationIn,
     PlannerMetadata,
 )
-from services.planner.state import EpisodeStore
+from services.planner.state import EpisodeStateStore
 from services.relations.serving import make_backend
 
 def make_backends(s: StackSettings):
@@ -60,7 +60,7 @@ class PlannerServing:
     def __init__(self, settings: StackSettings, metrics: Metrics) -> None:
         self.settings, self.metrics = settings, metrics
         self.redis = RedisStore(settings.redis())
-        self.episodes = EpisodeStore(self.redis, settings.episode_ttl_s)
+        self.episodes = EpisodeStateStore(self.redis, settings.episode_ttl_s)
         self.decomposer, self.detector = make_backends(settings)
         self.executor = InferenceExecutor(settings.inference_workers, settings.inference_queue)
         self.meta = PolicyMeta()

@@ -4,7 +4,7 @@ state itself is the library's :class:`~cbfocus.runner.EpisodeState` (plan, sub-g
 the node memory of hidden objects), so a planner restart loses nothing.
 
 The state a request writes is also kept decoded, once: the next ``/act`` of the episode
-:meth:`~EpisodeStore.take` s it instead of decoding the Redis copy, when that copy is still the
+:meth:`~EpisodeStateStore.take` s it instead of decoding the Redis copy, when that copy is still the
 bytes this process wrote (another replica's write, or a restart, means a decode). A request
 that fails after taking it writes nothing back, so the next one decodes the stored bytes."""
 
@@ -17,7 +17,7 @@ from services.common.store import RedisStore
 MAX_EPISODES = 10_000
 
 
-class EpisodeStore:
+class EpisodeStateStore:
     def __init__(self, redis: RedisStore, ttl_s: int) -> None:
         self.redis, self.ttl = redis, ttl_s
         self.memory: dict[str, bytes] = {}            # the bytes this process wrote last, per episode
@@ -69,4 +69,4 @@ class EpisodeStore:
         return "redis" if ok else "memory"
 
 
-__all__ = ["EpisodeState", "EpisodeStore"]
+__all__ = ["EpisodeState", "EpisodeStateStore"]

@@ -11,7 +11,7 @@ from cbfocus.runner import new_episode
 from services.common.settings import StackSettings
 from services.common.store import RedisStore
 from services.launch import Stack
-from services.planner.state import EpisodeStore
+from services.planner.state import EpisodeStateStore
 from tests.stack import free_ports
 
 
@@ -45,7 +45,7 @@ def episode(eid="e1"):
 
 def test_take_hands_over_the_written_state_once(redis_url):
     async def go():
-        a = EpisodeStore(RedisStore(redis_url[0]), 60)
+        a = EpisodeStateStore(RedisStore(redis_url[0]), 60)
         st = episode()
         assert await a.put(st, [("cbf:graph:x", b"graph", 60)]) == "redis"
         assert await a.redis.get("cbf:graph:x") == b"graph"          # the extra write, same round trip
@@ -65,7 +65,7 @@ def test_take_hands_over_the_written_state_once(redis_url):
 
 def test_another_replicas_newer_write_wins(redis_url):
     async def go():
-        a, b = EpisodeStore(RedisStore(redis_url[0]), 60), EpisodeStore(RedisStore(redis_url[0]), 60)
+        a, b = EpisodeStateStore(RedisStore(redis_url[0]), 60), EpisodeStateStore(RedisStore(redis_url[0]), 60)
         st = episode()
         await a.put(st)
         other = await b.take("e1")          # replica b decodes it, advances it and writes
@@ -82,7 +82,7 @@ def test_redis_down_keeps_the_process_copy(redis_url):
     url, stack = redis_url
 
     async def go():
-        a = EpisodeStore(RedisStore(url), 60)
+        a = EpisodeStateStore(RedisStore(url), 60)
         st = episode()
         await a.put(st)
         stack.stop("redis")
