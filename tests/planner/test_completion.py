@@ -8,6 +8,7 @@ from cbfocus.planner.decompose import make_sub_goal
 from cbfocus.planner.plan import Plan
 from cbfocus.planner.predicates import Predicate, RegionPredicate, StillPredicate
 from cbfocus.planner.skills import DISPLACEMENT, LATERAL, STILL
+from cbfocus.relations.base import GripperState
 
 
 def g(pos, edges=()):
@@ -39,6 +40,27 @@ def test_displacement_and_budget():
     assert r.done and not r.success and r.detector == "step_budget"
     # a graph that lacks the sub-goal's nodes is not done (until the budget ends it)
     assert not det.check(CompletionContext(sg, g({"other": [0, 0, 0]}), start, 1)).done
+
+
+def test_a_tool_held_out_of_sight_is_not_let_go():
+    """The hand hides most of the tool it holds, and the ``grasping`` edge may drop out: the
+    fingers' own state still tells the tool is held. Open fingers, or fingers closed on nothing,
+    let the skill end."""
+    sg = make_sub_goal("push_cube_with_stick", obj="green cube", tool="yellow tool")
+    det = default_detector()
+    start = g({"green cube": [0.0, 0, 0.02], "yellow tool": [-0.1, 0, 0.01]})
+    now = g({"green cube": [0.12, 0, 0.02], "yellow tool": [-0.1, 0, 0.01]})     # no grasping edge
+    tcp = np.zeros(3)
+    on_the_stick = GripperState(tcp, width=0.025, closing=True)
+    assert det.check(CompletionContext(sg, now, start, 10)).done                    # no hand state: the edge only
+    assert not det.check(CompletionContext(sg, now, start, 10, gripper=on_the_stick)).done
+    for free in (GripperState(tcp, width=0.08, closing=False), GripperState(tcp, width=0.001, closing=True)):
+        assert det.check(CompletionContext(sg, now, start, 10, gripper=free)).success
+    # a cube skill's release stays the graph's edge
+    cube = make_sub_goal("put_into_bin", obj="blue cube", bin="bin")
+    pos = {"gripper": [0, 0, 0.1], "blue cube": [0, 0, 0.02], "bin": [0, 0, 0.02]}
+    assert det.check(CompletionContext(cube, g(pos, [("blue cube", "inside", "bin")]), None, 5,
+                                       gripper=GripperState(tcp, width=0.04, closing=True))).done
 
 
 def test_region_and_plan_json_roundtrip():

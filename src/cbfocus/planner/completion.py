@@ -13,6 +13,7 @@ from typing import Protocol, runtime_checkable
 
 from cbfocus.graph.scene_graph import SceneGraph
 from cbfocus.planner.plan import SubGoal
+from cbfocus.relations.base import GripperState
 
 
 @dataclass
@@ -22,6 +23,7 @@ class CompletionContext:
     start_graph: SceneGraph | None    # the frame at which the sub-goal started
     steps: int                        # env steps spent on the sub-goal so far
     rgb: object | None = None         # optional image for VLM detectors
+    gripper: GripperState | None = None   # the hand's own state (opening, closing), for release checks
 
 
 @dataclass
@@ -48,7 +50,7 @@ class GeometricCompletion:
         if missing:
             return CompletionResult(False, False, f"nodes {sorted(missing)} not in the graph", self.name)
         try:
-            ok = ctx.sub_goal.predicate.holds(ctx.graph, ctx.start_graph)
+            ok = ctx.sub_goal.predicate.holds(ctx.graph, ctx.start_graph, ctx.gripper)
         except KeyError as exc:
             return CompletionResult(False, False, str(exc), self.name)
         return CompletionResult(True, True, "predicate holds", self.name) if ok else None

@@ -10,6 +10,11 @@ A predicate is one of:
   has moved at least ``distance`` along ``direction`` since the sub-goal started;
 * ``{"kind": "still", "node": a, "tolerance": m}``: a's centroid has moved less than
   ``tolerance`` in the table plane since the sub-goal started (an obstacle left in place);
+* ``{"kind": "hand_empty"}``: the fingers hold nothing: the gripper is open, or closed on
+  nothing (narrower than ``min_width``). It reads the gripper's own state, not the graph: a
+  hand that holds a tool hides most of it, and the ``grasping`` edge, which needs the TCP inside
+  the box of the visible points, may drop out while the tool is still held. Without a gripper
+  state it holds (there is nothing to check);
 * ``{"kind": "all", "of": [...]}`` / ``{"kind": "any", "of": [...]}``.
 """
 
@@ -21,6 +26,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from cbfocus.graph.scene_graph import SceneGraph
+from cbfocus.relations.base import GripperState
+from cbfocus.relations.geometric import GeometricThresholds
 from cbfocus.relations.vocab import Relation
 
 
@@ -35,7 +42,7 @@ class RelationPredicate(_P):
     dst: str
     negate: bool = False
 
-    def holds(self, g: SceneGraph, start: SceneGraph | None) -> bool:
+    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None) -> bool:
         return g.has(self.src, self.relation, self.dst) != self.negate
 
     def nodes(self) -> set[str]:
@@ -48,7 +55,7 @@ class RegionPredicate(_P):
     center: tuple[float, float] = (0.0, 0.0)
     radius: float = 0.05
 
-    def holds(self, g: SceneGraph, start: SceneGraph | None) -> bool:
+    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None) -> bool:
         c = g.node(self.node).centroid
         return float(np.hypot(c[0] - self.center[0], c[1] - self.center[1])) <= self.radius
 
@@ -62,7 +69,7 @@ class DisplacedPredicate(_P):
     direction: tuple[float, float, float]
     distance: float = 0.1
 
-    def holds(self, g: SceneGraph, start: SceneGraph | None) -> bool:
+    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None) -> bool:
         if start is None:
             return False
         d = np.asarray(self.direction, np.float64)
@@ -79,7 +86,7 @@ class StillPredicate(_P):
     node: str
     tolerance: float = 0.02
 
-    def holds(self, g: SceneGraph, start: SceneGraph | None) -> bool:
+    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None) -> bool:
         if start is None:
             return False
         moved = g.node(self.node).centroid[:2] - start.node(self.node).centroid[:2]
@@ -89,12 +96,27 @@ class StillPredicate(_P):
         return {self.node}
 
 
+class HandEmptyPredicate(_P):
+    kind: Literal["hand_empty"] = "hand_empty"
+    # the ``grasping`` relation's opening range: fingers stopped by an object
+    min_width: float = GeometricThresholds.grasp_min_width
+    max_width: float = GeometricThresholds.grasp_max_width
+
+    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None) -> bool:
+        if gripper is None:
+            return True
+        return not (gripper.closing and self.min_width <= gripper.width <= self.max_width)
+
+    def nodes(self) -> set[str]:
+        return set()
+
+
 class _Combination(_P):
     of: list["Predicate"]
     _combine = staticmethod(all)
 
-    def holds(self, g: SceneGraph, start: SceneGraph | None) -> bool:
-        return self._combine(p.holds(g, start) for p in self.of)
+    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None) -> bool:
+        return self._combine(p.holds(g, start, gripper) for p in self.of)
 
     def nodes(self) -> set[str]:
         return set().union(*(p.nodes() for p in self.of))
@@ -109,7 +131,8 @@ class AnyOf(_Combination):
     _combine = staticmethod(any)
 
 
-Predicate = Annotated[Union[RelationPredicate, RegionPredicate, DisplacedPredicate, StillPredicate, AllOf, AnyOf],
+Predicate = Annotated[Union[RelationPredicate, RegionPredicate, DisplacedPredicate, StillPredicate, HandEmptyPredicate,
+                            AllOf, AnyOf],
                       Field(discriminator="kind")]
 AllOf.model_rebuild()
 AnyOf.model_rebuild()

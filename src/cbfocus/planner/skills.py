@@ -11,7 +11,9 @@ from dataclasses import dataclass
 from typing import Callable
 
 from cbfocus.graph.scene_graph import Role
-from cbfocus.planner.predicates import AllOf, DisplacedPredicate, Predicate, RegionPredicate, StillPredicate, rel
+from cbfocus.planner.predicates import (
+    AllOf, DisplacedPredicate, HandEmptyPredicate, Predicate, RegionPredicate, StillPredicate, rel,
+)
 
 GRIPPER = "gripper"
 TOWARDS_ROBOT = (-1.0, 0.0, 0.0)   # the robot base sits at -x of the table centre
@@ -28,6 +30,12 @@ def _released(obj: str) -> Predicate:
     return rel(GRIPPER, "grasping", obj, negate=True)
 
 
+def _let_go(tool: str) -> Predicate:
+    """A tool skill's release: no ``grasping`` edge, and the fingers hold nothing. The hand hides
+    most of the handle it holds, so the edge alone may drop out while the tool is held."""
+    return AllOf(of=[_released(tool), HandEmptyPredicate()])
+
+
 def _stroke(obj: str, direction) -> Predicate:
     return DisplacedPredicate(node=obj, direction=direction, distance=DISPLACEMENT)
 
@@ -37,7 +45,7 @@ def _around(direction, side):
     place, the tool let go (as the env's check)."""
     return lambda obj, tool, obstacle: AllOf(of=[
         _stroke(obj, direction), DisplacedPredicate(node=obj, direction=side, distance=LATERAL),
-        StillPredicate(node=obstacle, tolerance=STILL), _released(tool)])
+        StillPredicate(node=obstacle, tolerance=STILL), _let_go(tool)])
 
 
 @dataclass(frozen=True)
@@ -86,10 +94,10 @@ SKILLS: dict[str, AtomicSkill] = {s.name: s for s in [
     # 4. tools usage
     _s("pull_cube_with_tool", "tools", "pull back the {obj} with the {tool}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL)],
-       lambda obj, tool: AllOf(of=[_stroke(obj, TOWARDS_ROBOT), _released(tool)]), 500),
+       lambda obj, tool: AllOf(of=[_stroke(obj, TOWARDS_ROBOT), _let_go(tool)]), 500),
     _s("push_cube_with_stick", "tools", "push away the {obj} with the {tool}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL)],
-       lambda obj, tool: AllOf(of=[_stroke(obj, AWAY_FROM_ROBOT), _released(tool)]), 500),
+       lambda obj, tool: AllOf(of=[_stroke(obj, AWAY_FROM_ROBOT), _let_go(tool)]), 500),
     # 5. obstacle avoidance
     _s("pull_around_obstacle_left", "obstacles", "pull back the {obj} with the {tool} around the left of the {obstacle}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)], _around(TOWARDS_ROBOT, LEFT), 500),

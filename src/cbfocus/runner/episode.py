@@ -186,7 +186,7 @@ class EpisodeRunner:
                     continue
             with self._timed("completion", timings):
                 ctx = CompletionContext(sg, graph, SceneGraph.from_dict(st.start_graph), step - st.start_step,
-                                        rgb=obs.rgb)
+                                        rgb=obs.rgb, gripper=obs.gripper)
                 verdict = self.stages.complete(ctx)
             if verdict.done:
                 completion = self._finish(st, step, verdict.success, f"{verdict.detector}: {verdict.reason}")

@@ -10,9 +10,11 @@ import pytest
 import torch
 
 import cbfocus.sim.tasks  # noqa: F401
+from cbfocus.graph.scene_graph import SceneGraph
 from cbfocus.planner.predicates import DisplacedPredicate, StillPredicate
 from cbfocus.planner.skills import LATERAL, LEFT, RIGHT, SKILLS, STILL
-from cbfocus.sim.convert import skill_graph
+from cbfocus.relations.vocab import Relation
+from cbfocus.sim.convert import gripper_state, skill_graph
 from cbfocus.sim.tasks.base import CUBE_HALF
 from cbfocus.sim.tasks.tools import DISPLACEMENT, OBSTACLE_SKILLS, SIDEWAYS
 from tests.helpers import shift
@@ -242,11 +244,15 @@ def test_a_tool_skill_ends_when_the_tool_is_put_down(env_id, skill):
         assert held is not None and opened is not None and opened < len(actions) - 5
         u.set_state_dict(held)
         g = skill_graph(cam, u.get_obs(), skill, b)
-        assert moved.holds(g, start), "the stroke is done"
-        assert not pred.holds(g, start) and not bool(u.sub_skill_success()[skill][0])
+        hand = gripper_state(cam)[0]
+        assert moved.holds(g, start, hand), "the stroke is done"
+        assert not pred.holds(g, start, hand) and not bool(u.sub_skill_success()[skill][0])
+        # the hand hiding the tool: without the grasping edge, the fingers' state still tells it is held
+        hidden = SceneGraph(g.nodes, [e for e in g.edges if e.relation != Relation.GRASPING], g.meta, g.robot_state)
+        assert not pred.holds(hidden, start, hand)
         u.set_state_dict(r.get_state_dict())
         g = skill_graph(cam, u.get_obs(), skill, b)
-        assert pred.holds(g, start) and bool(u.sub_skill_success()[skill][0])
+        assert pred.holds(g, start, gripper_state(cam)[0]) and bool(u.sub_skill_success()[skill][0])
     finally:
         cam.close()
         run.close()
