@@ -10,6 +10,10 @@ A predicate is one of:
   has moved at least ``distance`` along ``direction`` since the sub-goal started;
 * ``{"kind": "still", "node": a, "tolerance": m}``: a's centroid has moved less than
   ``tolerance`` in the table plane since the sub-goal started (an obstacle left in place);
+* ``{"kind": "within", "node": a, "target": b}``: a's centroid lies, in the table plane,
+  inside the convex hull of b's points, those of the sub-goal's start and the current ones
+  together (the object hides part of its target once on it). Stricter than ``on``, whose
+  footprint is b's box grown by a margin: the box of a turned ellipse reaches well past it;
 * ``{"kind": "hand_empty"}``: the fingers hold nothing: the gripper is open, or closed on
   nothing (narrower than ``min_width``). It reads the gripper's own state, not the graph: a
   hand that holds a tool hides most of it, and the ``grasping`` edge, which needs the TCP inside
@@ -96,6 +100,29 @@ class StillPredicate(_P):
         return {self.node}
 
 
+class WithinPredicate(_P):
+    kind: Literal["within"] = "within"
+    node: str
+    target: str
+
+    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None) -> bool:
+        import cv2
+
+        pts = [g.node(self.target).points]
+        if start is not None and self.target in start.names:
+            pts.append(start.node(self.target).points)
+        xy = np.concatenate(pts)[:, :2].astype(np.float32)
+        node = g.node(self.node)
+        if len(xy) < 3 or len(node.points) == 0:
+            return False
+        hull = cv2.convexHull(xy.reshape(-1, 1, 2))
+        c = node.centroid
+        return cv2.pointPolygonTest(hull, (float(c[0]), float(c[1])), False) >= 0
+
+    def nodes(self) -> set[str]:
+        return {self.node, self.target}
+
+
 class HandEmptyPredicate(_P):
     kind: Literal["hand_empty"] = "hand_empty"
     # the ``grasping`` relation's opening range: fingers stopped by an object
@@ -131,8 +158,8 @@ class AnyOf(_Combination):
     _combine = staticmethod(any)
 
 
-Predicate = Annotated[Union[RelationPredicate, RegionPredicate, DisplacedPredicate, StillPredicate, HandEmptyPredicate,
-                            AllOf, AnyOf],
+Predicate = Annotated[Union[RelationPredicate, RegionPredicate, DisplacedPredicate, StillPredicate, WithinPredicate,
+                            HandEmptyPredicate, AllOf, AnyOf],
                       Field(discriminator="kind")]
 AllOf.model_rebuild()
 AnyOf.model_rebuild()

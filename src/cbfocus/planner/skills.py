@@ -12,7 +12,7 @@ from typing import Callable
 
 from cbfocus.graph.scene_graph import Role
 from cbfocus.planner.predicates import (
-    AllOf, DisplacedPredicate, HandEmptyPredicate, Predicate, RegionPredicate, StillPredicate, rel,
+    AllOf, DisplacedPredicate, HandEmptyPredicate, Predicate, RegionPredicate, StillPredicate, WithinPredicate, rel,
 )
 
 GRIPPER = "gripper"
@@ -78,7 +78,8 @@ SKILLS: dict[str, AtomicSkill] = {s.name: s for s in [
     # 2. sort by colour
     *[_s(f"place_{kind}_on_ellipse", "sort_by_color", "place the {obj} onto the {target}",
          [("obj", Role.OBJECT), ("target", Role.TARGET)],
-         lambda obj, target: AllOf(of=[rel(obj, "on", target), _released(obj)]))
+         lambda obj, target: AllOf(of=[rel(obj, "on", target), WithinPredicate(node=obj, target=target),
+                                       _released(obj)]))      # the env: the centre within the ellipse
       for kind in ("apple", "banana", "cube")],
     # 3. blocks stacking game
     _s("push_stack_to_center", "stacking", "push the stacked {obj} and {top} together to the center",

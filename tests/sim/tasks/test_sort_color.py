@@ -44,3 +44,30 @@ def test_graph_of_one_sorting_skill(env):
     assert g.names == ["gripper", "banana", "yellow ellipse"]     # the apple, cube and other ellipses out of focus
     banana = env.unwrapped.objects["banana"].pose.p[0].numpy()
     assert np.linalg.norm(g.node("banana").centroid[:2] - banana[:2]) < 0.04
+
+
+def test_planner_and_env_agree_on_the_ellipse_not_its_box(env):
+    """A turned ellipse's box reaches well past it: an object resting in a corner of that box
+    is on the box, not on the ellipse. The env says not placed, and so must the planner's
+    completion; at the ellipse's centre both say placed."""
+    from cbfocus.planner.predicates import AllOf, rel
+    from cbfocus.planner.skills import SKILLS
+
+    obs, _ = env.reset(seed=0)
+    u = env.unwrapped
+    skill, (obj, ell) = "place_apple_on_ellipse", SORT["place_apple_on_ellipse"]
+    b = bindings(skill)
+    for other in ("banana", "green cube"):
+        put(u.objects[other], [-0.2, 0.25 if other == "banana" else -0.25, REST_Z[other]])
+    put(u.objects[ell], [0.05, 0.0, 0.0], yaw=np.pi / 4)
+    put(u.objects[obj], [-0.1, 0.0, REST_Z[obj]])                # away from it as the sub-goal starts
+    start = skill_graph(env, u.get_obs(), skill, b)
+    pred = SKILLS[skill].predicate(**b)
+    box_only = AllOf(of=[rel(obj, "on", ell), rel("gripper", "grasping", obj, negate=True)])
+    # (0.04, -0.04) from the centre: inside the box (half sides 0.051), outside the ellipse (1.41 b across it)
+    for offset, placed in (((0.04, -0.04), False), ((0.0, 0.0), True), ((0.03, 0.03), True)):
+        put(u.objects[obj], [0.05 + offset[0], offset[1], REST_Z[obj]])
+        g = skill_graph(env, u.get_obs(), skill, b)
+        assert bool(u.sub_skill_success()[skill][0]) == placed, offset
+        assert pred.holds(g, start) == placed, offset
+        assert box_only.holds(g, start), offset                  # the box alone takes all three
