@@ -102,13 +102,13 @@ def _init_worker(url: str, token: str | None, threads: int, verbose: bool = Fals
     _CLIENT["verbose"] = verbose
 
 
-def _episode(job: tuple[str, int, str | None, str, int | None, str | None, str | None, str | None]) -> dict:
+def _episode(job: tuple[str, int, str | None, str, int | None, str | None, str | None, str | None, int | None]) -> dict:
     import httpx
 
     from clients.client import FocusClientError
     from clients.sim import run_episode
 
-    env_id, seed, video, out, max_steps, checkpoint_id, sampling, conditioning = job
+    env_id, seed, video, out, max_steps, checkpoint_id, sampling, conditioning, execute = job
     t0 = time.perf_counter()
 
     def say(text: str) -> None:
@@ -118,7 +118,7 @@ def _episode(job: tuple[str, int, str | None, str, int | None, str | None, str |
         say("started")
     try:
         rec = run_episode(_CLIENT["c"], env_id, seed, max_steps, video=video,
-                          on_event=say if _CLIENT.get("verbose") else None, sample_seed=seed)
+                          on_event=say if _CLIENT.get("verbose") else None, sample_seed=seed, execute=execute)
     except (FocusClientError, httpx.HTTPError) as exc:   # the stack could not serve: not the episode's outcome
         return {"env_id": env_id, "seed": seed, "unserved": f"{type(exc).__name__}: {exc}"}
     rec["wall_s"] = round(time.perf_counter() - t0, 2)
@@ -139,9 +139,9 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
         videos: int = 0, token: str | None = None, threads: int = 1, progress: bool = True,
         max_steps: int | None = None, verbose: bool = False,
         checkpoint_id: str | None = None, sampling: str | None = None,
-        conditioning: str | None = None) -> tuple[list[dict], int, list[dict]]:
-    """Every (scene, seed) episode not yet under ``out`` for this checkpoint, sampling, text
-    conditioning and step limit;
+        conditioning: str | None = None, execute: int | None = None) -> tuple[list[dict], int, list[dict]]:
+    """Every (scene, seed) episode not yet under ``out`` for this checkpoint, sampling (the
+    executed actions a chunk included), text conditioning and step limit;
     returns the records of these scenes and seeds, how many ran now, and the unserved ones."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
@@ -159,7 +159,7 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
                 records.append(old)
             else:
                 jobs.append((env_id, seed, str(out / "videos") if i < videos else None, str(out), max_steps,
-                             checkpoint_id, sampling, conditioning))
+                             checkpoint_id, sampling, conditioning, execute))
     bar = tqdm(total=len(jobs) + len(records), initial=len(records), desc="episodes", disable=not progress,
                dynamic_ncols=True)
     scores: list[float] = [r["score"] for r in records]
@@ -304,6 +304,8 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint", help="the served checkpoint folder (its weights' sha256 goes into the table)")
     ap.add_argument("--dataset", default="data/dataset.json", help="refuse seeds the demonstrations used")
     ap.add_argument("--max-steps", type=int, help="cut every episode at this many steps (default: the scene's limit)")
+    ap.add_argument("--execute", type=int, help="execute only the first K actions of each chunk, then ask again "
+                    "(default: all the policy returns, its n_action_steps)")
     ap.add_argument("--verbose", action="store_true", help="print each sub-goal's outcome as it happens")
     ap.add_argument("--out", default="results")
     args = ap.parse_args(argv)
@@ -319,6 +321,9 @@ def main(argv=None) -> int:
     else:
         chosen = suite(args.suite)
     seeds = eval_seeds(args.seeds, args.seed_base)
+    if args.execute is not None and args.execute < 1:
+        print(f"error: --execute must be at least 1 action a chunk, got {args.execute}", file=sys.stderr)
+        return 2
     try:
         check_disjoint(seeds, args.dataset)
     except ValueError as exc:
@@ -334,6 +339,8 @@ def main(argv=None) -> int:
                   "(an older stack?)", file=sys.stderr)
             return 1
         served, sampling = meta["checkpoint_id"], f"{meta['sampler']} {meta['denoise_steps']} step(s)"
+        if args.execute:
+            sampling += f", {args.execute} actions executed a chunk"
         conditioning = meta.get("conditioning", "sub-goal text")
     except (FocusClientError, OSError, httpx.HTTPError) as exc:
         print(f"error: the planner at {args.url} does not answer /metadata: {exc}", file=sys.stderr)
@@ -349,7 +356,8 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     records, ran, unserved = run(args.url, chosen, seeds, args.out, args.workers, args.video, args.token, args.threads,
                                  max_steps=args.max_steps, verbose=args.verbose, progress=not args.verbose,
-                                 checkpoint_id=served, sampling=sampling, conditioning=conditioning)
+                                 checkpoint_id=served, sampling=sampling, conditioning=conditioning,
+                                 execute=args.execute)
     summary = summarize(records, chosen, sha or served, seeds, time.perf_counter() - t0, ran, sampling, conditioning)
     summary["unserved"] = len(unserved)
     write(summary, args.out)

@@ -46,16 +46,20 @@ SEED_STRIDE = 1_000_000   # request seeds of one episode: sample_seed * SEED_STR
 
 def run_episode(client: FocusClient, env_id: str, seed: int, max_steps: int | None = None,
                 video: str | Path | None = None, env_kwargs: dict | None = None, expert: bool = False,
-                on_event=None, sample_seed: int | None = None, **act_kwargs: Any) -> dict:
+                on_event=None, sample_seed: int | None = None, execute: int | None = None, **act_kwargs: Any) -> dict:
     """One episode of ``env_id`` driven by the stack behind ``client``; returns its record.
     ``expert``: execute the scripted expert's recorded actions, chunk by chunk, in place of the
     returned chunks (a stand-in for a trained policy: the planning, focus and completion are the
     stack's). ``sample_seed``: seed every chunk's diffusion noise (request seed
-    ``sample_seed * 1,000,000 + step``), so the episode replays exactly on the same machine."""
+    ``sample_seed * 1,000,000 + step``), so the episode replays exactly on the same machine.
+    ``execute``: run only the first K actions of each chunk before asking again (the history the
+    policy sees keeps its spacing: the runner picks frames by step)."""
     from cbfocus.sim.episodes import Chunk, agreement, drive, expert_actions, make_env
 
     if sample_seed is not None and "seed" in act_kwargs:
         raise ValueError("give sample_seed or a fixed request seed, not both")
+    if execute is not None and execute < 1:
+        raise ValueError(f"execute must be at least 1 action a chunk, got {execute}")
 
     env = make_env(env_id, env_kwargs, render=bool(video))
     recorded = expert_actions(env_id, seed, env_kwargs)[0] if expert else None
@@ -73,7 +77,7 @@ def run_episode(client: FocusClient, env_id: str, seed: int, max_steps: int | No
             if exc.status != 422:   # the stack is down or refuses the client: not the episode's fault
                 raise
             return Chunk(np.zeros((0, 0), np.float32), error=str(exc))
-        actions = r.actions
+        actions = r.actions if execute is None else r.actions[:execute]
         if recorded is not None and len(actions):
             actions = recorded[np.minimum(np.arange(step, step + len(actions)), len(recorded) - 1)]
         return Chunk(actions, r.sub_goal, focus={"nodes": r.focus, "edges": r.focus_edges}, sub_goal_done=r.sub_goal_done)

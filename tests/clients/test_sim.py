@@ -35,6 +35,9 @@ def test_episode_over_http(stack, tmp_path, capsys):
     assert rec["steps"] == 20 and rec["requests"] == 4 and rec["ended"] == "step limit"
     assert rec["sub_skills"] == {"take_out_of_bin": False, "put_into_bin": False} and rec["score"] == 0.0
     assert rec["video"].endswith(".mp4") and (tmp_path / "CBF-CubeOutAndIn-v1.seed1.mp4").stat().st_size > 1000
+    with FocusClient(stack.s.url("planner"), timeout=120) as c:   # half of each chunk executed: asked twice as often
+        half = run_episode(c, "CBF-CubeOutAndIn-v1", seed=1, max_steps=20, env_kwargs={"variation": {}}, execute=4)
+    assert half["steps"] == 20 and half["requests"] == 6          # steps 0, 4, 8, 12, 16 and the last look
     assert sim_main(["--url", stack.s.url("planner"), "--env", "CBF-PutIntoBin-v1", "--seeds", "0",
                      "--max-steps", "8"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
