@@ -63,25 +63,6 @@ def test_a_tool_held_out_of_sight_is_not_let_go():
                                        gripper=GripperState(tcp, width=0.04, closing=True))).done
 
 
-def test_a_dropped_object_still_moving_is_not_placed():
-    """The release asks the object to be at rest, as the env's does: an apple let go on its
-    ellipse that still rolls (its centroid 3 cm from the previous observation's) is not placed;
-    one that stays is. At a sub-goal's first observation there is nothing to compare with."""
-    sg = make_sub_goal("place_apple_on_ellipse", obj="apple", target="red ellipse")
-    det = default_detector()
-    ell = Node("red ellipse", Role.TARGET, np.array([[x, y, 0.0] for x in (-0.05, 0.05) for y in (-0.03, 0.03)]))
-
-    def frame(x):
-        return SceneGraph([Node("gripper", Role.GRIPPER, np.full((4, 3), 0.2)),
-                           Node("apple", Role.OBJECT, np.array([x, 0.0, 0.03]) + np.zeros((4, 3))), ell],
-                          [Edge("apple", "red ellipse", "on")])
-
-    start, now = frame(-0.3), frame(0.0)
-    assert det.check(CompletionContext(sg, now, start, 40)).done
-    assert not det.check(CompletionContext(sg, now, start, 40, previous=frame(-0.03))).done
-    assert det.check(CompletionContext(sg, now, start, 40, previous=frame(-0.004))).success
-
-
 def test_region_and_plan_json_roundtrip():
     assert RegionPredicate(node="red cube", radius=0.05).holds(g({"red cube": [0.03, 0.03, 0.02]}), None)
     plan = Plan(instruction="x", sub_goals=[make_sub_goal("lift_cube_to_center", obj="red cube", obstacle="green cube")])

@@ -135,20 +135,3 @@ def test_policy_conditioned_on_the_skills_training_text():
     other = RecordingStages(skill_texts={"stack_cube": "stack the purple cube on the red cube"})
     serve(other, [0], new_episode("t", plan))
     assert other.texts == ["put the blue cube into the bin"]   # a skill the policy was not trained on
-
-
-def test_completion_sees_the_sub_goals_previous_observation():
-    """The release's rest check compares each observation with the sub-goal's previous one: the
-    runner hands it over (through the stored state), none at a sub-goal's first observation."""
-    seen = []
-
-    class Watching(RecordingStages):
-        def complete(self, ctx):
-            seen.append(None if ctx.previous is None else float(ctx.previous.node("red cube").centroid[0]))
-            return CompletionResult(len(seen) == 3, True, "done at the third look", "test")
-
-    plan = Plan(instruction="test", sub_goals=[make_sub_goal("put_into_bin", obj="red cube", bin="bin"),
-                                               make_sub_goal("take_out_of_bin", obj="red cube", bin="bin")])
-    serve(Watching(), [0, 8, 16, 24], new_episode("test", plan))
-    # sub-goal 1: none, then steps 0 and 8; done at 16, where sub-goal 2 starts afresh; then step 16
-    assert seen == [None, 0.0, 8.0, None, 16.0]

@@ -24,7 +24,6 @@ class CompletionContext:
     steps: int                        # env steps spent on the sub-goal so far
     rgb: object | None = None         # optional image for VLM detectors
     gripper: GripperState | None = None   # the hand's own state (opening, closing), for release checks
-    previous: SceneGraph | None = None    # the sub-goal's previous observation (None at its first)
 
 
 @dataclass
@@ -51,7 +50,7 @@ class GeometricCompletion:
         if missing:
             return CompletionResult(False, False, f"nodes {sorted(missing)} not in the graph", self.name)
         try:
-            ok = ctx.sub_goal.predicate.holds(ctx.graph, ctx.start_graph, ctx.gripper, ctx.previous)
+            ok = ctx.sub_goal.predicate.holds(ctx.graph, ctx.start_graph, ctx.gripper)
         except KeyError as exc:
             return CompletionResult(False, False, str(exc), self.name)
         return CompletionResult(True, True, "predicate holds", self.name) if ok else None

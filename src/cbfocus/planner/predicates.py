@@ -14,10 +14,6 @@ A predicate is one of:
   inside the convex hull of b's points, those of the sub-goal's start and the current ones
   together (the object hides part of its target once on it). Stricter than ``on``, whose
   footprint is b's box grown by a margin: the box of a turned ellipse reaches well past it;
-* ``{"kind": "resting", "node": a, "tolerance": m}``: a's centroid moved less than
-  ``tolerance`` since the sub-goal's previous observation: a dropped object that still rolls or
-  settles is not placed yet (the env's release asks the object to be at rest too). Without a
-  previous observation it holds (there is nothing to compare with);
 * ``{"kind": "hand_empty"}``: the fingers hold nothing: the gripper is open, or closed on
   nothing (narrower than ``min_width``). It reads the gripper's own state, not the graph: a
   hand that holds a tool hides most of it, and the ``grasping`` edge, which needs the TCP inside
@@ -50,8 +46,7 @@ class RelationPredicate(_P):
     dst: str
     negate: bool = False
 
-    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None,
-              previous: SceneGraph | None = None) -> bool:
+    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None) -> bool:
         return g.has(self.src, self.relation, self.dst) != self.negate
 
     def nodes(self) -> set[str]:
@@ -64,8 +59,7 @@ class RegionPredicate(_P):
     center: tuple[float, float] = (0.0, 0.0)
     radius: float = 0.05
 
-    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None,
-              previous: SceneGraph | None = None) -> bool:
+    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None) -> bool:
         c = g.node(self.node).centroid
         return float(np.hypot(c[0] - self.center[0], c[1] - self.center[1])) <= self.radius
 
@@ -79,8 +73,7 @@ class DisplacedPredicate(_P):
     direction: tuple[float, float, float]
     distance: float = 0.1
 
-    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None,
-              previous: SceneGraph | None = None) -> bool:
+    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None) -> bool:
         if start is None:
             return False
         d = np.asarray(self.direction, np.float64)
@@ -97,8 +90,7 @@ class StillPredicate(_P):
     node: str
     tolerance: float = 0.02
 
-    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None,
-              previous: SceneGraph | None = None) -> bool:
+    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None) -> bool:
         if start is None:
             return False
         moved = g.node(self.node).centroid[:2] - start.node(self.node).centroid[:2]
@@ -113,8 +105,7 @@ class WithinPredicate(_P):
     node: str
     target: str
 
-    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None,
-              previous: SceneGraph | None = None) -> bool:
+    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None) -> bool:
         import cv2
 
         pts = [g.node(self.target).points]
@@ -132,32 +123,13 @@ class WithinPredicate(_P):
         return {self.node, self.target}
 
 
-class RestingPredicate(_P):
-    kind: Literal["resting"] = "resting"
-    node: str
-    tolerance: float = 0.01
-
-    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None,
-              previous: SceneGraph | None = None) -> bool:
-        if previous is None or self.node not in previous.names:
-            return True
-        a, b = g.node(self.node), previous.node(self.node)
-        if len(a.points) == 0 or len(b.points) == 0:
-            return True
-        return float(np.linalg.norm(a.centroid - b.centroid)) < self.tolerance
-
-    def nodes(self) -> set[str]:
-        return {self.node}
-
-
 class HandEmptyPredicate(_P):
     kind: Literal["hand_empty"] = "hand_empty"
     # the ``grasping`` relation's opening range: fingers stopped by an object
     min_width: float = GeometricThresholds.grasp_min_width
     max_width: float = GeometricThresholds.grasp_max_width
 
-    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None,
-              previous: SceneGraph | None = None) -> bool:
+    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None) -> bool:
         if gripper is None:
             return True
         return not (gripper.closing and self.min_width <= gripper.width <= self.max_width)
@@ -170,9 +142,8 @@ class _Combination(_P):
     of: list["Predicate"]
     _combine = staticmethod(all)
 
-    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None,
-              previous: SceneGraph | None = None) -> bool:
-        return self._combine(p.holds(g, start, gripper, previous) for p in self.of)
+    def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None) -> bool:
+        return self._combine(p.holds(g, start, gripper) for p in self.of)
 
     def nodes(self) -> set[str]:
         return set().union(*(p.nodes() for p in self.of))
@@ -188,7 +159,7 @@ class AnyOf(_Combination):
 
 
 Predicate = Annotated[Union[RelationPredicate, RegionPredicate, DisplacedPredicate, StillPredicate, WithinPredicate,
-                            RestingPredicate, HandEmptyPredicate, AllOf, AnyOf],
+                            HandEmptyPredicate, AllOf, AnyOf],
                       Field(discriminator="kind")]
 AllOf.model_rebuild()
 AnyOf.model_rebuild()

@@ -12,8 +12,7 @@ from typing import Callable
 
 from cbfocus.graph.scene_graph import Role
 from cbfocus.planner.predicates import (
-    AllOf, DisplacedPredicate, HandEmptyPredicate, Predicate, RegionPredicate, RestingPredicate, StillPredicate, WithinPredicate,
-    rel,
+    AllOf, DisplacedPredicate, HandEmptyPredicate, Predicate, RegionPredicate, StillPredicate, WithinPredicate, rel,
 )
 
 GRIPPER = "gripper"
@@ -28,9 +27,7 @@ STILL = 0.02            # family 5: how far the obstacle may move in the table p
 
 
 def _released(obj: str) -> Predicate:
-    """Let go and at rest, as the env's release: no ``grasping`` edge, and the object has not
-    moved since the previous observation (a dropped apple may still roll off its ellipse)."""
-    return AllOf(of=[rel(GRIPPER, "grasping", obj, negate=True), RestingPredicate(node=obj)])
+    return rel(GRIPPER, "grasping", obj, negate=True)
 
 
 def _let_go(tool: str) -> Predicate:

@@ -62,7 +62,6 @@ class EpisodeState(BaseModel):
     index: int = 0
     start_step: int | None = None
     start_graph: dict[str, Any] | None = None    # SceneGraph.to_dict() at the sub-goal's start
-    last_graph: dict[str, Any] | None = None     # and at its latest observation (a release checks rest)
     history: list[dict[str, Any]] = Field(default_factory=list)
     memory: dict[str, Any] | None = None
     last_step: int = -1
@@ -186,11 +185,9 @@ class EpisodeRunner:
                     sub_goal_done = True
                     continue
             with self._timed("completion", timings):
-                previous = SceneGraph.from_dict(st.last_graph) if st.last_graph is not None else None
                 ctx = CompletionContext(sg, graph, SceneGraph.from_dict(st.start_graph), step - st.start_step,
-                                        rgb=obs.rgb, gripper=obs.gripper, previous=previous)
+                                        rgb=obs.rgb, gripper=obs.gripper)
                 verdict = self.stages.complete(ctx)
-                st.last_graph = graph.to_dict()
             if verdict.done:
                 completion = self._finish(st, step, verdict.success, f"{verdict.detector}: {verdict.reason}")
                 sub_goal_done = True
@@ -224,7 +221,7 @@ class EpisodeRunner:
         st.results.append(SubGoalResult(index=st.index, text=sg.text, skill=sg.skill, success=success, reason=reason,
                                         start_step=st.start_step if st.start_step is not None else step, end_step=step))
         st.index += 1
-        st.start_graph, st.start_step, st.history, st.last_graph = None, None, [], None
+        st.start_graph, st.start_step, st.history = None, None, []
         st.done = st.index >= len(st.plan.sub_goals)
         return reason
 
