@@ -38,8 +38,6 @@ import httpx
 EVAL_SEED_BASE = 10_000
 FAMILY_KEYS = {"cube_in_out": "cube_out_in", "sort_by_color": "sort_by_color", "stacking": "blocks_stacking",
                "tools": "tools_usage", "obstacles": "obstacle_avoidance"}
-PAPER = {"cube_out_in": 0.78, "sort_by_color": 0.79, "blocks_stacking": 0.93, "tools_usage": 0.88,
-         "obstacle_avoidance": 0.90}   # the paper's composition success (scene-graph policy)
 HELD_OUT = ("CBF-ObstacleAvoidanceBricks-v1",)
 
 
@@ -239,6 +237,8 @@ def markdown(summary: dict) -> str:
              "completed under the step limits (the env's predicates), mean over seeds.", ""]
     if summary.get("episodes_per_hour"):
         lines += [f"Throughput: {summary['episodes_per_hour']} episodes per hour.", ""]
+    from cbfocus.sim.registry import PAPER_COMPOSITION as PAPER
+
     lines += ["| family | single (mean over its atomic skills) | composition | paper (composition) |", "|---|---|---|---|"]
     for fam in PAPER:
         s, c = sg["single"].get(fam), sg["composition"].get(fam)
@@ -260,6 +260,8 @@ def plot(summary: dict, path: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
+
+    from cbfocus.sim.registry import PAPER_COMPOSITION as PAPER
 
     sg = summary["scene_graph"]
     fams = list(PAPER)

@@ -129,7 +129,8 @@ def test_card_only_rewrites_the_evaluation_of_the_shipped_weights(tmp_path, caps
     (Path(res) / "table.json").write_text(json.dumps(table))
     assert main(["--card-only", "--out", str(out), "--results", str(res)]) == 0
     card = (out / "MODEL_CARD.md").read_text()
-    assert "| cube_out_in | 0.90 | 0.81 |" in card and "50 seeds per scene" in card
+    assert "| cube_out_in | 0.90 | 0.81 | 0.78 |" in card and "50 seeds per scene" in card   # beside the paper's
+    assert "Below the paper's composition success on cube_out_in." in before and "Below the paper" not in card
     assert card.count("## Evaluation") == 1 and card.split("## Evaluation")[0] == before.split("## Evaluation")[0]
     (tmp_path / "other").mkdir()
     other = _results(tmp_path / "other", "0" * 64, "ddim 1 step(s)")

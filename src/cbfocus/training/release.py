@@ -23,6 +23,8 @@ from pathlib import Path
 
 import torch
 
+from cbfocus.sim.registry import PAPER_COMPOSITION
+
 
 def _ranges(seeds: list[int]) -> str:
     """[0, 1, 2, 5] -> "0–2, 5"."""
@@ -96,13 +98,21 @@ def evaluation_section(results: dict | None) -> list[str]:
              f"{sg['seeds']} seeds per scene, disjoint from the demonstrations' seeds; sampling "
              f"{sg.get('sampling') or 'not recorded'}; conditioned on the {sg.get('conditioning') or 'sub-goal text'}.",
              "",
-             "| family | single | composition |", "|---|---|---|"]
+             "| family | single | composition | paper (composition) |", "|---|---|---|---|"]
+    below = []
     for fam in sorted(set(sg.get("single", {})) | set(sg.get("composition", {}))):
-        s, c = sg["single"].get(fam), sg["composition"].get(fam)
-        lines.append(f"| {fam} | {'—' if s is None else f'{s:.2f}'} | {'—' if c is None else f'{c:.2f}'} |")
+        s, c, p = sg["single"].get(fam), sg["composition"].get(fam), PAPER_COMPOSITION.get(fam)
+        lines.append(f"| {fam} | {'—' if s is None else f'{s:.2f}'} | {'—' if c is None else f'{c:.2f}'} | "
+                     f"{'—' if p is None else f'{p:.2f}'} |")
+        if c is not None and p is not None and c < p:
+            below.append(fam)
     for env_id, v in sg.get("held_out", {}).items():
-        lines.append(f"| held out: {env_id} | | {v:.2f} |")
+        lines.append(f"| held out: {env_id} | | {v:.2f} | |")
     lines.append("")
+    if below:
+        lines += [f"Below the paper's composition success on {', '.join(below)}. The failure modes seen in the "
+                  "episodes and videos, and what was tried with each try's numbers, are in the project README "
+                  "(\"Training and evaluation on the benchmark\").", ""]
     return lines
 
 
