@@ -132,7 +132,7 @@ class HandEmptyPredicate(_P):
     def holds(self, g: SceneGraph, start: SceneGraph | None, gripper: GripperState | None = None) -> bool:
         if gripper is None:
             return True
-        return not (gripper.closing and self.min_width <= gripper.width <= self.max_width)
+        return not GeometricThresholds(grasp_min_width=self.min_width, grasp_max_width=self.max_width).fingers_stopped(gripper)
 
     def nodes(self) -> set[str]:
         return set()

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cbfocus.graph.scene_graph import Edge
-from cbfocus.relations.base import ObjectCloud, RelationQuery, RelationResult
+from cbfocus.relations.base import GripperState, ObjectCloud, RelationQuery, RelationResult
 from cbfocus.relations.vocab import Relation
 
 
@@ -47,6 +47,11 @@ class GeometricThresholds:
     next_to_gap: float = 0.05
     block_clearance: float = 0.01
     reach_blocking: bool = False
+
+    def fingers_stopped(self, g: GripperState) -> bool:
+        """The gripper is closing and its opening lies in the grasp range: fingers stopped by an
+        object (``grasping``'s first test, and the planner's ``hand_empty`` check)."""
+        return g.closing and self.grasp_min_width <= g.width <= self.grasp_max_width
 
 
 class _Box:
@@ -126,7 +131,7 @@ class GeometricRelations:
                     edges.add(Edge(b, a, Relation.NEXT_TO))
         g = query.gripper
         if g is not None:
-            if g.closing and th.grasp_min_width <= g.width <= th.grasp_max_width:
+            if th.fingers_stopped(g):
                 for n in names:
                     B = boxes[n]
                     if np.all(g.position >= B.lo - th.grasp_margin) and np.all(g.position <= B.hi + th.grasp_margin):
