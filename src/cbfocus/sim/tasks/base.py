@@ -31,6 +31,7 @@ from mani_skill.utils.structs import Pose
 
 from cbfocus.config import _Cfg
 from cbfocus.planner.skills import SKILLS
+from cbfocus.sim.robot import FocusPanda
 
 CUBE_HALF = 0.02
 CAMERA_EYE, CAMERA_TARGET = (0.35, 0.0, 0.45), (-0.05, 0.0, 0.0)
@@ -135,7 +136,11 @@ class FocusTableEnv(BaseEnv):
     instruction: str = ""
     default_variation = SceneVariation()
 
-    def __init__(self, *args, robot_uids="panda", robot_init_qpos_noise=0.02, variation=None, **kwargs):
+    def __init__(self, *args, robot_uids="panda", robot_init_qpos_noise=0.02, variation=None,
+                 robot_visuals: str = "decimated", **kwargs):
+        if robot_visuals not in ("decimated", "original"):
+            raise ValueError(f"robot_visuals must be 'decimated' or 'original', got {robot_visuals!r}")
+        self.robot_visuals = robot_visuals
         self.robot_init_qpos_noise = robot_init_qpos_noise
         v = self.default_variation if variation is None else variation
         self.variation = v if isinstance(v, SceneVariation) else SceneVariation(**v)
@@ -180,7 +185,15 @@ class FocusTableEnv(BaseEnv):
         return CameraConfig("render_camera", pose=pose, width=512, height=512, fov=1, near=0.01, far=100)
 
     def _load_agent(self, options: dict):
-        super()._load_agent(options, sapien.Pose(p=[-0.615, 0, 0]))
+        """The Panda, drawn with decimated visual meshes unless ``robot_visuals="original"``
+        (:mod:`cbfocus.sim.robot`: same physics, a camera picture at a third of the cost)."""
+        uids = self.robot_uids
+        if uids == "panda" and self.robot_visuals == "decimated":
+            self.robot_uids = FocusPanda      # ManiSkill builds an agent class given in place of a uid
+        try:
+            super()._load_agent(options, sapien.Pose(p=[-0.615, 0, 0]))
+        finally:
+            self.robot_uids = uids            # the table scene picks the robot's start pose by this uid
 
     def _rng(self) -> np.random.RandomState:
         return self._batched_episode_rng[0]
