@@ -1,14 +1,17 @@
 """Where the data set's time goes, per stage, and how long the whole default data set takes.
 
-    python bench/data_pipeline.py [--skills put_into_bin pull_cube_with_tool] [-n 3] [--frame-stride 4]
+    python bench/data_pipeline.py [--skills put_into_bin pull_cube_with_tool] [-n 4] [--frame-stride 4]
 
 On a few fresh demonstrations per skill (one process, so the stages are timed alone):
-  demos      the scripted expert recorded without cameras (s per demonstration)
+  demos      the scripted expert recorded without cameras (s per demonstration, the worker's
+             start left out)
   restore    recorded state set, camera rendered (RGB-D + segmentation), every frame_stride-th step
   focus      those frames through the focus path: segmentation, lifting, FPS, relations
   store      frames appended to the zarr store
+  original   the restore + render stage again with ManiSkill's own Panda meshes (the scenes draw
+             a decimated copy, :mod:`cbfocus.sim.robot`)
 and, as the reference, the old path on the same demonstrations: a physics replay with the camera
-on at every step and every step through the focus path. The default data set (100 demonstrations
+on at every step, ManiSkill's own Panda meshes and every step through the focus path. The default data set (100 demonstrations
 of each of the 13 skills, 2 workers) is then extrapolated from these rates and each skill's
 frames per demonstration; when ``--manifest`` (``python -m cbfocus.sim dataset``'s
 ``dataset.json``) holds a whole run's timings, the measured minutes are printed beside it.
@@ -27,10 +30,32 @@ from pathlib import Path
 
 
 
+class _Stamps(list):
+    """A queue for the demonstration worker that notes when each attempt ended."""
+
+    def put(self, item) -> None:
+        self.append((time.perf_counter(), item))
+
+
+def _expert_seconds(skill: str, out: Path, n: int) -> float:
+    """Seconds per successful demonstration of the generator's own worker, run in this process:
+    the time between its first and last attempt, per success (the worker's start, an env and
+    the imports, is paid once per skill and worker and left out)."""
+    from cbfocus.sim.demos import _worker
+
+    stamps = _Stamps()
+    _worker(skill, str(out), list(range(3 * n)), n, "bench", 0, stamps)
+    ok = sum(1 for _, (_, _, good) in stamps if good)
+    if len(stamps) < 2 or ok < n:
+        raise RuntimeError(f"{skill}: {ok} of {n} demonstrations succeeded")
+    span = stamps[-1][0] - stamps[0][0]
+    return span / (len(stamps) - 1) * len(stamps) / ok
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--skills", nargs="+", default=["put_into_bin", "pull_cube_with_tool"])
-    ap.add_argument("-n", type=int, default=3, help="demonstrations per skill")
+    ap.add_argument("-n", type=int, default=4, help="demonstrations per skill")
     ap.add_argument("--frame-stride", type=int, default=4)
     ap.add_argument("--workers", type=int, default=2, help="of the full build being extrapolated")
     ap.add_argument("--manifest", default="data/dataset.json")
@@ -40,7 +65,6 @@ def main(argv=None) -> int:
     import torch
 
     from cbfocus.sim.convert import convert_env, default_builder, load_trajectories, replay_episode, restore_episode
-    from cbfocus.sim.demos import generate
     from cbfocus.sim.registry import TRAINING
     from cbfocus.training.dataset import EpisodeInfo, EpisodeStore
 
@@ -49,15 +73,16 @@ def main(argv=None) -> int:
     rows, per_skill = [], {}
     ref_s, ref_frames = 0.0, 0
     for skill in args.skills:
-        t0 = time.perf_counter()
-        generate(skill, work / skill, args.n, workers=1, progress=False)
-        demo_s = (time.perf_counter() - t0) / args.n
+        demo_s = _expert_seconds(skill, work / skill, args.n)
         builder = default_builder(100)
         h5 = next((work / skill).glob("*.h5"))
         info, episodes = load_trajectories(h5)
         env = convert_env(info)
+        original_info = {**info, "env_kwargs": {**info.get("env_kwargs", {}), "robot_visuals": "original"}}
+        original = convert_env(original_info)
         store = EpisodeStore(work / "s.zarr", "a", max_nodes=4, points_per_node=100, state_dim=9, action_dim=8)
         clock: dict[str, float] = {}
+        clock_original: dict[str, float] = {}
         t_store, seen, steps = 0.0, 0, 0
         try:
             for ep in episodes[:args.n]:
@@ -67,16 +92,18 @@ def main(argv=None) -> int:
                 a0 = time.perf_counter()
                 store.add_episode(frames, EpisodeInfo(skill))
                 t_store += time.perf_counter() - a0
+                restore_episode(original, h5, ep, skill, builder, args.frame_stride, timings=clock_original)
             r0 = time.perf_counter()   # the reference: physics replay, every step rendered and focused
-            graphs, _, _ = replay_episode(h5, episodes[0], skill, builder, env_info=info)
+            graphs, _, _ = replay_episode(h5, episodes[0], skill, builder, env_info=original_info)
             ref_s += time.perf_counter() - r0
             ref_frames += len(graphs)
         finally:
             env.close()
+            original.close()
         convert_s = (clock["restore"] + clock["focus"] + t_store) / args.n
         per_skill[skill] = {"demo_s": demo_s, "steps": steps / args.n, "convert_s": convert_s}
         rows.append((skill, demo_s, seen / clock["restore"], seen / clock["focus"], steps / t_store, steps / args.n,
-                     convert_s))
+                     convert_s, seen / clock_original["restore"]))
     ref_fps = ref_frames / ref_s
     # extrapolation: every skill at the mean of the measured ones, 100 demonstrations, `workers` processes
     mean_demo = statistics.mean(v["demo_s"] for v in per_skill.values())
@@ -98,10 +125,10 @@ def main(argv=None) -> int:
              f"{args.n} fresh demonstrations per skill, one process, frame stride {args.frame_stride}; "
              f"reference: physics replay with every step rendered and focused ({ref_fps:.1f} frames/s).", "",
              "| skill | expert s / demo | restore+render frames/s | focus path frames/s | store steps/s | steps / demo "
-             "| convert s / demo |",
-             "|---|---|---|---|---|---|---|"]
+             "| convert s / demo | restore+render frames/s, ManiSkill's Panda meshes |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r[0]} | {r[1]:.2f} | {r[2]:.1f} | {r[3]:.1f} | {r[4]:.0f} | {r[5]:.0f} | {r[6]:.2f} |")
+        lines.append(f"| {r[0]} | {r[1]:.2f} | {r[2]:.1f} | {r[3]:.1f} | {r[4]:.0f} | {r[5]:.0f} | {r[6]:.2f} | {r[7]:.1f} |")
     lines += ["", f"Default data set (100 demonstrations × 13 skills, {args.workers} workers), extrapolated: "
               f"**{est_min:.1f} min**; with the reference path: {ref_min:.1f} min ({ref_min / est_min:.1f}×)."]
     if measured is not None:
