@@ -61,6 +61,8 @@ def main(argv=None) -> int:
     ap.add_argument("--manifest", default="data/dataset.json")
     ap.add_argument("--out", default="bench/results/data_pipeline.md")
     args = ap.parse_args(argv)
+    if args.n < 2:
+        ap.error("-n must be at least 2: the expert is timed between its first and last demonstration")
 
     import torch
 

@@ -78,6 +78,12 @@ def test_same_physics_and_the_same_focused_objects(demo):
                 assert abs(int(a.mask_area) - int(b.mask_area)) <= max(2, 0.05 * a.mask_area), (t, a.name)
                 assert np.linalg.norm(a.points.mean(0) - b.points.mean(0)) < 0.004, (t, a.name)
         assert compared >= 8
+        # a reconfiguring reset builds the robot again: still the decimated one, still uid "panda"
+        u = envs["decimated"].unwrapped
+        u.reset(seed=1, options={"reconfigure": True})
+        assert type(u.agent).__name__ == "FocusPanda" and u.robot_uids == "panda"
+        assert type(envs["original"].unwrapped.agent).__name__ == "Panda"
+        assert u.agent.urdf_path != envs["original"].unwrapped.agent.urdf_path
         assert max(differing) < 0.01        # the arm's outline moves by a pixel here and there
         assert max(differing) > 0           # and the two renders are not the same meshes
     finally:

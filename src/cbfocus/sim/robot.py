@@ -1,26 +1,26 @@
 """The robot of the benchmark's scenes: ManiSkill's Panda, drawn with lighter visual meshes.
 
 On a CPU (Mesa lavapipe) a picture of the 128 x 128 camera costs what its vertices cost, and
-ManiSkill's Panda draws 156k triangles (most of a scene's), so the camera took about 45 ms a
-frame on the 2-core machine, four fifths of the data set's conversion. :func:`decimated_urdf`
-makes, once, a copy of its URDF whose visual meshes are decimated to a tenth by quadric edge
-collapse (``fast-simplification``, the decimator PyVista and trimesh use), each part keeping
-its material; the collision meshes, the kinematics and the SRDF are the installed files, so
-the physics, the motion planner and every recorded state are unchanged. Only what a camera
-sees of the arm changes, by well under a pixel of the 128 x 128 camera
-(``tests/sim/test_robot.py`` compares the two renders: the masks of the scene's objects, which
-the focus path reads, are the same to a fraction of a percent).
+ManiSkill's Panda draws 136k triangles (most of a scene's), so rendering took four fifths of the
+data set's conversion. :func:`decimated_urdf` makes, once, a copy of its URDF whose visual
+meshes are decimated to a tenth (14k triangles) by quadric edge collapse
+(``fast-simplification``, the decimator PyVista and trimesh use), each part keeping its
+material; the collision meshes, the kinematics and the SRDF are the installed files, so the
+physics, the motion planner and every recorded state are unchanged. Only what a camera sees of
+the arm changes: its outline, by a pixel here and there (``tests/sim/test_robot.py`` restores
+a real demonstration in both and compares the focused objects).
 
-:class:`FocusPanda` is that Panda, the default of :class:`~cbfocus.sim.tasks.base.FocusTableEnv`;
-``robot_uids="panda"`` still gives ManiSkill's own. The copy lives in
-``$CBF_CACHE/panda-decimated-<key>/`` (``key``: the source URDF's and meshes' hash and the
-ratio), written to a temporary folder and renamed, so processes making it at once do not
-collide. Making it takes about a second; it is done when the first env is built, never on
-import.
+:class:`FocusPanda` is that Panda, what :class:`~cbfocus.sim.tasks.base.FocusTableEnv` loads
+for ``robot_uids="panda"`` unless ``robot_visuals="original"``. The copy lives in
+``$CBF_CACHE/panda-decimated-<key>/`` (``key``: the hash of the source URDF, SRDF and meshes,
+the ratio, this module's decimation version and the two libraries' versions), written to a
+temporary folder and renamed, so processes making it at once do not collide. Making it takes
+about a second; it is done when the first env of a process is built, never on import.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import shutil
@@ -32,6 +32,7 @@ from mani_skill.agents.robots.panda.panda import Panda
 
 KEEP = 0.1            # the fraction of each visual part's triangles kept
 MIN_FACES = 500       # parts with fewer triangles are copied as they are
+VERSION = 1           # of decimate_glb: a change to it makes a new copy
 
 
 def source_urdf() -> Path:
@@ -39,7 +40,10 @@ def source_urdf() -> Path:
 
 
 def _key(files: list[Path], keep: float) -> str:
-    h = hashlib.sha256(f"{keep}:{MIN_FACES}".encode())
+    from importlib.metadata import version
+
+    libs = ":".join(version(d) for d in ("trimesh", "fast-simplification"))
+    h = hashlib.sha256(f"{keep}:{MIN_FACES}:{VERSION}:{libs}".encode())
     for p in files:
         h.update(p.name.encode())
         h.update(p.read_bytes())
@@ -73,16 +77,22 @@ def decimate_glb(src: Path, dst: Path, keep: float = KEEP) -> tuple[int, int]:
 
 def decimated_urdf(cache: Path | None = None, keep: float = KEEP) -> Path:
     """The URDF of ManiSkill's Panda with decimated visual meshes (made once into ``cache``,
-    default ``$CBF_CACHE``); its SRDF lies beside it, as ManiSkill's motion planner expects."""
+    default ``$CBF_CACHE``); its SRDF lies beside it, as ManiSkill's motion planner expects.
+    Known once per process (scenes with variation rebuild the robot at every reset)."""
     from cbfocus.sim.setup import cache_dir
 
+    return _decimated_urdf((cache or cache_dir()).absolute(), keep)
+
+
+@functools.lru_cache(maxsize=8)
+def _decimated_urdf(cache: Path, keep: float) -> Path:
     urdf = source_urdf()
     root = ElementTree.fromstring(urdf.read_text())
     visual = sorted({m.get("filename") for m in root.iterfind(".//visual/geometry/mesh")})
     meshes = [urdf.parent / v for v in visual]
     collision = sorted({str(Path(m.get("filename")).parent) for m in root.iterfind(".//collision/geometry/mesh")})
     sources = [urdf, urdf.with_suffix(".srdf"), *meshes, *(f for c in collision for f in sorted((urdf.parent / c).iterdir()))]
-    out = (cache or cache_dir()) / f"panda-decimated-{_key(sources, keep)}"
+    out = cache / f"panda-decimated-{_key(sources, keep)}"
     made = out / urdf.name
     if made.exists():
         return made
@@ -99,6 +109,7 @@ def decimated_urdf(cache: Path | None = None, keep: float = KEEP) -> Path:
             shutil.copytree(urdf.parent / rel, tmp / rel, dirs_exist_ok=True)
         shutil.copy(urdf, tmp / urdf.name)
         shutil.copy(urdf.with_suffix(".srdf"), tmp / urdf.with_suffix(".srdf").name)
+        tmp.chmod(0o755)   # mkdtemp's folder is the user's alone; the cache may be shared
         try:
             os.rename(tmp, out)
         except OSError:   # another process made it first
