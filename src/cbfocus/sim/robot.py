@@ -102,7 +102,10 @@ def _decimated_urdf(cache: Path, keep: float) -> Path:
         for rel, src in zip(visual, meshes):
             dst = tmp / rel
             dst.parent.mkdir(parents=True, exist_ok=True)
-            decimate_glb(src, dst, keep) if src.suffix == ".glb" else shutil.copy(src, dst)
+            if src.suffix == ".glb":
+                decimate_glb(src, dst, keep)
+            else:
+                shutil.copy(src, dst)
         # the same relative paths as the original (mplib resolves them against the URDF's folder and
         # reads the convex parts beside each collision mesh): the collision folders are copied whole
         for rel in collision:
