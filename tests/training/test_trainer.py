@@ -5,7 +5,11 @@ import pytest
 import torch
 
 from cbfocus.config import TrainConfig
+from cbfocus.graph.scene_graph import ROLES, Edge, Node, SceneGraph
+from cbfocus.graph.tensors import edges_from_bits
 from cbfocus.policy.checkpoint import load_checkpoint
+from cbfocus.policy.policy import FocusPolicy
+from cbfocus.relations.vocab import RELATIONS
 from cbfocus.training.synthetic import make_dataset, task_config
 from cbfocus.training.trainer import Trainer
 
@@ -73,3 +77,48 @@ def test_init_from_a_checkpoint(tmp_path, minilm):
     wider = cfg.model_copy(update={"unet": cfg.unet.model_copy(update={"diffusion_step_embed_dim": 16})})
     with pytest.raises(ValueError, match="unet"):
         Trainer(store, wider, tc, tmp_path / "bad", minilm, progress=False, init_from=path)
+
+
+def _stored_graph(data: dict, i: int) -> SceneGraph:
+    """Frame ``i`` of a loaded store as the scene graph serving would hand the policy."""
+    present = np.flatnonzero(data["node_mask"][i])
+    names = [f"n{k}" for k in present]
+    nodes = [Node(n, ROLES[int(data["roles"][i, k])], data["points"][i, k]) for n, k in zip(names, present)]
+    on = edges_from_bits(data["edge_bits"][i])[np.ix_(present, present)]
+    edges = [Edge(names[s], names[d], RELATIONS[r]) for s, d, r in zip(*np.nonzero(on))]
+    return SceneGraph(nodes, edges, robot_state=data["state"][i])
+
+
+def test_a_frozen_encoder_trains_the_denoiser_on_the_served_features(tmp_path, minilm):
+    """``freeze_encoder``: the graph feature of each stored frame is the one the served policy
+    computes for that frame's graph (train as you serve); the encoder and the normalizer stay
+    the checkpoint's while the U-Net and text projection learn; a run is resumed only the way
+    it was made."""
+    cfg = task_config()
+    store = make_dataset(str(tmp_path / "data"), 4, True, cfg)
+    tc = TrainConfig(num_steps=3, batch_size=8, warmup_steps=1, checkpoint_every=100, log_every=1)
+    path = Trainer(store, cfg, tc, tmp_path / "base", minilm, progress=False).train()
+    src = load_checkpoint(path)
+    other = make_dataset(str(tmp_path / "other"), 3, True, cfg, seed=7)
+    with pytest.raises(ValueError, match="init_from"):
+        Trainer(other, cfg, tc, tmp_path / "bad", minilm, progress=False, freeze_encoder=True)
+    tuned = Trainer(other, cfg, tc, tmp_path / "tuned", minilm, progress=False, init_from=path, freeze_encoder=True)
+    served = FocusPolicy.from_checkpoint(path, text_encoder=minilm)
+    data = other.load()
+    observed = np.flatnonzero(data["observed"])
+    assert len(observed) > 10 and "points" not in tuned.sampler.data
+    for i in observed[:: max(1, len(observed) // 12)]:
+        feature, _ = served.graph_feature(_stored_graph(data, i))
+        np.testing.assert_allclose(tuned.sampler.data["feature"][i], feature, rtol=1e-5, atol=1e-5)
+    tuned.train()
+    ck = load_checkpoint(tmp_path / "tuned" / "checkpoint")
+    assert ck.meta["init_from"]["frozen_encoder"] is True
+    encoder = ("node_encoder.", "gat.")
+    moved = [k for k, v in ck.state_dict.items() if not torch.equal(v, src.state_dict[k])]
+    assert moved and all(not k.startswith(encoder) for k in moved)
+    assert any(k.startswith("unet.") for k in moved) and any(k.startswith("text_proj.") for k in moved)
+    np.testing.assert_array_equal(ck.normalizer.state.lo, src.normalizer.state.lo)   # not refitted on `other`
+    np.testing.assert_array_equal(ck.normalizer.action.hi, src.normalizer.action.hi)
+    with pytest.raises(ValueError, match="frozen graph encoder"):
+        Trainer(other, cfg, tc.model_copy(update={"num_steps": 5}), tmp_path / "tuned", minilm, progress=False,
+                init_from=path).train()

@@ -38,12 +38,23 @@ class FocusPolicyNet(nn.Module):
         B, To = points.shape[:2]
         flat = lambda x: x.flatten(0, 1)  # noqa: E731
         feat = self.encode_graph(flat(points), flat(node_mask), flat(roles), flat(edges), flat(state)).view(B, To, -1)
-        return self.unet(noisy_action, timesteps, self.global_cond(feat, state, text_emb))
+        return self.denoise(feat, state, text_emb, noisy_action, timesteps)
+
+    def denoise(self, graph_feat: torch.Tensor, state: torch.Tensor, text_emb: torch.Tensor,
+                noisy_action: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
+        """The pass after the graph encoder: graph features (B, To, G) of the histories, as
+        :meth:`encode_graph` gives them, instead of the graphs; otherwise :meth:`forward`."""
+        return self.unet(noisy_action, timesteps, self.global_cond(graph_feat, state, text_emb))
 
     def global_cond(self, graph_feat: torch.Tensor, state: torch.Tensor, text_emb: torch.Tensor) -> torch.Tensor:
         """graph_feat (B, To, G), normalized state (B, To, S), text_emb (B, Dt) -> (B, To*(G+S+T))."""
         t = self.text_proj(text_emb)[:, None, :].expand(-1, graph_feat.shape[1], -1)
         return torch.cat([graph_feat, state, t], dim=-1).flatten(1)
+
+    @property
+    def encoder_modules(self) -> tuple[nn.Module, ...]:
+        """The graph encoder: what turns one focused graph and robot state into its feature."""
+        return self.node_encoder, self.gat
 
     # Everything constant across denoising steps, projected for the U-Net's FiLM layers
     # (``unet.project_global(global_cond(...))``), in two parts: the text's share is constant for
@@ -72,3 +83,17 @@ class FocusPolicyNet(nn.Module):
         w = weights or self.cond_weights()
         obs = torch.cat([graph_feat, state], dim=-1).flatten(1)
         return F.linear(F.mish(obs), w["obs"]) + text_part
+
+
+class Denoiser(nn.Module):
+    """The trainable part of a :class:`FocusPolicyNet` whose graph encoder is frozen (its text
+    projection and U-Net, sharing the net's parameters); ``forward`` is the net's
+    :meth:`~FocusPolicyNet.denoise`, so that DistributedDataParallel can wrap it."""
+
+    def __init__(self, net: FocusPolicyNet) -> None:
+        super().__init__()
+        self.text_proj, self.unet = net.text_proj, net.unet
+        self._net = (net,)   # a tuple: not registered, so the encoder's parameters stay out
+
+    def forward(self, graph_feat, state, text_emb, noisy_action, timesteps) -> torch.Tensor:
+        return self._net[0].denoise(graph_feat, state, text_emb, noisy_action, timesteps)

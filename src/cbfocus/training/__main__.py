@@ -35,6 +35,9 @@ def main(argv=None) -> int:
     ap.add_argument("--fresh", action="store_true", help="discard an existing training state in --out")
     ap.add_argument("--init-from", help="a policy checkpoint to start the weights from (fine-tuning); "
                                         "the optimizer, schedule and normalizer start anew")
+    ap.add_argument("--freeze-encoder", action="store_true",
+                    help="with --init-from: keep its graph encoder and normalizer, train the text projection "
+                         "and U-Net on graph features computed once per frame")
     ap.add_argument("--stop-at", type=int, help="stop (and save) at this step of the --steps schedule; "
                                                "a later run with the same --steps resumes from it")
     args = ap.parse_args(argv)
@@ -50,7 +53,7 @@ def main(argv=None) -> int:
         ap.error("--stop-at must be at least 1")
     try:
         trainer = Trainer(store, cfg, tc, args.out, make_text_encoder(cfg.text), fresh=args.fresh,
-                          init_from=args.init_from)
+                          init_from=args.init_from, freeze_encoder=args.freeze_encoder)
     except (CheckpointError, ValueError) as exc:   # a missing or mismatched --init-from, a store that does not fit
         ap.error(str(exc))
     path = trainer.train(resume=True, stop_at=args.stop_at)

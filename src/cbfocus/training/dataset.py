@@ -251,9 +251,15 @@ class SequenceSampler:
         return len(self.indices)
 
     def batch(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        """The sequences ``rows``: their observation histories (the graphs' arrays, or the graph
+        features where ``data`` holds a ``feature`` field (T, G) in their place: training on a
+        frozen graph encoder), robot states, action chunks and text ids."""
         idx = self.indices[rows]                    # (B, H)
         obs = self.obs_indices[rows]                # (B, To)
         d = self.data
+        if "feature" in d:
+            return {"feature": d["feature"][obs], "state": d["state"][obs], "action": d["action"][idx],
+                    "text_id": d["text_id"][idx[:, 0]]}
         return {
             "points": d["points"][obs], "node_mask": d["node_mask"][obs], "roles": d["roles"][obs].astype(np.int64),
             "edges": edges_from_bits(d["edge_bits"][obs], NUM_RELATIONS), "state": d["state"][obs],

@@ -1,4 +1,5 @@
-"""End-to-end training of node encoder, GAT, text projection and U-Net.
+"""End-to-end training of node encoder, GAT, text projection and U-Net (or of the text projection
+and U-Net alone, on the features of a frozen graph encoder).
 
 AdamW, cosine schedule with linear warm-up (diffusers ``get_scheduler``), EMA of the weights
 (diffusers ``EMAModel``), noise- or sample-prediction loss under a DDPM schedule. Progress bar
@@ -33,7 +34,8 @@ from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
 from cbfocus.config import PolicyConfig, TrainConfig
-from cbfocus.models.policy_net import FocusPolicyNet
+from cbfocus.graph.tensors import NUM_RELATIONS, edges_from_bits
+from cbfocus.models.policy_net import Denoiser, FocusPolicyNet
 from cbfocus.models.text import TextEncoder
 from cbfocus.policy.checkpoint import save_checkpoint
 from cbfocus.policy.diffusion import training_scheduler
@@ -153,17 +155,41 @@ def make_optimizer(net: torch.nn.Module, lr: float, weight_decay: float, betas: 
     return torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=weight_decay, betas=betas, fused=fused)
 
 
+@torch.no_grad()
+def with_graph_features(net: FocusPolicyNet, data: dict[str, np.ndarray], device: torch.device | str = "cpu",
+                        batch: int = 512, progress: bool = False) -> dict[str, np.ndarray]:
+    """``data`` (a loaded store, states normalized) with ``net``'s graph feature (T, G) of every
+    observed frame (zeros elsewhere, never sampled) in place of the graphs' arrays; in float32,
+    as a served policy computes them."""
+    obs = np.flatnonzero(data["observed"])
+    feats = np.zeros((len(data["state"]), net.cfg.gat.out_dim), np.float32)
+    t = lambda a, dtype=None: torch.from_numpy(a if dtype is None else a.astype(dtype)).to(device)  # noqa: E731
+    for i in tqdm(range(0, len(obs), batch), desc="graph features", disable=not progress, dynamic_ncols=True):
+        r = obs[i:i + batch]
+        f = net.encode_graph(t(data["points"][r]), t(data["node_mask"][r]), t(data["roles"][r], np.int64),
+                             t(edges_from_bits(data["edge_bits"][r], NUM_RELATIONS)), t(data["state"][r]))
+        feats[r] = f.float().cpu().numpy()
+    keep = {k: v for k, v in data.items() if k not in ("points", "node_mask", "roles", "edge_bits")}
+    return {**keep, "feature": feats}
+
+
 class Trainer:
     def __init__(self, store: EpisodeStore, cfg: PolicyConfig, tcfg: TrainConfig, out_dir: str | os.PathLike,
                  text_encoder: TextEncoder, progress: bool = True, episodes: Sequence[int] | None = None,
-                 fresh: bool = False, init_from: str | os.PathLike | None = None) -> None:
+                 fresh: bool = False, init_from: str | os.PathLike | None = None, freeze_encoder: bool = False) -> None:
         """``episodes``: train on these episodes of the store only (default: all), e.g. to hold
         some out for :func:`cbfocus.training.evaluate.chunk_error`. ``fresh``: discard a training
         state in ``out_dir`` (rank 0 deletes it, the others wait). ``init_from``: a policy
         checkpoint whose weights the network starts from (fine-tuning, e.g. on a new data set);
         its architecture must be ``cfg``'s. The optimizer, the schedule and the normalizer start
         anew (the normalizer is fitted on this store); a training state in ``out_dir`` still wins
-        on resume."""
+        on resume. ``freeze_encoder`` (with ``init_from``): keep that checkpoint's graph encoder
+        (node encoder and GAT) and its normalizer as they are, compute the graph feature of every
+        observed frame once, and train the text projection and the U-Net on those features, the
+        ones a policy with this encoder computes at serving time; a step then skips the
+        PointNet and the GAT, forward and backward."""
+        if freeze_encoder and init_from is None:
+            raise ValueError("freeze_encoder needs init_from: the checkpoint whose graph encoder is kept")
         if store.max_nodes > cfg.gat.max_nodes or store.points_per_node != cfg.points_per_node:
             raise ValueError(f"store (max_nodes={store.max_nodes}, points={store.points_per_node}) does not fit "
                              f"the config (max_nodes={cfg.gat.max_nodes}, points={cfg.points_per_node})")
@@ -185,22 +211,31 @@ class Trainer:
             data, ends = store.load(), store.episode_ends
         else:
             data, ends = store.load_episodes(episodes)
-        self.normalizer = PolicyNormalizer.fit(data["state"], data["action"])
+        init = self._read_init(init_from) if init_from is not None else None
+        self.frozen = bool(freeze_encoder)
+        self.normalizer = init.normalizer if self.frozen else PolicyNormalizer.fit(data["state"], data["action"])
         data["state"] = self.normalizer.state.normalize(data["state"])
         data["action"] = self.normalizer.action.normalize(data["action"])
-        self.sampler = SequenceSampler.for_policy(data, ends, cfg)
         self.texts = store.texts
         self.text_table = torch.as_tensor(text_encoder.encode(self.texts), dtype=torch.float32, device=self.device)
         torch.manual_seed(tcfg.seed)
         self.net = FocusPolicyNet(cfg).to(self.device)
-        start = self._load_init(init_from) if init_from is not None else None
-        self.model = self.net   # what the loss runs: DDP's wrapper under torchrun
+        if init is not None:
+            self.net.load_state_dict({k: v.to(self.device) for k, v in init.state_dict.items()})
+        trained: torch.nn.Module = self.net
+        if self.frozen:
+            for m in self.net.encoder_modules:
+                m.requires_grad_(False)
+            data = with_graph_features(self.net, data, self.device, progress=self.progress)
+            trained = Denoiser(self.net)
+        self.sampler = SequenceSampler.for_policy(data, ends, cfg)
+        self.model = trained   # what the loss runs: DDP's wrapper under torchrun
         if self.dist.world > 1:
             from torch.nn.parallel import DistributedDataParallel
 
-            self.model = DistributedDataParallel(self.net, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+            self.model = DistributedDataParallel(trained, device_ids=[self.device.index] if self.device.type == "cuda" else None)
         self.ema = EMAModel(self.net.parameters(), power=tcfg.ema_power, foreach=True)
-        self.opt = make_optimizer(self.net, tcfg.lr, tcfg.weight_decay, tcfg.betas)
+        self.opt = make_optimizer(trained, tcfg.lr, tcfg.weight_decay, tcfg.betas)
         self.lr_sched = get_scheduler("cosine", optimizer=self.opt, num_warmup_steps=tcfg.warmup_steps,
                                       num_training_steps=tcfg.num_steps)
         self.noise_sched = training_scheduler(cfg.diffusion)
@@ -209,11 +244,13 @@ class Trainer:
                      "episodes": store.n_episodes if episodes is None else [int(e) for e in episodes],
                      "train": json.loads(tcfg.model_dump_json()), "processes": self.dist.world,
                      "precision": str(self.amp).replace("torch.", "") if self.amp else "float32"}
-        if start is not None:
-            self.meta["init_from"] = start
+        if init is not None:
+            self.meta["init_from"] = {"checkpoint_id": init.checkpoint_id, "step": init.meta.get("step"),
+                                      "store": init.meta.get("store"), "path": str(init_from),
+                                      "frozen_encoder": self.frozen}
 
-    def _load_init(self, path: str | os.PathLike) -> dict:
-        """Copy a policy checkpoint's weights into the network; what the card records of it."""
+    def _read_init(self, path: str | os.PathLike):
+        """The policy checkpoint to start from, refused when its architecture is not this run's."""
         from cbfocus.policy.checkpoint import load_checkpoint
 
         ck = load_checkpoint(path)
@@ -222,9 +259,7 @@ class Trainer:
         if mine != theirs:
             diff = sorted(k for k in mine if mine[k] != theirs.get(k))
             raise ValueError(f"{path}: its policy config differs from this run's in {', '.join(diff)}")
-        self.net.load_state_dict({k: v.to(self.device) for k, v in ck.state_dict.items()})
-        return {"checkpoint_id": ck.checkpoint_id, "step": ck.meta.get("step"), "store": ck.meta.get("store"),
-                "path": str(path)}
+        return ck
 
     # ---- state ---------------------------------------------------------------------------
     def save_state(self) -> None:
@@ -236,7 +271,7 @@ class Trainer:
             for name, v in st.items():
                 tensors[f"opt.{pid}.{name}"] = torch.as_tensor(v).detach().cpu().contiguous()
         doc = {"step": self.step, "ema_optimization_step": int(self.ema.optimization_step),
-               "param_groups": opt["param_groups"]}
+               "param_groups": opt["param_groups"], "frozen_encoder": self.frozen}
         tmp = self.out / (STATE_FILE + ".tmp")
         # the step and the optimizer's settings travel inside the tensor file: one atomic rename
         save_file(tensors, str(tmp), metadata={"train_state": json.dumps(doc)})
@@ -256,6 +291,10 @@ class Trainer:
             doc = json.loads((self.out / STATE_JSON).read_text())
         else:
             return False
+        if bool(doc.get("frozen_encoder", False)) != self.frozen:
+            raise ValueError(f"the training state in {str(self.out)!r} was made "
+                             f"{'with' if doc.get('frozen_encoder') else 'without'} a frozen graph encoder: "
+                             f"resume it the same way, or start anew (fresh)")
         t = load_file(str(self.out / STATE_FILE), device=str(self.device))
         self.net.load_state_dict({k[4:]: v for k, v in t.items() if k.startswith("net.")})
         for i, p in enumerate(self.ema.shadow_params):
@@ -285,10 +324,17 @@ class Trainer:
 
     # ---- loop ----------------------------------------------------------------------------
     def _tensor_batch(self, b: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-        dev = self.device
-        return {"points": torch.from_numpy(b["points"]).to(dev), "node_mask": torch.from_numpy(b["node_mask"]).to(dev),
-                "roles": torch.from_numpy(b["roles"]).to(dev), "edges": torch.from_numpy(b["edges"]).to(dev),
-                "state": torch.from_numpy(b["state"]).to(dev), "action": torch.from_numpy(b["action"]).to(dev)}
+        return {k: torch.from_numpy(v).to(self.device) for k, v in b.items() if k != "text_id"}
+
+    def _loss(self, batch: dict[str, torch.Tensor], text: torch.Tensor, noise: torch.Tensor,
+              t: torch.Tensor) -> torch.Tensor:
+        if not self.frozen:
+            return diffusion_loss(self.model, batch, text, self.noise_sched, noise=noise, timesteps=t)
+
+        def unet(noisy, ts, _):
+            return self.model(batch["feature"], batch["state"], text, noisy, ts)
+
+        return denoising_loss(unet, None, batch["action"], self.noise_sched, noise=noise, timesteps=t)
 
     def train(self, resume: bool = True, stop_at: int | None = None) -> Path:
         """Train to ``num_steps`` (resuming a saved state), or only to ``stop_at``: the state and
@@ -322,7 +368,7 @@ class Trainer:
                 batch = self._tensor_batch(nb)
                 text = self.text_table[torch.from_numpy(nb["text_id"]).long().to(self.device)]
                 with torch.autocast(self.device.type, dtype=self.amp or torch.float32, enabled=self.amp is not None):
-                    loss = diffusion_loss(self.model, batch, text, self.noise_sched, noise=noise[rows], timesteps=t[rows])
+                    loss = self._loss(batch, text, noise[rows], t[rows])
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
                 self.opt.step()
