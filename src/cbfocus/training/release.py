@@ -70,8 +70,14 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
               f"- text input: {_text_input(meta)}"]
     if meta.get("init_from"):
         src = meta["init_from"]
-        lines.append(f"- weights started from policy `{src.get('checkpoint_id')}` ({src.get('step')} steps on "
-                     f"{src.get('store')}); optimizer, schedule and normalizer started anew on this run's data")
+        if src.get("frozen_encoder"):
+            lines.append(f"- weights started from policy `{src.get('checkpoint_id')}` ({src.get('step')} steps on "
+                         f"{src.get('store')}), its graph encoder (node encoder and GAT) and normalizer kept frozen: "
+                         "this run trained the text projection and the U-Net on the graph features of that encoder; "
+                         "optimizer and schedule started anew")
+        else:
+            lines.append(f"- weights started from policy `{src.get('checkpoint_id')}` ({src.get('step')} steps on "
+                         f"{src.get('store')}); optimizer, schedule and normalizer started anew on this run's data")
     lines.append("")
     if dataset:
         lines += ["## Data", "", f"`python -m cbfocus.sim dataset`: {dataset['demos_per_skill']} scripted-expert "

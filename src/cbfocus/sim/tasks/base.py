@@ -16,6 +16,7 @@ the episode terminates.
 from __future__ import annotations
 
 import colorsys
+import os
 from pathlib import Path
 
 import numpy as np
@@ -88,7 +89,9 @@ def disc_mesh() -> str:
         import trimesh
 
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.obj")
+        # a name of this process's own: workers that start together on a fresh cache each write
+        # a whole file, and the last rename wins (the files are the same)
+        tmp = path.with_name(f"unit_disc.{os.getpid()}.tmp.obj")
         trimesh.creation.cylinder(radius=1.0, height=1.0, sections=48).export(tmp)
         tmp.replace(path)
     return str(path)
