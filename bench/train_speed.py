@@ -17,8 +17,8 @@ Variants, the first being the reference of the ratios:
                 with bf16 matrix units, ``precision: auto``)
   frozen        fast with the graph encoder frozen (``--freeze-encoder``): the text projection and
                 U-Net train on graph features computed once per frame (that pass is timed apart)
-The last line is ``train_steps_per_s: <x>`` of the frozen-encoder recipe with the ratio to the
-reference, and the end-to-end settings' (``fast``) rate.
+The last line is ``train_steps_per_s: <x>`` of the trainer's end-to-end settings (``fast``, what
+``make train`` runs) with the ratio to the reference, then the frozen encoder's rate and ratio.
 """
 
 from __future__ import annotations
@@ -174,9 +174,9 @@ def main(argv=None) -> int:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(text)
     print(text)
-    print(f"end-to-end (fast) steps/s: {1e3 / ms['fast']:.2f}")
-    print(f"train_steps_per_s: {1e3 / ms['frozen']:.2f} reference_steps_per_s: {1e3 / ref:.2f} "
-          f"ratio: {ref / ms['frozen']:.2f}x")
+    print(f"train_steps_per_s: {1e3 / ms['fast']:.2f} reference_steps_per_s: {1e3 / ref:.2f} "
+          f"ratio: {ref / ms['fast']:.2f}x frozen_encoder_steps_per_s: {1e3 / ms['frozen']:.2f} "
+          f"frozen_ratio: {ref / ms['frozen']:.2f}x")
     return 0
 
 

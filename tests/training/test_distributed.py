@@ -49,17 +49,21 @@ def test_two_processes_match_one_with_a_frozen_encoder(tmp_path):
     """``--freeze-encoder`` under torchrun: DDP wraps the denoiser alone; two processes train what
     one does, and the encoder stays the checkpoint's in both."""
     make_dataset(str(tmp_path / "data"), 3, True, task_config())
-    args = ["--store", str(tmp_path / "data"), "--preset", "tiny", "--steps", "2", "--batch-size", "8",
+    args = ["--store", str(tmp_path / "data"), "--preset", "tiny", "--steps", "3", "--batch-size", "8",
             "--warmup-steps", "1", "--precision", "fp32", "--lr", "1e-3", "--log-every", "1"]
-    base = _train(args, tmp_path / "base", 1)
+    _train(args, tmp_path / "base", 1)
     frozen = [*args, "--init-from", str(tmp_path / "base" / "checkpoint"), "--freeze-encoder"]
     one = _train(frozen, tmp_path / "one", 1)
     two = _train(frozen, tmp_path / "two", 2)
+    init = load_file(str(tmp_path / "base" / "checkpoint" / "model.safetensors"))   # keys "net.<param>"
     encoder = [k for k in one if k.startswith(("net.node_encoder.", "net.gat."))]
-    assert encoder and all((one[k] == two[k]).all() for k in encoder)
-    init = load_file(str(tmp_path / "base" / "checkpoint" / "model.safetensors"))
-    assert all((one[k] == init[k].float()).all() for k in encoder)
+    assert encoder and all((one[k] == init[k].float()).all() and (two[k] == one[k]).all() for k in encoder)
     trained = [k for k in one if k.startswith(("net.unet.", "net.text_proj."))]
     gap = float(sum(((one[k] - two[k]) ** 2).sum() for k in trained)) ** 0.5
-    moved = float(sum(((one[k] - base[k]) ** 2).sum() for k in trained)) ** 0.5
+    moved = float(sum(((one[k] - init[k].float()) ** 2).sum() for k in trained)) ** 0.5
     assert moved > 0 and gap < 0.01 * moved, (gap, moved)
+
+    def losses(run):
+        return [float(r["loss"]) for r in csv.DictReader(open(tmp_path / run / "loss.csv"))]
+
+    assert len(losses("two")) == 3 and all(abs(a - b) < 1e-4 * max(1.0, a) for a, b in zip(losses("one"), losses("two")))

@@ -91,9 +91,9 @@ def _stored_graph(data: dict, i: int) -> SceneGraph:
 
 def test_a_frozen_encoder_trains_the_denoiser_on_the_served_features(tmp_path, minilm):
     """``freeze_encoder``: the graph feature of each stored frame is the one the served policy
-    computes for that frame's graph (train as you serve); the encoder and the normalizer stay
-    the checkpoint's while the U-Net and text projection learn; a run is resumed only the way
-    it was made."""
+    computes for that frame's graph, with either backend (train as you serve); the encoder and
+    the state normalizer stay the checkpoint's while the U-Net and text projection learn; a
+    saved state is refused, before any work, by a run made the other way."""
     cfg = task_config()
     store = make_dataset(str(tmp_path / "data"), 4, True, cfg)
     tc = TrainConfig(num_steps=3, batch_size=8, warmup_steps=1, checkpoint_every=100, log_every=1)
@@ -103,13 +103,15 @@ def test_a_frozen_encoder_trains_the_denoiser_on_the_served_features(tmp_path, m
     with pytest.raises(ValueError, match="init_from"):
         Trainer(other, cfg, tc, tmp_path / "bad", minilm, progress=False, freeze_encoder=True)
     tuned = Trainer(other, cfg, tc, tmp_path / "tuned", minilm, progress=False, init_from=path, freeze_encoder=True)
-    served = FocusPolicy.from_checkpoint(path, text_encoder=minilm)
+    served = [FocusPolicy.from_checkpoint(path, text_encoder=minilm),
+              FocusPolicy.from_checkpoint(path, "onnx", str(tmp_path / "onnx"), text_encoder=minilm)]
     data = other.load()
     observed = np.flatnonzero(data["observed"])
     assert len(observed) > 10 and "points" not in tuned.sampler.data
     for i in observed[:: max(1, len(observed) // 12)]:
-        feature, _ = served.graph_feature(_stored_graph(data, i))
-        np.testing.assert_allclose(tuned.sampler.data["feature"][i], feature, rtol=1e-5, atol=1e-5)
+        for policy in served:
+            feature, _ = policy.graph_feature(_stored_graph(data, i))
+            np.testing.assert_allclose(tuned.sampler.data["feature"][i], feature, rtol=1e-4, atol=1e-5)
     tuned.train()
     ck = load_checkpoint(tmp_path / "tuned" / "checkpoint")
     assert ck.meta["init_from"]["frozen_encoder"] is True
@@ -117,8 +119,10 @@ def test_a_frozen_encoder_trains_the_denoiser_on_the_served_features(tmp_path, m
     moved = [k for k, v in ck.state_dict.items() if not torch.equal(v, src.state_dict[k])]
     assert moved and all(not k.startswith(encoder) for k in moved)
     assert any(k.startswith("unet.") for k in moved) and any(k.startswith("text_proj.") for k in moved)
-    np.testing.assert_array_equal(ck.normalizer.state.lo, src.normalizer.state.lo)   # not refitted on `other`
-    np.testing.assert_array_equal(ck.normalizer.action.hi, src.normalizer.action.hi)
-    with pytest.raises(ValueError, match="frozen graph encoder"):
+    np.testing.assert_array_equal(ck.normalizer.state.lo, src.normalizer.state.lo)   # what the encoder reads
+    np.testing.assert_allclose(ck.normalizer.action.hi, other.load()["action"].max(0))   # fitted on `other`
+    with pytest.raises(ValueError, match=f"graph encoder of policy {src.checkpoint_id} frozen.*end to end"):
         Trainer(other, cfg, tc.model_copy(update={"num_steps": 5}), tmp_path / "tuned", minilm, progress=False,
-                init_from=path).train()
+                init_from=path)
+    with pytest.raises(ValueError, match=f"end to end.*graph encoder of policy {src.checkpoint_id} frozen"):
+        Trainer(other, cfg, tc, tmp_path / "base", minilm, progress=False, init_from=path, freeze_encoder=True)

@@ -36,8 +36,8 @@ def main(argv=None) -> int:
     ap.add_argument("--init-from", help="a policy checkpoint to start the weights from (fine-tuning); "
                                         "the optimizer, schedule and normalizer start anew")
     ap.add_argument("--freeze-encoder", action="store_true",
-                    help="with --init-from: keep its graph encoder and normalizer, train the text projection "
-                         "and U-Net on graph features computed once per frame")
+                    help="with --init-from: keep its graph encoder and state normalizer, train the text "
+                         "projection and U-Net on graph features computed once per observed frame")
     ap.add_argument("--stop-at", type=int, help="stop (and save) at this step of the --steps schedule; "
                                                "a later run with the same --steps resumes from it")
     args = ap.parse_args(argv)

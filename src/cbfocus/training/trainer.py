@@ -7,10 +7,11 @@ AdamW, cosine schedule with linear warm-up (diffusers ``get_scheduler``), EMA of
 training state. Batches are drawn with a generator seeded by (seed, step), so a resumed
 run sees the same batches as an uninterrupted one.
 
-Under ``torchrun`` (``WORLD_SIZE`` > 1) the model is wrapped in DistributedDataParallel (gloo
-on CPU, nccl on CUDA). ``batch_size`` stays the global batch: every process draws the same
-global batch, noise and timesteps, and trains on its share of the rows, so the averaged
-gradient is the single-process one and the run matches a one-process run of the same batch.
+Under ``torchrun`` (``WORLD_SIZE`` > 1) the model (the denoiser alone, with a frozen graph
+encoder) is wrapped in DistributedDataParallel (gloo on CPU, nccl on CUDA). ``batch_size``
+stays the global batch: every process draws the same global batch, noise and timesteps, and
+trains on its share of the rows, so the averaged gradient is the single-process one and the
+run matches a one-process run of the same batch.
 Rank 0 alone logs, keeps the EMA and writes checkpoints.
 """
 
@@ -164,11 +165,19 @@ def with_graph_features(net: FocusPolicyNet, data: dict[str, np.ndarray], device
     obs = np.flatnonzero(data["observed"])
     feats = np.zeros((len(data["state"]), net.cfg.gat.out_dim), np.float32)
     t = lambda a, dtype=None: torch.from_numpy(a if dtype is None else a.astype(dtype)).to(device)  # noqa: E731
-    for i in tqdm(range(0, len(obs), batch), desc="graph features", disable=not progress, dynamic_ncols=True):
-        r = obs[i:i + batch]
-        f = net.encode_graph(t(data["points"][r]), t(data["node_mask"][r]), t(data["roles"][r], np.int64),
-                             t(edges_from_bits(data["edge_bits"][r], NUM_RELATIONS)), t(data["state"][r]))
-        feats[r] = f.float().cpu().numpy()
+    modes = [m.training for m in net.encoder_modules]
+    for m in net.encoder_modules:
+        m.eval()
+    try:
+        with torch.autocast(torch.device(device).type, enabled=False):
+            for i in tqdm(range(0, len(obs), batch), desc="graph features", disable=not progress, dynamic_ncols=True):
+                r = obs[i:i + batch]
+                f = net.encode_graph(t(data["points"][r]), t(data["node_mask"][r]), t(data["roles"][r], np.int64),
+                                     t(edges_from_bits(data["edge_bits"][r], NUM_RELATIONS)), t(data["state"][r]))
+                feats[r] = f.float().cpu().numpy()
+    finally:
+        for m, mode in zip(net.encoder_modules, modes):
+            m.train(mode)
     keep = {k: v for k, v in data.items() if k not in ("points", "node_mask", "roles", "edge_bits")}
     return {**keep, "feature": feats}
 
@@ -184,7 +193,7 @@ class Trainer:
         its architecture must be ``cfg``'s. The optimizer, the schedule and the normalizer start
         anew (the normalizer is fitted on this store); a training state in ``out_dir`` still wins
         on resume. ``freeze_encoder`` (with ``init_from``): keep that checkpoint's graph encoder
-        (node encoder and GAT) and its normalizer as they are, compute the graph feature of every
+        (node encoder and GAT) and its state normalizer as they are, compute the graph feature of every
         observed frame once, and train the text projection and the U-Net on those features, the
         ones a policy with this encoder computes at serving time; a step then skips the
         PointNet and the GAT, forward and backward."""
@@ -204,6 +213,11 @@ class Trainer:
             shutil.rmtree(self.out, ignore_errors=True)
         self.out.mkdir(parents=True, exist_ok=True)
         self.dist.barrier()
+        init = self._read_init(init_from) if init_from is not None else None
+        self.frozen = bool(freeze_encoder)
+        # the features come from the encoder of `init`: a saved state made otherwise cannot go on with them
+        self.frozen_on = init.checkpoint_id if self.frozen else None
+        self._check_saved_state()
         self.device = self.dist.device(pick_device(tcfg.device))
         self.amp = autocast_dtype(tcfg.precision, self.device)
         self.progress = progress and self.dist.main
@@ -211,9 +225,9 @@ class Trainer:
             data, ends = store.load(), store.episode_ends
         else:
             data, ends = store.load_episodes(episodes)
-        init = self._read_init(init_from) if init_from is not None else None
-        self.frozen = bool(freeze_encoder)
-        self.normalizer = init.normalizer if self.frozen else PolicyNormalizer.fit(data["state"], data["action"])
+        self.normalizer = PolicyNormalizer.fit(data["state"], data["action"])
+        if self.frozen:   # the encoder reads normalized states: keep the scaling it was trained with
+            self.normalizer = PolicyNormalizer(init.normalizer.state, self.normalizer.action)
         data["state"] = self.normalizer.state.normalize(data["state"])
         data["action"] = self.normalizer.action.normalize(data["action"])
         self.texts = store.texts
@@ -271,30 +285,42 @@ class Trainer:
             for name, v in st.items():
                 tensors[f"opt.{pid}.{name}"] = torch.as_tensor(v).detach().cpu().contiguous()
         doc = {"step": self.step, "ema_optimization_step": int(self.ema.optimization_step),
-               "param_groups": opt["param_groups"], "frozen_encoder": self.frozen}
+               "param_groups": opt["param_groups"], "frozen_encoder": self.frozen_on}
         tmp = self.out / (STATE_FILE + ".tmp")
         # the step and the optimizer's settings travel inside the tensor file: one atomic rename
         save_file(tensors, str(tmp), metadata={"train_state": json.dumps(doc)})
         os.replace(tmp, self.out / STATE_FILE)
         (self.out / STATE_JSON).write_text(json.dumps(doc))   # the same, readable
 
-    def load_state(self) -> bool:
+    def _saved_doc(self) -> dict | None:
+        """The saved training state's step and settings (None: no state)."""
         if not (self.out / STATE_FILE).is_file():
-            return False
+            return None
         from safetensors import safe_open
 
         with safe_open(str(self.out / STATE_FILE), "pt") as f:
             meta = f.metadata() or {}
         if "train_state" in meta:
-            doc = json.loads(meta["train_state"])
-        elif (self.out / STATE_JSON).is_file():   # a state written before the step moved into the file
-            doc = json.loads((self.out / STATE_JSON).read_text())
-        else:
+            return json.loads(meta["train_state"])
+        if (self.out / STATE_JSON).is_file():   # a state written before the step moved into the file
+            return json.loads((self.out / STATE_JSON).read_text())
+        return None
+
+    def _check_saved_state(self) -> None:
+        """Refuse to go on from a state made with another graph encoder setting, before any work."""
+        doc = self._saved_doc()
+        if doc is None:
+            return
+        saved = doc.get("frozen_encoder") or None
+        if saved != self.frozen_on:
+            how = lambda f: f"with the graph encoder of policy {f} frozen" if f else "end to end"  # noqa: E731
+            raise ValueError(f"the training state in {str(self.out)!r} was trained {how(saved)}, this run would "
+                             f"train {how(self.frozen_on)}: resume it the same way, or start anew (--fresh)")
+
+    def load_state(self) -> bool:
+        doc = self._saved_doc()
+        if doc is None:
             return False
-        if bool(doc.get("frozen_encoder", False)) != self.frozen:
-            raise ValueError(f"the training state in {str(self.out)!r} was made "
-                             f"{'with' if doc.get('frozen_encoder') else 'without'} a frozen graph encoder: "
-                             f"resume it the same way, or start anew (fresh)")
         t = load_file(str(self.out / STATE_FILE), device=str(self.device))
         self.net.load_state_dict({k[4:]: v for k, v in t.items() if k.startswith("net.")})
         for i, p in enumerate(self.ema.shadow_params):

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import colorsys
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -89,11 +90,13 @@ def disc_mesh() -> str:
         import trimesh
 
         path.parent.mkdir(parents=True, exist_ok=True)
-        # a name of this process's own: workers that start together on a fresh cache each write
-        # a whole file, and the last rename wins (the files are the same)
-        tmp = path.with_name(f"unit_disc.{os.getpid()}.tmp.obj")
-        trimesh.creation.cylinder(radius=1.0, height=1.0, sections=48).export(tmp)
-        tmp.replace(path)
+        # a file of this call's own: workers that start together on a fresh cache each write a
+        # whole file, and the last rename wins (the files are the same)
+        fd, name = tempfile.mkstemp(prefix="unit_disc.", suffix=".tmp.obj", dir=path.parent)
+        os.close(fd)
+        trimesh.creation.cylinder(radius=1.0, height=1.0, sections=48).export(name)
+        os.chmod(name, 0o644)   # mkstemp's file is the owner's only; the cache is shared
+        Path(name).replace(path)
     return str(path)
 
 
