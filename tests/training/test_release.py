@@ -109,7 +109,7 @@ def test_card_names_the_policy_a_fine_tuned_run_started_from(tmp_path):
                     {**ck.meta, "init_from": {"checkpoint_id": "7c5182415e75cead", "step": 22000, "store": "data/x",
                                               "frozen_encoder": True}})
     card = (release(run, tmp_path / "ship") / "MODEL_CARD.md").read_text()
-    assert "its graph encoder (node encoder and GAT) and normalizer kept frozen" in card
+    assert "its graph encoder (node encoder and GAT) and state normalizer kept frozen" in card
 
 def test_release_cli_refuses_zero_steps(tmp_path, capsys):
     run, _ = _run(tmp_path)
