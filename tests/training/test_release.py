@@ -144,3 +144,30 @@ def test_card_only_rewrites_the_evaluation_of_the_shipped_weights(tmp_path, caps
         main(["--card-only", "--out", str(out), "--results", str(other)])
     assert exc.value.code == 2 and "other weights" in capsys.readouterr().err
     assert (out / "MODEL_CARD.md").read_text() == card
+
+
+def test_card_only_serves_the_shipped_weights_with_other_steps(tmp_path, capsys):
+    """A closed-loop evaluation with another DDIM step count becomes the served one without the
+    run: the config and the card's sampling line change, the weights do not; an evaluation that
+    sampled otherwise is refused and leaves the checkpoint as it was."""
+    run, _ = _run(tmp_path)
+    out = release(run, tmp_path / "ship", denoise_steps=1)
+    sha = sha256_file(out / WEIGHTS_FILE)
+    before = {f: (out / f).read_text() for f in ("config.json", "MODEL_CARD.md")}
+    (tmp_path / "wrong").mkdir()
+    wrong = _results(tmp_path / "wrong", sha, "ddim 2 step(s)")
+    with pytest.raises(SystemExit) as exc:
+        main(["--card-only", "--out", str(out), "--results", str(wrong), "--denoise-steps", "4"])
+    assert exc.value.code == 2 and "it sampled 'ddim 2 step(s)'" in capsys.readouterr().err
+    assert {f: (out / f).read_text() for f in before} == before
+    with pytest.raises(SystemExit):
+        main(["--card-only", "--out", str(out), "--results", str(wrong), "--denoise-steps", "101"])
+    assert {f: (out / f).read_text() for f in before} == before
+
+    res = _results(tmp_path, sha, "ddim 4 step(s)")
+    assert main(["--card-only", "--out", str(out), "--results", str(res), "--denoise-steps", "4"]) == 0
+    assert load_checkpoint(out).config.diffusion.num_inference_steps == 4
+    assert sha256_file(out / WEIGHTS_FILE) == sha
+    card = (out / "MODEL_CARD.md").read_text()
+    assert "DDIM 4 steps" in card and "DDIM 1 steps" not in card
+    assert "sampling ddim 4 step(s)" in card and "| cube_out_in | 0.90 | 0.60 |" in card

@@ -2,7 +2,8 @@
 
     python -m cbfocus.training.release runs/cbf-cpu --out checkpoints/cbf-cpu-13skills \\
         [--dataset data/dataset.json] [--results results/] [--command "..."] [--denoise-steps N]
-    python -m cbfocus.training.release --card-only --out checkpoints/cbf-cpu-13skills --results results/
+    python -m cbfocus.training.release --card-only --out checkpoints/cbf-cpu-13skills --results results/ \
+        [--denoise-steps N]
 
 Writes ``<out>/`` (the EMA weights in float16, which halves the file; loading casts them back to
 float32), ``<out>/loss.png``, ``<out>/loss.csv`` and ``<out>/MODEL_CARD.md``: the training command,
@@ -10,13 +11,17 @@ the data set (skills, demonstrations, seeds, frame stride), the steps, the loss 
 evaluation numbers of ``results/table.json`` when given (only an evaluation of these weights with
 this sampling). ``--denoise-steps`` sets the DDIM steps the checkpoint is served with (a serving
 setting, not a trained one: ``bench/denoiser_choice.py`` chooses it). ``--card-only`` rewrites
-only the evaluation section of a shipped card from a new evaluation of those weights.
+only the evaluation section of a shipped card from a new evaluation of those weights; with
+``--denoise-steps`` it first sets the steps the shipped weights are served with (the weights and
+their sha256 stay as they are, the card's sampling line follows), so a closed-loop evaluation
+with another step count can become the served one without the training run.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -145,6 +150,32 @@ def _results_of(shipped, out: Path, results: str | Path | None) -> tuple[dict | 
     return res, ""
 
 
+def _check_steps(cfg, steps: int) -> None:
+    if not 1 <= steps <= cfg.diffusion.num_train_timesteps:
+        raise ValueError(f"denoise_steps must be 1..{cfg.diffusion.num_train_timesteps}, got {steps}")
+
+
+def serve_with(out: str | Path, denoise_steps: int) -> Path:
+    """Serve the shipped checkpoint ``out`` with ``denoise_steps`` DDIM steps: its config and its
+    card's sampling line change, its weights (and their sha256) do not."""
+    from cbfocus.policy.checkpoint import CONFIG_FILE, load_checkpoint
+
+    out = Path(out)
+    ckpt = load_checkpoint(out)
+    _check_steps(ckpt.config, denoise_steps)
+    doc = json.loads((out / CONFIG_FILE).read_text())
+    doc["policy"]["diffusion"]["num_inference_steps"] = denoise_steps
+    tmp = out / (CONFIG_FILE + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2))
+    tmp.replace(out / CONFIG_FILE)
+    load_checkpoint(out)    # still a valid checkpoint
+    card = out / "MODEL_CARD.md"
+    if card.is_file():
+        card.write_text(re.sub(r"prediction, DDIM \d+ steps", f"prediction, DDIM {denoise_steps} steps",
+                               card.read_text(), count=1))
+    return out
+
+
 def refresh_card(out: str | Path, results: str | Path) -> Path:
     """Rewrite the evaluation section of a shipped checkpoint's card from a new evaluation of it
     (more seeds, say), keeping the rest; the training run is not needed."""
@@ -171,8 +202,7 @@ def release(run: str | Path, out: str | Path, dataset: str | Path | None = None,
     net = build_net(ckpt)
     cfg = ckpt.config
     if denoise_steps is not None:
-        if not 1 <= denoise_steps <= cfg.diffusion.num_train_timesteps:
-            raise ValueError(f"denoise_steps must be 1..{cfg.diffusion.num_train_timesteps}, got {denoise_steps}")
+        _check_steps(cfg, denoise_steps)
         cfg = cfg.model_copy(update={"diffusion": cfg.diffusion.model_copy(update={"num_inference_steps": denoise_steps})})
     meta = dict(ckpt.meta)
     if "skill_texts" not in meta:   # a run trained before the trainer recorded them: read its store
@@ -208,20 +238,32 @@ def main(argv=None) -> int:
     ap.add_argument("--store", help="the run's episode store, for the skill texts of a run that did not record them "
                                     "(default: the store the run names)")
     ap.add_argument("--card-only", action="store_true",
-                    help="only rewrite the evaluation section of --out's card from --results (no run needed)")
+                    help="only rewrite the evaluation section of --out's card from --results (no run needed); "
+                         "with --denoise-steps, first serve --out's weights with that many steps")
     args = ap.parse_args(argv)
+    if args.denoise_steps is not None and args.denoise_steps < 1:
+        ap.error("--denoise-steps must be at least 1")
     if args.card_only:
         if not args.results:
             ap.error("--card-only needs --results")
         try:
-            print(refresh_card(args.out, args.results))
+            if args.denoise_steps is not None:
+                from cbfocus.policy.checkpoint import load_checkpoint
+
+                before = load_checkpoint(args.out).config.diffusion.num_inference_steps
+                serve_with(args.out, args.denoise_steps)
+                try:
+                    print(refresh_card(args.out, args.results))
+                except ValueError:
+                    serve_with(args.out, before)   # the card and config stay as they were
+                    raise
+            else:
+                print(refresh_card(args.out, args.results))
         except ValueError as exc:
             ap.error(str(exc))
         return 0
     if args.run is None:
         ap.error("the run's folder is needed (or --card-only)")
-    if args.denoise_steps is not None and args.denoise_steps < 1:
-        ap.error("--denoise-steps must be at least 1")
     try:
         print(release(args.run, args.out, args.dataset, args.results, args.command, args.denoise_steps, args.store))
     except ValueError as exc:
