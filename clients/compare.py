@@ -1,6 +1,6 @@
 """Two closed-loop evaluations on the same seeds, compared episode by episode.
 
-    python -m clients.compare results/ results/try-ddim-steps/ddim4 [--min-seed 10010] [--out compare.md]
+    python -m clients.compare results/ results/try-ddim-steps/ddim4 [--min-seed 10010] [--max-seed N] [--out compare.md]
 
 Each folder is a ``python -m clients.evaluate`` output (``episodes/*.json`` and ``summary.json``).
 Only the (scene, seed) episodes both hold are compared. Since the two runs share the seeds, each
@@ -8,13 +8,16 @@ episode starts from the same scene, and the difference of the two scores seed by
 noisy than the difference of two independent means. Per scene: both means, their difference and
 the fraction of episodes that scored the same. Per group, the means the tables report (the
 atomic skills' mean over their scenes, the composition families' mean over theirs, the held-out
-scenes apart): the difference of B minus A, its standard error from a paired bootstrap (seeds
-resampled with replacement within each scene, the same draw for both runs) and a 95 % interval.
-``--min-seed`` leaves out the seeds below it: the ones a try was chosen on, say, so that the
-comparison rests on seeds that did not pick it. The last line printed is
-``single_diff: <d> se: <s> composition_diff: <d> se: <s>``.
+scenes apart): the difference of B minus A, its standard error from a paired bootstrap and a 95 %
+interval. The bootstrap resamples seeds with replacement, the same draw for both runs; when every
+scene of a group has the same seeds, one draw serves all of them (a seed sets up every scene's
+layout and the diffusion noise, so the scenes' outcomes are not independent), else each scene
+draws its own. ``--min-seed`` / ``--max-seed`` keep a range of seeds: leave out the ones a try
+was chosen on, say, so that the comparison rests on seeds that did not pick it. The last line
+printed is ``single_diff: <d> se: <s> composition_diff: <d> se: <s>``.
 
-Numpy only, like the rest of the clients: the scenes' kinds come from the runs' ``summary.json``.
+It needs numpy and this package (httpx), never torch: the scenes' kinds come from the runs'
+``summary.json``.
 """
 
 from __future__ import annotations
@@ -48,54 +51,78 @@ def load_run(path: str | Path) -> tuple[dict[tuple[str, int], float], dict[str, 
     return scores, group, doc.get("scene_graph", {})
 
 
-def compare(a: str | Path, b: str | Path, min_seed: int | None = None, boots: int = 2000, seed: int = 0) -> dict:
+def _seed_range(min_seed: int | None, max_seed: int | None) -> str:
+    if min_seed is None:
+        return "" if max_seed is None else f" up to seed {max_seed}"
+    return f" from seed {min_seed} on" if max_seed is None else f" in seeds {min_seed}–{max_seed}"
+
+
+def compare(a: str | Path, b: str | Path, min_seed: int | None = None, boots: int = 2000, seed: int = 0,
+            max_seed: int | None = None) -> dict:
     sa, ga, ha = load_run(a)
     sb, gb, hb = load_run(b)
-    keys = sorted(k for k in set(sa) & set(sb) if min_seed is None or k[1] >= min_seed)
+    keys = sorted(k for k in set(sa) & set(sb)
+                  if (min_seed is None or k[1] >= min_seed) and (max_seed is None or k[1] <= max_seed))
     if not keys:
-        raise ValueError(f"{a} and {b} share no episode" + (f" from seed {min_seed} on" if min_seed is not None else ""))
-    group = {**gb, **ga}
-    scenes = sorted({k[0] for k in keys}, key=lambda e: (GROUPS.index(group.get(e, "single")), e))
-    diffs = {e: np.array([sb[k] - sa[k] for k in keys if k[0] == e]) for e in scenes}
+        raise ValueError(f"{a} and {b} share no episode{_seed_range(min_seed, max_seed)}")
+    group = {}
+    for e in sorted({k[0] for k in keys}):
+        kinds = {g[e] for g in (ga, gb) if e in g}
+        if not kinds:
+            raise ValueError(f"{e}: neither run's summary.json lists this scene, so its kind is unknown")
+        if len(kinds) > 1:
+            raise ValueError(f"{e}: the runs' summary.json files disagree on its kind ({sorted(kinds)})")
+        group[e] = kinds.pop()
+    scenes = sorted(group, key=lambda e: (GROUPS.index(group[e]), e))
+    seeds_of = {e: [k[1] for k in keys if k[0] == e] for e in scenes}
+    diffs = {e: np.array([sb[(e, s)] - sa[(e, s)] for s in seeds_of[e]]) for e in scenes}
     rows = []
     for e in scenes:
-        ks = [k for k in keys if k[0] == e]
-        rows.append({"env_id": e, "group": group.get(e, "single"), "episodes": len(ks),
+        ks = [(e, s) for s in seeds_of[e]]
+        rows.append({"env_id": e, "group": group[e], "episodes": len(ks),
                      "a": float(np.mean([sa[k] for k in ks])), "b": float(np.mean([sb[k] for k in ks])),
                      "diff": float(diffs[e].mean()), "same": float(np.mean([sa[k] == sb[k] for k in ks]))})
     rng = np.random.default_rng(seed)
     groups = {}
     for g in GROUPS:
-        members = [e for e in scenes if group.get(e, "single") == g]
+        members = [e for e in scenes if group[e] == g]
         if not members:
             continue
         d = [diffs[e] for e in members]
-        draws = np.array([np.mean([x[rng.integers(0, len(x), len(x))].mean() for x in d]) for _ in range(boots)])
+        shared = all(seeds_of[e] == seeds_of[members[0]] for e in members)
+        if shared:    # one draw of seeds for every scene of the group
+            n = len(d[0])
+            draws = np.array([np.mean([x[i].mean() for x in d]) for i in rng.integers(0, n, (boots, n))])
+        else:
+            draws = np.array([np.mean([x[rng.integers(0, len(x), len(x))].mean() for x in d]) for _ in range(boots)])
         groups[g] = {"scenes": len(members), "episodes": int(sum(len(x) for x in d)),
+                     "bootstrap": "seeds shared by the scenes" if shared else "seeds within each scene",
                      "a": float(np.mean([r["a"] for r in rows if r["env_id"] in members])),
                      "b": float(np.mean([r["b"] for r in rows if r["env_id"] in members])),
                      "diff": float(np.mean([x.mean() for x in d])), "se": float(draws.std()),
                      "ci95": [float(np.quantile(draws, 0.025)), float(np.quantile(draws, 0.975))]}
     return {"a": str(a), "b": str(b), "a_sampling": ha.get("sampling"), "b_sampling": hb.get("sampling"),
             "a_checkpoint": ha.get("checkpoint_sha256"), "b_checkpoint": hb.get("checkpoint_sha256"),
-            "min_seed": min_seed, "seeds": sorted({k[1] for k in keys}), "scenes": rows, "groups": groups}
+            "min_seed": min_seed, "max_seed": max_seed, "seeds": sorted({k[1] for k in keys}), "scenes": rows,
+            "groups": groups}
 
 
 def markdown(c: dict) -> str:
     s = c["seeds"]
     lines = [f"# {c['b']} against {c['a']}", "",
-             f"{len(s)} seeds ({s[0]}–{s[-1]}) of {len(c['scenes'])} scenes, episode by episode: B minus A. "
+             f"{len(s)} distinct seeds from {s[0]} to {s[-1]}, {len(c['scenes'])} scenes, episode by episode: B minus A. "
              f"A: sampling {c['a_sampling']}, weights `{str(c['a_checkpoint'])[:16]}`; "
              f"B: sampling {c['b_sampling']}, weights `{str(c['b_checkpoint'])[:16]}`. "
-             "Standard errors from a paired bootstrap over the seeds of each scene.", "",
-             "| group | scenes | episodes | A | B | B − A | s.e. | 95 % interval |", "|---|---|---|---|---|---|---|---|"]
+             "Standard errors from a paired bootstrap over the seeds.", "",
+             "| group | scenes | episodes | A | B | B − A | s.e. | 95 % interval | bootstrap over |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for g, v in c["groups"].items():
         lines.append(f"| {g} | {v['scenes']} | {v['episodes']} | {v['a']:.3f} | {v['b']:.3f} | {v['diff']:+.3f} | "
-                     f"{v['se']:.3f} | [{v['ci95'][0]:+.3f}, {v['ci95'][1]:+.3f}] |")
+                     f"{v['se']:.3f} | [{v['ci95'][0]:+.3f}, {v['ci95'][1]:+.3f}] | {v['bootstrap']} |")
     lines += ["", "| scene | group | episodes | A | B | B − A | same score |", "|---|---|---|---|---|---|---|"]
     for r in c["scenes"]:
-        lines.append(f"| {r['env_id']} | {r['group']} | {r['episodes']} | {r['a']:.2f} | {r['b']:.2f} | "
-                     f"{r['diff']:+.2f} | {r['same']:.2f} |")
+        lines.append(f"| {r['env_id']} | {r['group']} | {r['episodes']} | {r['a']:.3f} | {r['b']:.3f} | "
+                     f"{r['diff']:+.3f} | {r['same']:.2f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -110,13 +137,16 @@ def main(argv=None) -> int:
     ap.add_argument("a", help="the reference evaluation's folder")
     ap.add_argument("b", help="the evaluation compared with it")
     ap.add_argument("--min-seed", type=int, help="leave out the seeds below this one")
+    ap.add_argument("--max-seed", type=int, help="leave out the seeds above this one")
     ap.add_argument("--boots", type=int, default=2000, help="bootstrap draws")
-    ap.add_argument("--out", help="also write the markdown (and a .json beside it) here")
+    ap.add_argument("--out", help="also write the markdown here (a .md path; the .json goes beside it)")
     args = ap.parse_args(argv)
     if args.boots < 1:
         ap.error("--boots must be at least 1")
+    if args.out and Path(args.out).suffix != ".md":
+        ap.error(f"--out must be a .md path (the .json goes beside it), got {args.out}")
     try:
-        c = compare(args.a, args.b, args.min_seed, args.boots)
+        c = compare(args.a, args.b, args.min_seed, args.boots, max_seed=args.max_seed)
     except ValueError as exc:
         ap.error(str(exc))
     md = markdown(c)

@@ -45,9 +45,51 @@ def test_paired_differences_per_scene_and_group(tmp_path):
     assert g["held_out"]["diff"] == 0.0 and g["held_out"]["scenes"] == 1     # the bricks kept apart
     assert (c["a_sampling"], c["b_sampling"]) == ("ddim 1 step(s)", "ddim 4 step(s)")
     assert c["seeds"] == list(seeds)
-    # the seeds a try was chosen on left out
+    # the seeds a try was chosen on left out, or only those kept
     later = compare(tmp_path / "a", tmp_path / "b", min_seed=10005, boots=100)
     assert later["seeds"] == list(range(10005, 10010)) and later["groups"]["single"]["diff"] == 0.0
+    first = compare(tmp_path / "a", tmp_path / "b", max_seed=10004, boots=100)
+    assert first["seeds"] == list(range(10000, 10005)) and first["groups"]["single"]["diff"] == 0.5
+
+
+def test_the_error_is_paired_and_follows_the_seeds(tmp_path):
+    """Scores that vary from seed to seed but move together in both runs give a paired s.e. of
+    0 where independent means would differ by chance; a seed that helps every scene at once
+    counts once per draw, not once per scene; scenes with other seeds resample on their own."""
+    rng = np.random.default_rng(1)
+    seeds = range(10000, 10040)
+    a = {(e, s): float(rng.integers(0, 2)) for e, _, _ in SCENES for s in seeds}
+    same = compare(_run(tmp_path / "a", a), _run(tmp_path / "b", dict(a)), boots=300)
+    assert same["groups"]["single"] == {**same["groups"]["single"], "diff": 0.0, "se": 0.0}
+    # B gains 1 on the same 20 seeds in both atomic-skill scenes: the two scenes' gains are one
+    # seed's gain, so the s.e. is that of one scene's mean (0.5 / sqrt(40)), not 1/sqrt(2) of it
+    lucky = set(seeds[::2])
+    b = {k: (1.0 if k[1] in lucky and k[0] in ("CBF-PutIntoBin-v1", "CBF-StackCube-v1") else 0.0) for k in a}
+    a0 = {k: 0.0 for k in a}
+    c = compare(_run(tmp_path / "a0", a0), _run(tmp_path / "b1", b), boots=2000)
+    assert c["groups"]["single"]["bootstrap"] == "seeds shared by the scenes"
+    assert c["groups"]["single"]["se"] == pytest.approx(0.5 / np.sqrt(40), rel=0.15)
+    # one scene with fewer seeds: each scene draws its own, and the two gains average out
+    del b[("CBF-StackCube-v1", 10039)]
+    c = compare(tmp_path / "a0", _run(tmp_path / "b2", b), boots=2000)
+    assert c["groups"]["single"]["bootstrap"] == "seeds within each scene"
+    assert c["groups"]["single"]["se"] == pytest.approx(0.5 / np.sqrt(40) / np.sqrt(2), rel=0.15)
+    assert {r["env_id"]: r["episodes"] for r in c["scenes"]}["CBF-StackCube-v1"] == 39
+
+
+def test_a_scene_of_unknown_kind_is_refused(tmp_path):
+    a = _run(tmp_path / "a", {("CBF-PutIntoBin-v1", 10000): 0.0, ("CBF-Other-v1", 10000): 1.0})
+    b = _run(tmp_path / "b", {("CBF-PutIntoBin-v1", 10000): 1.0, ("CBF-Other-v1", 10000): 1.0})
+    with pytest.raises(ValueError, match="CBF-Other-v1: neither run's summary.json lists this scene"):
+        compare(a, b)
+    for run in (a, b):
+        (run / "episodes" / "CBF-Other-v1.10000.json").unlink()
+    assert compare(a, b)["groups"]["single"]["diff"] == 1.0
+    doc = json.loads((b / "summary.json").read_text())
+    doc["scenes"][0]["kind"] = "composition"           # B calls PutIntoBin a composition scene
+    (b / "summary.json").write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="CBF-PutIntoBin-v1: the runs' summary.json files disagree"):
+        compare(a, b)
 
 
 def test_cli_writes_the_tables_and_refuses_what_it_cannot_compare(tmp_path, capsys):
@@ -57,11 +99,12 @@ def test_cli_writes_the_tables_and_refuses_what_it_cannot_compare(tmp_path, caps
     assert main([str(a), str(b), "--out", str(out), "--boots", "10"]) == 0
     printed = capsys.readouterr().out.strip().splitlines()
     assert printed[-1] == "single_diff: +1.0000 se: 0.0000 composition_diff: -0.5000 se: 0.0000"
-    assert "| CBF-CubeOutAndIn-v1 | composition | 1 | 0.50 | 0.00 | -0.50 | 0.00 |" in out.read_text()
+    assert "| CBF-CubeOutAndIn-v1 | composition | 1 | 0.500 | 0.000 | -0.500 | 0.00 |" in out.read_text()
     assert json.loads(out.with_suffix(".json").read_text())["groups"]["single"]["b"] == 1.0
     for args, why in (([str(a), str(tmp_path / "none")], "is not an evaluation's folder"),
                       ([str(a), str(b), "--min-seed", "10001"], "share no episode from seed 10001 on"),
-                      ([str(a), str(b), "--boots", "0"], "--boots must be at least 1")):
+                      ([str(a), str(b), "--boots", "0"], "--boots must be at least 1"),
+                      ([str(a), str(b), "--out", str(tmp_path / "ab.json")], "--out must be a .md path")):
         with pytest.raises(SystemExit) as exc:
             main(args)
         assert exc.value.code == 2 and why in capsys.readouterr().err

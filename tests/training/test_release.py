@@ -171,3 +171,23 @@ def test_card_only_serves_the_shipped_weights_with_other_steps(tmp_path, capsys)
     card = (out / "MODEL_CARD.md").read_text()
     assert "DDIM 4 steps" in card and "DDIM 1 steps" not in card
     assert "sampling ddim 4 step(s)" in card and "| cube_out_in | 0.90 | 0.60 |" in card
+
+
+def test_serving_steps_roll_back_on_any_failure(tmp_path, capsys):
+    """A card that is missing (an OSError, not a refused evaluation) and a folder that is not a
+    checkpoint give a clear exit 2, and the shipped config is left byte for byte as it was."""
+    run, _ = _run(tmp_path)
+    out = release(run, tmp_path / "ship", denoise_steps=1)
+    sha = sha256_file(out / WEIGHTS_FILE)
+    res = _results(tmp_path, sha, "ddim 4 step(s)")
+    config = (out / "config.json").read_bytes()
+    (out / "MODEL_CARD.md").unlink()
+    with pytest.raises(SystemExit) as exc:
+        main(["--card-only", "--out", str(out), "--results", str(res), "--denoise-steps", "4"])
+    assert exc.value.code == 2 and "MODEL_CARD.md" in capsys.readouterr().err
+    assert (out / "config.json").read_bytes() == config and not (out / "MODEL_CARD.md").exists()
+    assert not list(out.glob("*.tmp"))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SystemExit) as exc:
+        main(["--card-only", "--out", str(tmp_path / "empty"), "--results", str(res), "--denoise-steps", "4"])
+    assert exc.value.code == 2 and "Traceback" not in capsys.readouterr().err

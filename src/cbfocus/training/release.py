@@ -155,24 +155,35 @@ def _check_steps(cfg, steps: int) -> None:
         raise ValueError(f"denoise_steps must be 1..{cfg.diffusion.num_train_timesteps}, got {steps}")
 
 
-def serve_with(out: str | Path, denoise_steps: int) -> Path:
+def serve_with(out: str | Path, denoise_steps: int, results: str | Path | None = None) -> Path:
     """Serve the shipped checkpoint ``out`` with ``denoise_steps`` DDIM steps: its config and its
-    card's sampling line change, its weights (and their sha256) do not."""
+    card's sampling line change, its weights (and their sha256) do not. With ``results``, the
+    card's evaluation section is then rewritten from that evaluation (``refresh_card``), which
+    must have sampled with these steps. On any failure both files are put back byte for byte."""
     from cbfocus.policy.checkpoint import CONFIG_FILE, load_checkpoint
 
     out = Path(out)
-    ckpt = load_checkpoint(out)
-    _check_steps(ckpt.config, denoise_steps)
-    doc = json.loads((out / CONFIG_FILE).read_text())
-    doc["policy"]["diffusion"]["num_inference_steps"] = denoise_steps
+    _check_steps(load_checkpoint(out).config, denoise_steps)
+    files = [out / CONFIG_FILE, out / "MODEL_CARD.md"]
+    saved = {f: f.read_bytes() for f in files if f.is_file()}
     tmp = out / (CONFIG_FILE + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=2))
-    tmp.replace(out / CONFIG_FILE)
-    load_checkpoint(out)    # still a valid checkpoint
-    card = out / "MODEL_CARD.md"
-    if card.is_file():
-        card.write_text(re.sub(r"prediction, DDIM \d+ steps", f"prediction, DDIM {denoise_steps} steps",
-                               card.read_text(), count=1))
+    try:
+        doc = json.loads(files[0].read_text())
+        doc["policy"]["diffusion"]["num_inference_steps"] = denoise_steps
+        tmp.write_text(json.dumps(doc, indent=2))
+        tmp.replace(files[0])
+        load_checkpoint(out)    # still a valid checkpoint
+        card = files[1]
+        if card.is_file():
+            card.write_text(re.sub(r"prediction, DDIM \d+ steps", f"prediction, DDIM {denoise_steps} steps",
+                                   card.read_text(), count=1))
+        if results is not None:
+            refresh_card(out, results)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        for f, data in saved.items():
+            f.write_bytes(data)
+        raise
     return out
 
 
@@ -246,20 +257,15 @@ def main(argv=None) -> int:
     if args.card_only:
         if not args.results:
             ap.error("--card-only needs --results")
+        from cbfocus.policy.checkpoint import CheckpointError
+
         try:
             if args.denoise_steps is not None:
-                from cbfocus.policy.checkpoint import load_checkpoint
-
-                before = load_checkpoint(args.out).config.diffusion.num_inference_steps
-                serve_with(args.out, args.denoise_steps)
-                try:
-                    print(refresh_card(args.out, args.results))
-                except ValueError:
-                    serve_with(args.out, before)   # the card and config stay as they were
-                    raise
+                serve_with(args.out, args.denoise_steps, args.results)
+                print(Path(args.out) / "MODEL_CARD.md")
             else:
                 print(refresh_card(args.out, args.results))
-        except ValueError as exc:
+        except (ValueError, OSError, CheckpointError) as exc:
             ap.error(str(exc))
         return 0
     if args.run is None:
