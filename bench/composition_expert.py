@@ -21,6 +21,7 @@ from pathlib import Path
 
 import torch
 
+from cbfocus.config import ReturnToStartConfig
 from cbfocus.planner.decompose import RuleBasedDecomposer
 from cbfocus.policy.policy import FocusPolicy
 from cbfocus.runner import EpisodeRunner, LocalStages
@@ -48,7 +49,9 @@ def main(argv=None) -> int:
             for seed in range(args.first_seed, args.first_seed + args.seeds):
                 actions, ok = expert_actions(env_id, seed)
                 t = time.perf_counter()
-                rec = run_episode(EpisodeRunner(ExpertChunks(base, actions), RuleBasedDecomposer()), env, seed)
+                # the expert's recorded actions are one unbroken demonstration: no return between its sub-goals
+                rec = run_episode(EpisodeRunner(ExpertChunks(base, actions), RuleBasedDecomposer(),
+                                                ReturnToStartConfig(enabled=False)), env, seed)
                 secs.append(time.perf_counter() - t)
                 scores.append(rec["score"])
                 expert.append(sum(ok.values()) / len(ok))

@@ -60,9 +60,9 @@ def _result(r: httpx.Response) -> Any:
 
 
 def _episode_body(instruction: str, episode_id: str | None, scene_objects: list[str] | None,
-                  observation: dict | None) -> bytes:
+                  observation: dict | None, return_to_start: bool | None = None) -> bytes:
     body = {"instruction": instruction, "episode_id": episode_id, "scene_objects": scene_objects,
-            "observation": observation}
+            "observation": observation, "return_to_start": return_to_start}
     return wire.packb({k: v for k, v in body.items() if v is not None})
 
 
@@ -76,10 +76,12 @@ class FocusClient:
         self.http = httpx.Client(base_url=base_url, headers=_headers(token), timeout=timeout)
 
     def new_episode(self, instruction: str, episode_id: str | None = None, scene_objects: list[str] | None = None,
-                    observation: dict | None = None) -> dict:
-        """A planner episode; with ``observation`` (as for :meth:`act`) its plan is made from that scene."""
-        return _result(self.http.post("/episodes", content=_episode_body(instruction, episode_id, scene_objects, observation),
-                                      headers={"Content-Type": MSGPACK}))
+                    observation: dict | None = None, return_to_start: bool | None = None) -> dict:
+        """A planner episode; with ``observation`` (as for :meth:`act`) its plan is made from that scene.
+        ``return_to_start``: whether the arm goes back to its first pose between sub-goals (None:
+        the planner's setting)."""
+        body = _episode_body(instruction, episode_id, scene_objects, observation, return_to_start)
+        return _result(self.http.post("/episodes", content=body, headers={"Content-Type": MSGPACK}))
 
     def act(self, episode_id: str, step: int, observation: dict, sampler: str | None = None,
             steps: int | None = None, seed: int | None = None) -> ActResult:
@@ -109,9 +111,10 @@ class AsyncFocusClient:
         self.http = httpx.AsyncClient(base_url=base_url, headers=_headers(token), timeout=timeout)
 
     async def new_episode(self, instruction: str, episode_id: str | None = None,
-                          scene_objects: list[str] | None = None, observation: dict | None = None) -> dict:
-        r = await self.http.post("/episodes", content=_episode_body(instruction, episode_id, scene_objects, observation),
-                                 headers={"Content-Type": MSGPACK})
+                          scene_objects: list[str] | None = None, observation: dict | None = None,
+                          return_to_start: bool | None = None) -> dict:
+        body = _episode_body(instruction, episode_id, scene_objects, observation, return_to_start)
+        r = await self.http.post("/episodes", content=body, headers={"Content-Type": MSGPACK})
         return _result(r)
 
     async def act(self, episode_id: str, step: int, observation: dict, sampler: str | None = None,

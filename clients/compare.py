@@ -102,17 +102,22 @@ def compare(a: str | Path, b: str | Path, min_seed: int | None = None, boots: in
                      "diff": float(np.mean([x.mean() for x in d])), "se": float(draws.std()),
                      "ci95": [float(np.quantile(draws, 0.025)), float(np.quantile(draws, 0.975))]}
     return {"a": str(a), "b": str(b), "a_sampling": ha.get("sampling"), "b_sampling": hb.get("sampling"),
+            "a_return_to_start": bool(ha.get("return_to_start")), "b_return_to_start": bool(hb.get("return_to_start")),
             "a_checkpoint": ha.get("checkpoint_sha256"), "b_checkpoint": hb.get("checkpoint_sha256"),
             "min_seed": min_seed, "max_seed": max_seed, "seeds": sorted({k[1] for k in keys}), "scenes": rows,
             "groups": groups}
+
+
+def _returns(c: dict, side: str) -> str:
+    return ", the arm back to its start pose between sub-goals" if c.get(f"{side}_return_to_start") else ""
 
 
 def markdown(c: dict) -> str:
     s = c["seeds"]
     lines = [f"# {c['b']} against {c['a']}", "",
              f"{len(s)} distinct seeds from {s[0]} to {s[-1]}, {len(c['scenes'])} scenes, episode by episode: B minus A. "
-             f"A: sampling {c['a_sampling']}, weights `{str(c['a_checkpoint'])[:16]}`; "
-             f"B: sampling {c['b_sampling']}, weights `{str(c['b_checkpoint'])[:16]}`. "
+             f"A: sampling {c['a_sampling']}{_returns(c, 'a')}, weights `{str(c['a_checkpoint'])[:16]}`; "
+             f"B: sampling {c['b_sampling']}{_returns(c, 'b')}, weights `{str(c['b_checkpoint'])[:16]}`. "
              "Standard errors from a paired bootstrap over the seeds.", "",
              "| group | scenes | episodes | A | B | B − A | s.e. | 95 % interval | bootstrap over |",
              "|---|---|---|---|---|---|---|---|---|"]

@@ -106,7 +106,7 @@ def _episode(job: tuple[str, int, str | None, str, int | None, str | None, str |
     from clients.client import FocusClientError
     from clients.sim import run_episode
 
-    env_id, seed, video, out, max_steps, checkpoint_id, sampling, conditioning, execute = job
+    env_id, seed, video, out, max_steps, checkpoint_id, sampling, conditioning, execute, returns = job
     t0 = time.perf_counter()
 
     def say(text: str) -> None:
@@ -121,7 +121,7 @@ def _episode(job: tuple[str, int, str | None, str, int | None, str | None, str |
         return {"env_id": env_id, "seed": seed, "unserved": f"{type(exc).__name__}: {exc}"}
     rec["wall_s"] = round(time.perf_counter() - t0, 2)
     rec["checkpoint_id"], rec["sampling"], rec["max_steps"] = checkpoint_id, sampling, max_steps
-    rec["conditioning"], rec["sample_seed"] = conditioning, seed
+    rec["conditioning"], rec["sample_seed"], rec["return_to_start"] = conditioning, seed, returns
     if _CLIENT.get("verbose"):
         say(f"score {rec['score']:.2f} ({rec.get('ended', rec.get('error'))}), sub-skills {rec['sub_skills']}, "
             f"{rec.get('steps', 0)} steps in {rec['wall_s']:.0f} s")
@@ -137,9 +137,10 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
         videos: int = 0, token: str | None = None, threads: int = 1, progress: bool = True,
         max_steps: int | None = None, verbose: bool = False,
         checkpoint_id: str | None = None, sampling: str | None = None,
-        conditioning: str | None = None, execute: int | None = None) -> tuple[list[dict], int, list[dict]]:
+        conditioning: str | None = None, execute: int | None = None,
+        return_to_start: bool = False) -> tuple[list[dict], int, list[dict]]:
     """Every (scene, seed) episode not yet under ``out`` for this checkpoint, sampling (the
-    executed actions a chunk included), text conditioning and step limit;
+    executed actions a chunk included), text conditioning, return between sub-goals and step limit;
     returns the records of these scenes and seeds, how many ran now, and the unserved ones."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
@@ -153,11 +154,12 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
             path = out / "episodes" / f"{env_id}.{seed}.json"
             old = json.loads(path.read_text()) if path.is_file() else None
             if old and (old.get("checkpoint_id"), old.get("sampling"), old.get("conditioning"), old.get("max_steps"),
-                        old.get("sample_seed")) == (checkpoint_id, sampling, conditioning, max_steps, seed):
+                        old.get("sample_seed"), old.get("return_to_start", False)) \
+                    == (checkpoint_id, sampling, conditioning, max_steps, seed, return_to_start):
                 records.append(old)
             else:
                 jobs.append((env_id, seed, str(out / "videos") if i < videos else None, str(out), max_steps,
-                             checkpoint_id, sampling, conditioning, execute))
+                             checkpoint_id, sampling, conditioning, execute, return_to_start))
     bar = tqdm(total=len(jobs) + len(records), initial=len(records), desc="episodes", disable=not progress,
                dynamic_ncols=True)
     scores: list[float] = [r["score"] for r in records]
@@ -189,7 +191,8 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
 
 def summarize(records: list[dict], scenes: list[tuple[str, str, str]], checkpoint_sha: str | None,
               seeds: list[int], wall_s: float | None = None, ran: int | None = None,
-              sampling: str | None = None, conditioning: str | None = None) -> dict:
+              sampling: str | None = None, conditioning: str | None = None,
+              return_to_start: bool | None = None) -> dict:
     """Per scene and per family; ``ran`` episodes took ``wall_s`` (the episodes per hour)."""
     by_scene: dict[str, list[dict]] = {}
     for r in records:
@@ -219,7 +222,8 @@ def summarize(records: list[dict], scenes: list[tuple[str, str, str]], checkpoin
         table[key] = {f: round(statistics.mean(v), 4) for f, v in fams.items()}
     held = {row["env_id"]: round(row["score"], 4) for row in rows if row["env_id"] in HELD_OUT}
     out = {"scene_graph": {**table, "held_out": held, "seeds": len(seeds), "checkpoint_sha256": checkpoint_sha,
-                           "sampling": sampling, "conditioning": conditioning},
+                           "sampling": sampling, "conditioning": conditioning,
+                           **({} if return_to_start is None else {"return_to_start": return_to_start})},
            "scenes": rows, "seed_range": [min(seeds), max(seeds)] if seeds else []}
     if wall_s and ran:
         out["episodes_per_hour"] = round(ran / wall_s * 3600, 1)
@@ -233,6 +237,7 @@ def markdown(summary: dict) -> str:
              f"Checkpoint sha256: `{sg['checkpoint_sha256']}`"
              + (f", sampling {sg['sampling']}" if sg.get("sampling") else "")
              + (f", conditioned on the {sg['conditioning']}" if sg.get("conditioning") else "")
+             + (", the arm back to its start pose between sub-goals" if sg.get("return_to_start") else "")
              + ". Score: the fraction of the episode's sub-skills "
              "completed under the step limits (the env's predicates), mean over seeds.", ""]
     if summary.get("episodes_per_hour"):
@@ -341,9 +346,12 @@ def main(argv=None) -> int:
                   "(an older stack?)", file=sys.stderr)
             return 1
         served, sampling = meta["checkpoint_id"], f"{meta['sampler']} {meta['denoise_steps']} step(s)"
+        if meta.get("action_smoothing", 1) > 1:   # the words of cbfocus.runner.stages.sampling_label
+            sampling += f", joint targets smoothed over {meta['action_smoothing']} actions"
         if args.execute:
             sampling += f", {args.execute} actions executed a chunk"
         conditioning = meta.get("conditioning", "sub-goal text")
+        returns = bool(meta.get("return_to_start", False))   # a planner setting, not the checkpoint's
     except (FocusClientError, OSError, httpx.HTTPError) as exc:
         print(f"error: the planner at {args.url} does not answer /metadata: {exc}", file=sys.stderr)
         return 1
@@ -359,8 +367,9 @@ def main(argv=None) -> int:
     records, ran, unserved = run(args.url, chosen, seeds, args.out, args.workers, args.video, args.token, args.threads,
                                  max_steps=args.max_steps, verbose=args.verbose, progress=not args.verbose,
                                  checkpoint_id=served, sampling=sampling, conditioning=conditioning,
-                                 execute=args.execute)
-    summary = summarize(records, chosen, sha or served, seeds, time.perf_counter() - t0, ran, sampling, conditioning)
+                                 execute=args.execute, return_to_start=returns)
+    summary = summarize(records, chosen, sha or served, seeds, time.perf_counter() - t0, ran, sampling, conditioning,
+                        returns)
     summary["unserved"] = len(unserved)
     write(summary, args.out)
     print(markdown(summary))

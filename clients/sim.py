@@ -66,7 +66,9 @@ def run_episode(client: FocusClient, env_id: str, seed: int, max_steps: int | No
     ep: dict = {}
 
     def start(obs):
-        ep.update(client.new_episode(env.unwrapped.instruction, observation=observation(env, obs)))
+        # the expert's recorded actions are one unbroken demonstration: no return between its sub-goals
+        ep.update(client.new_episode(env.unwrapped.instruction, observation=observation(env, obs),
+                                     return_to_start=False if expert else None))
         return ep["plan"]
 
     def act(step, obs):

@@ -63,6 +63,8 @@ class StackSettings(BaseSettings):
     planner_mode: Literal["http", "embedded"] = "http"  # embedded: every stage in the planner process
     decomposer: Literal["rule", "llm"] = "rule"
     completion: Literal["geometric", "llm"] = "geometric"
+    # between sub-goals, drive the arm back to the joints the episode began with (ReturnToStartConfig)
+    return_to_start: bool = True
     llm_base_url: str | None = None
     llm_model: str | None = None
     llm_api_key: str | None = None

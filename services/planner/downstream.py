@@ -146,7 +146,8 @@ class HttpStages:
             "sampler": options.sampler, "steps": options.steps, "seed": options.seed}, self.rid)
         self.meta.check("policy", pred.get("checkpoint_id"), self.down, self.rid)
         if options.sampler is None and options.steps is None:   # the policy's defaults: are they the cached ones?
-            self.meta.check_sampling(pred.get("sampler"), pred.get("steps"), pred.get("texts_digest", ""))
+            self.meta.check_sampling(pred.get("sampler"), pred.get("steps"), pred.get("texts_digest", ""),
+                                     pred.get("action_smoothing", 1))
         return pred["executable"]
 
     def complete(self, ctx: CompletionContext) -> CompletionResult:
@@ -171,14 +172,14 @@ class PolicyMeta:
             m = self._meta
         return PolicyInfo(m["checkpoint_id"], m["state_dim"], m["action_dim"], m["n_obs_steps"], m["n_action_steps"],
                           m.get("obs_stride") or m["n_action_steps"], m["points_per_node"], m["sampler"], m["steps"],
-                          m.get("skill_texts") or {})
+                          m.get("skill_texts") or {}, m.get("action_smoothing", 1))
 
-    def check_sampling(self, sampler: str | None, steps: int | None, digest: str = "") -> None:
+    def check_sampling(self, sampler: str | None, steps: int | None, digest: str = "", smoothing: int = 1) -> None:
         """A policy service restarted on the same weights with other default sampling or skill
         texts (a re-release keeps the weights' id): re-read its metadata."""
         with self._lock:
             m = self._meta
-            if m is not None and ((m["sampler"], m["steps"]) != (sampler, steps)
+            if m is not None and ((m["sampler"], m["steps"], m.get("action_smoothing", 1)) != (sampler, steps, smoothing)
                                   or self._digest != digest):
                 self._meta = None
 

@@ -19,6 +19,9 @@ class EpisodeRequest(_M):
         "the first observation: the plan is made from its scene (every object, its colour, the relations)"))
     scene_objects: list[str] | None = Field(None, max_length=64, description=(
         "names of the objects in the scene, when no observation is given (a plan from names alone)"))
+    return_to_start: bool | None = Field(None, description=(
+        "between sub-goals, drive the arm back to the joints of the episode's first observation before the next "
+        "sub-goal starts; unset: the planner's setting (CBF_RETURN_TO_START)"))
 
 
 class EpisodeResponse(_M):
@@ -54,6 +57,8 @@ class PlannerMetadata(_M):
     points_per_node: int
     sampler: str                     # the served reverse diffusion (a request may ask for others)
     denoise_steps: int
+    action_smoothing: int = 1        # the binomial filter's width along each chunk's joint targets (1: none)
+    return_to_start: bool = True     # the arm goes back to the episode's first joint positions between sub-goals
     # the text each atomic skill was trained with: a sub-goal of one of these skills is conditioned
     # on it (its own objects reach the policy as the focus); other sub-goals on their own text
     skill_texts: dict[str, str] = Field(default_factory=dict)
@@ -102,6 +107,7 @@ class EpisodeStatus(_M):
     results: list[SubGoalResult]
     score: float                     # fraction of sub-goals achieved
     state_backend: str
+    return_to_start: bool = True     # the arm goes back to its first pose between this episode's sub-goals
 
 
 EpisodeRequest.model_rebuild()

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from cbfocus.config import ReturnToStartConfig
 from cbfocus.graph.builder import FocusError
 from cbfocus.perception.segment import SegmentationError
 from cbfocus.planner.completion import CompletionChain, StepBudget, default_detector
@@ -78,7 +79,7 @@ class PlannerServing:
 
     def runner(self, rid: str | None) -> EpisodeRunner:
         stages = self.local or HttpStages(self.down, self.detector, self.settings, self.meta, rid, self.relations)
-        return EpisodeRunner(stages, self.decomposer)
+        return EpisodeRunner(stages, self.decomposer, ReturnToStartConfig(enabled=self.settings.return_to_start))
 
     async def _run(self, fn, *args):
         """A runner call in a worker thread, its errors as HTTP errors."""
@@ -99,7 +100,8 @@ class PlannerServing:
             raise ServiceError(409, f"episode {req.episode_id!r} exists", "episode_id")
         obs = to_observation(req.observation) if req.observation is not None else None
         plan, scene = await self._run(self.runner(rid).plan, req.instruction, obs, req.scene_objects)
-        st = new_episode(req.instruction, plan, req.episode_id, scene, obs.tcp_pose if obs is not None else None)
+        st = new_episode(req.instruction, plan, req.episode_id, scene, obs.tcp_pose if obs is not None else None,
+                         return_to_start=req.return_to_start, robot_state=obs.robot_state if obs is not None else None)
         await self.episodes.put(st)
         described = None if scene is None else {
             "objects": [{"name": n.name, "color": n.color, "centroid": n.centroid.round(4).tolist()} for n in scene.nodes],
@@ -116,7 +118,9 @@ class PlannerServing:
         st = await self._state(eid)
         return EpisodeStatus(episode_id=eid, instruction=st.instruction, plan=st.plan, sub_goal_index=st.index,
                              episode_done=st.done, last_step=st.last_step, results=st.results, score=st.score,
-                             state_backend="memory" if self.redis.degraded else "redis")
+                             state_backend="memory" if self.redis.degraded else "redis",
+                             return_to_start=self.settings.return_to_start if st.return_to_start is None
+                             else st.return_to_start)
 
     # ---- act ----------------------------------------------------------------------------
     async def act(self, req: ActRequest, rid: str) -> ActResponse:
@@ -149,7 +153,9 @@ class PlannerServing:
                                checkpoint_id=info.checkpoint_id, n_obs_steps=info.n_obs_steps,
                                n_action_steps=info.n_action_steps, obs_stride=info.obs_stride,
                                points_per_node=info.points_per_node, sampler=info.sampler,
-                               denoise_steps=info.denoise_steps, skill_texts=dict(info.skill_texts),
+                               denoise_steps=info.denoise_steps, action_smoothing=info.action_smoothing,
+                               return_to_start=self.settings.return_to_start,
+                               skill_texts=dict(info.skill_texts),
                                conditioning=info.conditioning)
 
     async def close(self) -> None:

@@ -26,6 +26,7 @@ class PredictResponse(_M):
     sampler: str
     steps: int
     checkpoint_id: str
+    action_smoothing: int = 1        # the filter's width along the joint targets (Metadata.action_smoothing)
     texts_digest: str = ""           # of the skill texts the planner conditions on (Metadata.skill_texts)
     timing_ms: dict[str, float] = {}
 
@@ -48,5 +49,7 @@ class Metadata(_M):
     points_per_node: int
     obs_stride: int
     text_encoder: str
+    action_smoothing: int = Field(1, description=(
+        "the width of the binomial filter run along each chunk's joint targets before it is answered (1: none)"))
     skill_texts: dict[str, str] = Field(default_factory=dict, description=(
         "the text each atomic skill was trained with; the planner conditions a sub-goal of that skill on it"))

@@ -26,7 +26,8 @@ class PolicyServing:
                         graph_feature_dim=c.gat.out_dim, horizon=c.horizon, n_obs_steps=c.n_obs_steps,
                         n_action_steps=c.n_action_steps, obs_stride=c.obs_stride, max_nodes=c.gat.max_nodes,
                         points_per_node=c.points_per_node,
-                        text_encoder=c.text.encoder, skill_texts=self.policy.skill_texts)
+                        text_encoder=c.text.encoder, action_smoothing=c.action_smoothing,
+                        skill_texts=self.policy.skill_texts)
 
     def predict(self, req: PredictRequest) -> PredictResponse:
         c = self.policy.cfg
@@ -42,4 +43,5 @@ class PolicyServing:
             raise ServiceError(422, str(exc), None) from None
         return PredictResponse(actions=chunk.actions, executable=chunk.executable, sampler=chunk.sampler,
                                steps=chunk.steps, checkpoint_id=self.policy.checkpoint_id,
+                               action_smoothing=c.action_smoothing,
                                texts_digest=self.texts_digest, timing_ms=chunk.timings_ms)

@@ -89,6 +89,18 @@ class DiffusionConfig(_Cfg):
     num_inference_steps: int = 8     # default step count at inference
 
 
+class ReturnToStartConfig(_Cfg):
+    """Between sub-goals, drive the arm back to the joint positions the episode began with
+    before the next sub-goal starts: the demonstrations of every atomic skill begin there, and a
+    composed skill otherwise begins wherever the previous one left the arm. The joint targets
+    follow the straight line in joint space, the gripper holds the last target it was given."""
+
+    enabled: bool = True
+    max_joint_step: float = Field(0.03, gt=0)   # rad per control step, the joint that moves most
+    tolerance: float = Field(0.05, gt=0)        # rad: arrived once every joint is this close
+    max_steps: int = Field(96, ge=1)            # then the next sub-goal starts wherever the arm is
+
+
 class PolicyConfig(_Cfg):
     preset: str = "cpu"
     state_dim: int = 9               # 7 arm joints + 2 finger joints
@@ -100,6 +112,10 @@ class PolicyConfig(_Cfg):
     # action chunk, so the default (None) is ``n_action_steps``; training samples the same spacing
     obs_stride: int = Field(None, ge=1, validate_default=False)
     points_per_node: int = 100
+    # serving: the width of a binomial filter run along each predicted chunk's joint targets
+    # (every action dimension but the last, the gripper) before it is executed; 1 leaves the
+    # chunk as sampled. Odd, so that a filtered action stays centred on its own step
+    action_smoothing: int = Field(1, ge=1, le=15)
     pointnet: PointNetConfig = Field(default_factory=PointNetConfig)
     node: NodeConfig = Field(default_factory=NodeConfig)
     gat: GATConfig = Field(default_factory=GATConfig)
@@ -116,6 +132,8 @@ class PolicyConfig(_Cfg):
 
     @model_validator(mode="after")
     def _check(self) -> "PolicyConfig":
+        if self.action_smoothing % 2 == 0:
+            raise ValueError(f"action_smoothing must be odd, got {self.action_smoothing}")
         if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:
             raise ValueError("n_obs_steps - 1 + n_action_steps must not exceed horizon")
         if self.horizon % (2 ** (len(self.unet.down_dims) - 1)):

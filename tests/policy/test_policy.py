@@ -13,7 +13,7 @@ from cbfocus.policy.backends import EXPORT_VERSION, OnnxBackend, TorchBackend, e
 from cbfocus.policy.checkpoint import CheckpointError, build_net, load_checkpoint, save_checkpoint
 from cbfocus.policy.diffusion import SAMPLERS, SchedulerCache
 from cbfocus.policy.normalizer import PolicyNormalizer, RangeNormalizer
-from cbfocus.policy.policy import FocusPolicy, PolicyInputError
+from cbfocus.policy.policy import FocusPolicy, PolicyInputError, smooth_joint_targets
 
 ONNX_TOL = 1e-4  # max abs difference of actions, torch vs onnxruntime (same noise)
 
@@ -116,6 +116,40 @@ def test_predict_shapes_history_and_settings(tiny, minilm, rng):
         pol.predict(graphs(cfg, rng, nodes=9), "x")
     with pytest.raises(PolicyInputError, match="NaN"):
         pol.predict_from_features(np.full_like(f, np.nan), np.zeros((2, 9)), "x")
+
+
+def test_smoothing_keeps_the_course_of_the_joint_targets_and_drops_their_jitter():
+    rng = np.random.default_rng(0)
+    t = np.arange(16, dtype=np.float32)[:, None]
+    course = 0.3 + 0.02 * t * np.linspace(-1, 1, 7, dtype=np.float32)[None]      # a straight move of 7 joints
+    gripper = np.where(t < 8, 1.0, -1.0).astype(np.float32)                       # closes halfway: a step
+    jitter = 0.01 * np.where(t % 2 == 0, 1.0, -1.0) * rng.uniform(0.5, 1.0, (16, 7))
+    chunk = np.concatenate([course + jitter, gripper], 1).astype(np.float32)
+    assert smooth_joint_targets(chunk, 1) is chunk
+    out = smooth_joint_targets(chunk, 5)
+    assert out.shape == chunk.shape and out.dtype == np.float32
+    np.testing.assert_array_equal(out[:, -1], chunk[:, -1])                          # the gripper as predicted
+    second = lambda x: np.abs(np.diff(x[:, :-1], 2, axis=0)).mean()  # noqa: E731
+    assert second(out) < 0.2 * second(chunk)
+    # away from the ends a straight course passes unchanged; only the jitter goes
+    inner = slice(2, 14)
+    assert np.abs(out[inner, :-1] - course[inner]).max() < 0.003             # the jitter: up to 0.01
+    np.testing.assert_allclose(smooth_joint_targets(np.concatenate([course, gripper], 1), 5)[inner, :-1],
+                               course[inner], atol=1e-6)
+    np.testing.assert_array_equal(smooth_joint_targets(np.ones((16, 8), np.float32), 3), np.ones((16, 8)))
+
+
+def test_the_served_chunk_is_the_sampled_one_smoothed(tiny, minilm, rng):
+    cfg, net, norm = tiny
+    hist = graphs(cfg, rng)
+    raw = FocusPolicy(cfg, norm, TorchBackend(net), minilm).predict(hist, "put the red cube into the bin", seed=3)
+    smooth_cfg = cfg.model_copy(update={"action_smoothing": 5})
+    c = FocusPolicy(smooth_cfg, norm, TorchBackend(net), minilm).predict(hist, "put the red cube into the bin", seed=3)
+    np.testing.assert_allclose(c.actions, smooth_joint_targets(raw.actions, 5), atol=1e-6)
+    np.testing.assert_array_equal(c.executable, c.actions[1:9])
+    assert not np.allclose(c.actions, raw.actions)
+    with pytest.raises(ValueError, match="odd"):
+        preset("tiny", action_smoothing=4)
 
 
 def test_onnx_backend_matches_torch(tmp_path, tiny, minilm, rng):

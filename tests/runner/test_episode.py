@@ -135,3 +135,84 @@ def test_policy_conditioned_on_the_skills_training_text():
     other = RecordingStages(skill_texts={"stack_cube": "stack the purple cube on the red cube"})
     serve(other, [0], new_episode("t", plan))
     assert other.texts == ["put the blue cube into the bin"]   # a skill the policy was not trained on
+
+
+class TwoSubGoalStages(RecordingStages):
+    """Three joints and a gripper; the policy moves every joint +0.1 a step, the gripper's target
+    0.7 for the first half of the chunk and -0.5 after; the first sub-goal is done at step 16, the
+    second never."""
+
+    def __init__(self):
+        super().__init__(cfg=preset("tiny", state_dim=4, action_dim=4))
+        self.predicted_at = []
+
+    def predict(self, features, states, text, options):
+        self.predicted_at.append((self.step, text))
+        self.seen.append(states.copy())
+        q = states[-1, :3]
+        chunk = np.empty((self.cfg.n_action_steps, 4), np.float32)
+        chunk[:, :3] = q + 0.1 * np.arange(1, self.cfg.n_action_steps + 1)[:, None]
+        chunk[:, 3] = np.where(np.arange(self.cfg.n_action_steps) < self.cfg.n_action_steps // 2, 0.7, -0.5)
+        return chunk
+
+    def encode(self, graph):
+        return Encoded(np.zeros(self.cfg.gat.out_dim, np.float32))
+
+    def complete(self, ctx):
+        first = ctx.sub_goal.skill == "take_out_of_bin"
+        return CompletionResult(first and self.step >= 16, first and self.step >= 16, "scripted", "test")
+
+
+def drive_two_sub_goals(config, steps=120, episode=None, execute=None):
+    """A robot that reaches every target at once: its joints are the last executed action's
+    (``execute``: the first K of each chunk, else all)."""
+    from cbfocus.config import ReturnToStartConfig
+
+    stages = TwoSubGoalStages()
+    runner = EpisodeRunner(stages, None, ReturnToStartConfig(**config))
+    plan = Plan(instruction="test", sub_goals=[make_sub_goal("take_out_of_bin", obj="red cube", bin="bin"),
+                                               make_sub_goal("put_into_bin", obj="blue cube", bin="bin")])
+    st, state, outs, t = new_episode("test", plan, return_to_start=episode), np.array([0.2, -0.1, 0.3, 0.04], np.float32), [], 0
+    while t < steps:
+        stages.step = t
+        st = EpisodeState.model_validate(wire.unpackb(wire.packb(st.model_dump())))   # through Redis and back
+        out = runner.act(st, t, Observation([], state.copy()))
+        outs.append((t, out, state.copy()))
+        ran = out.actions[:execute] if execute else out.actions
+        state[:3] = ran[-1, :3]
+        t += len(ran)
+    return stages, st, outs
+
+
+def test_the_arm_goes_back_to_the_start_pose_between_sub_goals():
+    start = np.array([0.2, -0.1, 0.3])
+    stages, st, outs = drive_two_sub_goals({"enabled": True})
+    (first, _), (second, text), history = stages.predicted_at[0], stages.predicted_at[2], stages.seen[2]
+    one, two = (g.text for g in st.plan.sub_goals)
+    assert [p[1] for p in stages.predicted_at[:2]] == [one, one] and first == 0
+    back = [(t, o) for t, o, _ in outs if t >= 16 and t < second]
+    assert back and back[0][0] == 16 and back[0][1].sub_goal_done and back[0][1].graph is None
+    assert all(o.sub_goal == two and not o.episode_done for _, o in back)
+    targets = np.concatenate([o.actions for _, o in back])
+    assert np.all(targets[:, 3] == np.float32(-0.5))                       # the gripper holds its last target
+    assert np.abs(np.diff(targets[:, :3], axis=0)).max() <= 0.03 + 1e-6    # no joint faster than max_joint_step
+    here = next(s for t, _, s in outs if t == second)
+    assert np.abs(here[:3] - start).max() <= 0.05 and text == two
+    assert st.results[0].end_step == 16 and st.start_step == second        # the sub-goal starts once the arm is back
+    np.testing.assert_array_equal(history, [here, here])                   # its history starts there
+
+
+def test_without_returning_the_next_sub_goal_starts_where_the_arm_is():
+    from cbfocus.config import ReturnToStartConfig
+
+    stages, st, outs = drive_two_sub_goals({"enabled": False})
+    assert stages.predicted_at[2] == (16, st.plan.sub_goals[1].text) and st.start_step == 16
+    stages, st, outs = drive_two_sub_goals({"enabled": True, "max_steps": 8, "max_joint_step": 0.001})
+    assert stages.predicted_at[2][0] == 24 and st.start_step == 24          # gave up after max_steps
+    assert ReturnToStartConfig().enabled                                   # the default
+    stages, st, outs = drive_two_sub_goals({"enabled": True}, execute=4)    # half of each chunk executed
+    back = [o for t, o, _ in outs if t >= 16 and o.graph is None and not o.episode_done]
+    assert back and all(np.all(o.actions[:, 3] == np.float32(0.7)) for o in back)   # the last target it was given
+    for config, episode, returned in (({"enabled": True}, False, False), ({"enabled": False}, True, True)):
+        stages, st, _ = drive_two_sub_goals(config, episode=episode)            # the episode's own choice wins
+        assert (stages.predicted_at[2][0] > 16) == returned

@@ -58,6 +58,16 @@ def test_full_episode(planner, stack):
     assert 'route="/relations"' not in httpx.get(stack.s.url("relations") + "/metrics").text
 
 
+def test_an_episode_chooses_whether_the_arm_returns_between_sub_goals(planner):
+    meta = planner.get("/metadata").json()
+    plain = planner.post("/episodes", json={"instruction": INSTRUCTION}).json()["episode_id"]
+    assert planner.get(f"/episodes/{plain}").json()["return_to_start"] is meta["return_to_start"] is True
+    eid = planner.post("/episodes", json={"instruction": INSTRUCTION, "return_to_start": False}).json()["episode_id"]
+    assert planner.get(f"/episodes/{eid}").json()["return_to_start"] is False
+    bad = planner.post("/episodes", json={"instruction": INSTRUCTION, "return_to_start": "sometimes"})
+    assert bad.status_code == 422 and "return_to_start" in bad.text
+
+
 def test_json_and_msgpack_agree(planner):
     eid = planner.post("/episodes", json={"instruction": INSTRUCTION}).json()["episode_id"]
     obs = observation(bin_scene(), default_cameras(48), 48)

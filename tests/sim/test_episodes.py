@@ -10,6 +10,7 @@ import torch
 from clients import FocusClient
 from clients.sim import observation as http_observation
 from clients.sim import run_episode as run_http
+from cbfocus.config import ReturnToStartConfig
 from cbfocus.planner.decompose import RuleBasedDecomposer
 from cbfocus.policy.policy import FocusPolicy
 from cbfocus.runner import EpisodeRunner, LocalStages
@@ -55,7 +56,8 @@ def test_expert_episode_in_process_and_over_http(env_id, stack):  # noqa: F811
     stages = ExpertChunks(LocalStages(default_builder(policy.cfg.points_per_node), policy), actions)
     env = make_env(env_id)
     try:
-        local = run_episode(EpisodeRunner(stages, RuleBasedDecomposer()), env, EVAL_SEED)
+        # the recorded actions are one unbroken demonstration: no return between its sub-goals (nor over HTTP)
+        local = run_episode(EpisodeRunner(stages, RuleBasedDecomposer(), ReturnToStartConfig(enabled=False)), env, EVAL_SEED)
     finally:
         env.close()
     with FocusClient(stack.s.url("planner"), timeout=120) as c:

@@ -173,6 +173,35 @@ def test_card_only_serves_the_shipped_weights_with_other_steps(tmp_path, capsys)
     assert "sampling ddim 4 step(s)" in card and "| cube_out_in | 0.90 | 0.60 |" in card
 
 
+def test_card_only_serves_the_shipped_weights_with_smoothed_chunks(tmp_path, capsys):
+    """The filter along the joint targets is a serving setting too: set on shipped weights, the
+    card's serving line says so, and only an evaluation served that way goes into the card."""
+    run, _ = _run(tmp_path)
+    out = release(run, tmp_path / "ship", denoise_steps=1)
+    sha = sha256_file(out / WEIGHTS_FILE)
+    before = {f: (out / f).read_text() for f in ("config.json", "MODEL_CARD.md")}
+    raw = _results(tmp_path, sha, "ddim 1 step(s)")
+    with pytest.raises(SystemExit) as exc:
+        main(["--card-only", "--out", str(out), "--results", str(raw), "--action-smoothing", "5"])
+    assert exc.value.code == 2 and "joint targets smoothed over 5 actions" in capsys.readouterr().err
+    assert {f: (out / f).read_text() for f in before} == before
+    with pytest.raises(SystemExit) as exc:
+        main(["--card-only", "--out", str(out), "--results", str(raw), "--action-smoothing", "4"])
+    assert exc.value.code == 2 and "odd" in capsys.readouterr().err
+    assert {f: (out / f).read_text() for f in before} == before
+
+    (tmp_path / "smooth").mkdir()
+    res = _results(tmp_path / "smooth", sha, "ddim 1 step(s), joint targets smoothed over 5 actions")
+    assert main(["--card-only", "--out", str(out), "--results", str(res), "--action-smoothing", "5"]) == 0
+    assert load_checkpoint(out).config.action_smoothing == 5 and sha256_file(out / WEIGHTS_FILE) == sha
+    card = (out / "MODEL_CARD.md").read_text()
+    assert "DDIM 1 steps; joint targets smoothed over 5 actions (binomial filter)" in card
+    assert "sampling ddim 1 step(s), joint targets smoothed over 5 actions" in card
+    assert main(["--card-only", "--out", str(out), "--results", str(raw), "--action-smoothing", "1"]) == 0
+    assert "smoothed" not in (out / "MODEL_CARD.md").read_text()
+    assert (out / "config.json").read_text() == before["config.json"]   # served as sampled again
+
+
 def test_serving_steps_roll_back_on_any_failure(tmp_path, capsys):
     """A card that is missing (an OSError, not a refused evaluation) and a folder that is not a
     checkpoint give a clear exit 2, and the shipped config is left byte for byte as it was."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
@@ -33,6 +34,22 @@ class ActionChunk:
     sampler: str
     steps: int
     timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def smooth_joint_targets(actions: np.ndarray, width: int) -> np.ndarray:
+    """``actions`` (horizon, action_dim) with every dimension but the last (the gripper) run
+    through a binomial filter of ``width`` taps along the chunk, the ends repeated (``width`` 1:
+    unchanged). The policy's joint targets jitter from step to step about ten times as much as
+    the demonstrations' do; the filter keeps their course and drops that jitter."""
+    if width == 1:
+        return actions
+    k = np.array([math.comb(width - 1, i) for i in range(width)], np.float64) / 2.0 ** (width - 1)
+    r = width // 2
+    joints = actions[:, :-1].astype(np.float64)
+    padded = np.concatenate([np.repeat(joints[:1], r, 0), joints, np.repeat(joints[-1:], r, 0)])
+    out = actions.copy()
+    out[:, :-1] = sum(w * padded[i:i + len(actions)] for i, w in enumerate(k))
+    return out
 
 
 def stack_graphs(graphs: Sequence[SceneGraph], cfg: PolicyConfig) -> dict[str, np.ndarray]:
@@ -199,7 +216,7 @@ class FocusPolicy:
         gen = torch.Generator().manual_seed(int(seed)) if seed is not None else None
         x = self.sample(cache, sched, gen)
         t3 = time.perf_counter()
-        actions = self.normalizer.action.unnormalize(x[0].numpy())
+        actions = smooth_joint_targets(self.normalizer.action.unnormalize(x[0].numpy()), cfg.action_smoothing)
         start = cfg.n_obs_steps - 1
         return ActionChunk(actions, actions[start:start + cfg.n_action_steps], sampler, steps,
                            {"text_ms": (t1 - t0) * 1e3, "cond_ms": (t2 - t1) * 1e3, "denoise_ms": (t3 - t2) * 1e3})

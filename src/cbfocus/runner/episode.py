@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from cbfocus.config import ReturnToStartConfig
 from cbfocus.graph.builder import FocusError, FocusObject, NodeMemory, SegmentationError
 from cbfocus.graph.scene_graph import FrameMeta, SceneGraph
 from cbfocus.planner.completion import CompletionContext
@@ -68,6 +69,15 @@ class EpisodeState(BaseModel):
     done: bool = False
     results: list[SubGoalResult] = Field(default_factory=list)
     version: int = 0
+    # returning to the start pose between sub-goals (ReturnToStartConfig): the robot state of the
+    # episode's first observation; the last chunk's gripper targets and the step it was asked at
+    # (the target held is the last one executed); since which step the arm is returning, holding which
+    return_to_start: bool | None = None          # None: the runner's ReturnToStartConfig.enabled
+    start_state: list[float] | None = None
+    gripper_targets: list[float] | None = None
+    chunk_step: int | None = None
+    returning_since: int | None = None
+    gripper_target: float | None = None
 
     @property
     def sub_goal(self) -> SubGoal | None:
@@ -97,8 +107,9 @@ class ActOutcome:
 class EpisodeRunner:
     """Runs composed episodes over a set of :class:`~cbfocus.runner.stages.Stages`."""
 
-    def __init__(self, stages: Stages, decomposer: Decomposer) -> None:
+    def __init__(self, stages: Stages, decomposer: Decomposer, return_to_start: ReturnToStartConfig | None = None) -> None:
         self.stages, self.decomposer = stages, decomposer
+        self.return_to_start = return_to_start or ReturnToStartConfig()
 
     @contextmanager
     def _timed(self, stage: str, timings: dict[str, float]):
@@ -128,10 +139,11 @@ class EpisodeRunner:
         return self.decomposer.decompose(instruction, scene if scene is not None else scene_objects, image=image), scene
 
     def start(self, instruction: str, observation: Observation | None = None, scene_objects: list[str] | None = None,
-              episode_id: str | None = None) -> EpisodeState:
+              episode_id: str | None = None, return_to_start: bool | None = None) -> EpisodeState:
         """A new episode, planned by :meth:`plan`."""
         plan, scene = self.plan(instruction, observation, scene_objects)
-        return new_episode(instruction, plan, episode_id, scene, observation.tcp_pose if observation else None)
+        return new_episode(instruction, plan, episode_id, scene, observation.tcp_pose if observation else None,
+                           return_to_start, observation.robot_state if observation else None)
 
     # ---- one step ----------------------------------------------------------------------------
     def observe(self, st: EpisodeState, step: int, obs: Observation, objects: list[FocusObject],
@@ -173,8 +185,16 @@ class EpisodeRunner:
         obs.robot_state = state
         if step < st.last_step:
             raise StepOrderError(f"step {step} is before the last step {st.last_step}", "step")
+        if st.start_state is None or len(st.start_state) != len(state) or not np.isfinite(st.start_state).all():
+            st.start_state = [float(x) for x in state]   # none from the episode's creation that fits: this one
         memory = NodeMemory.from_dict(st.memory)
         sub_goal_done, completion, graph = False, None, None
+        if st.returning_since is not None:
+            back = self._return_chunk(st, step, state, info)
+            if back is not None:
+                st.last_step = step
+                timings["total"] = round((time.perf_counter() - t0) * 1e3, 3)
+                return ActOutcome(back, st.index, st.sub_goal.text, False, False, timings_ms=timings)
         while not st.done:
             sg = st.sub_goal
             graph = self.observe(st, step, obs, [FocusObject(o.name, o.role) for o in sg.objects], memory, timings)
@@ -191,6 +211,17 @@ class EpisodeRunner:
             if verdict.done:
                 completion = self._finish(st, step, verdict.success, f"{verdict.detector}: {verdict.reason}")
                 sub_goal_done = True
+                returns = self.return_to_start.enabled if st.return_to_start is None else st.return_to_start
+                if not st.done and returns:
+                    st.returning_since, st.gripper_target = step, None
+                    if st.gripper_targets:   # the last target the robot was given: step - chunk_step actions ran
+                        k = min(max(step - st.chunk_step, 1), len(st.gripper_targets)) - 1
+                        st.gripper_target = st.gripper_targets[k]
+                    back = self._return_chunk(st, step, state, info)
+                    if back is not None:
+                        st.memory, st.last_step = memory.to_dict(), step
+                        timings["total"] = round((time.perf_counter() - t0) * 1e3, 3)
+                        return ActOutcome(back, st.index, st.sub_goal.text, True, False, completion, timings_ms=timings)
                 continue
             break
         st.memory = memory.to_dict()
@@ -207,6 +238,7 @@ class EpisodeRunner:
         with self._timed("policy", timings):
             actions = self.stages.predict(np.stack([h["feature"] for h in window]),
                                           np.stack([h["state"] for h in window]), text, options or PredictOptions())
+        st.gripper_targets, st.chunk_step = [float(a) for a in np.asarray(actions, np.float32)[:, -1]], step
         oldest = step + min(info.history_offsets())
         keep = [h for h in st.history if h["step"] >= oldest]
         older = [h for h in st.history if h["step"] < oldest]
@@ -214,6 +246,25 @@ class EpisodeRunner:
         timings["total"] = round((time.perf_counter() - t0) * 1e3, 3)
         return ActOutcome(np.asarray(actions, np.float32), st.index, sg.text, sub_goal_done, False, completion, graph,
                           enc.key, [int(h["step"]) for h in window], enc.cached, timings, text)
+
+    def _return_chunk(self, st: EpisodeState, step: int, state: np.ndarray, info: PolicyInfo) -> np.ndarray | None:
+        """The next chunk back to the episode's start pose, or None once the arm is there (or
+        has tried for ``max_steps``): the next sub-goal then starts. The joints are the first
+        ``action_dim - 1`` entries of the robot state and of an action (joint position targets);
+        the action's last entry is the gripper's, held at its last target."""
+        cfg, J = self.return_to_start, info.action_dim - 1
+        q, home = state[:J].astype(np.float64), np.asarray(st.start_state[:J], np.float64)
+        if J < 1 or st.gripper_target is None or np.abs(home - q).max() <= cfg.tolerance \
+                or step - st.returning_since >= cfg.max_steps:
+            st.returning_since = None
+            return None
+        delta = home - q
+        steps = max(1, int(np.ceil(np.abs(delta).max() / cfg.max_joint_step)))
+        frac = np.minimum(1.0, np.arange(1, info.n_action_steps + 1) / steps)[:, None]
+        chunk = np.empty((info.n_action_steps, info.action_dim), np.float32)
+        chunk[:, :J] = q + frac * delta
+        chunk[:, J] = st.gripper_target
+        return chunk
 
     @staticmethod
     def _finish(st: EpisodeState, step: int, success: bool, reason: str) -> str:
@@ -227,16 +278,20 @@ class EpisodeRunner:
 
 
 def new_episode(instruction: str, plan: Plan, episode_id: str | None = None, scene: SceneGraph | None = None,
-                tcp_pose: np.ndarray | None = None) -> EpisodeState:
+                tcp_pose: np.ndarray | None = None, return_to_start: bool | None = None,
+                robot_state: np.ndarray | None = None) -> EpisodeState:
     """A new episode's state; the node memory starts from the ``scene`` the plan was made from, so
     an object the camera has lost by the time its sub-goal starts (behind the arm) keeps the
-    points it was first seen with."""
+    points it was first seen with. ``return_to_start``: this episode's choice (None: the runner's); ``robot_state``: the
+    first observation's, where the arm returns between sub-goals (else the first ``act``'s)."""
     memory = None
     if scene is not None:
         m = NodeMemory()
         m.remember(scene, tcp_pose)
         memory = m.to_dict()
-    return EpisodeState(episode_id=episode_id or uuid.uuid4().hex[:12], instruction=instruction, plan=plan, memory=memory)
+    start = None if robot_state is None else [float(x) for x in np.asarray(robot_state, np.float32).reshape(-1)]
+    return EpisodeState(episode_id=episode_id or uuid.uuid4().hex[:12], instruction=instruction, plan=plan, memory=memory,
+                        return_to_start=return_to_start, start_state=start)
 
 
 def history_window(history: list[dict[str, Any]], step: int, info: PolicyInfo) -> list[dict[str, Any]]:

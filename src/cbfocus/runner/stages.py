@@ -47,6 +47,12 @@ def texts_digest(skill_texts: Mapping[str, str]) -> str:
     return hashlib.sha256(doc.encode()).hexdigest()[:12]
 
 
+def sampling_label(sampler: str, steps: int, action_smoothing: int = 1) -> str:
+    """``"ddim 1 step(s)"``, with ``", joint targets smoothed over K actions"`` when they are."""
+    label = f"{sampler} {steps} step(s)"
+    return label + (f", joint targets smoothed over {action_smoothing} actions" if action_smoothing > 1 else "")
+
+
 @dataclass(frozen=True)
 class PolicyInfo:
     """What the runner needs to know of the policy behind the stages."""
@@ -63,6 +69,12 @@ class PolicyInfo:
     # the text each atomic skill was trained with; a sub-goal of a skill found here is
     # conditioned on it, whatever objects the sub-goal binds (the focus carries the binding)
     skill_texts: Mapping[str, str] = field(default_factory=dict)
+    action_smoothing: int = 1      # the binomial filter's width along the chunk's joint targets (1: none)
+
+    @property
+    def sampling(self) -> str:
+        """How a chunk is made, in the words an evaluation records (``clients.evaluate``)."""
+        return sampling_label(self.sampler, self.denoise_steps, self.action_smoothing)
 
     def history_offsets(self) -> tuple[int, ...]:
         return history_offsets(self.n_obs_steps, self.obs_stride)   # the training sampler's
@@ -85,7 +97,7 @@ class PolicyInfo:
     def of(cls, cfg, checkpoint_id: str, skill_texts: Mapping[str, str] | None = None) -> "PolicyInfo":
         return cls(checkpoint_id, cfg.state_dim, cfg.action_dim, cfg.n_obs_steps, cfg.n_action_steps, cfg.obs_stride,
                    cfg.points_per_node, cfg.diffusion.sampler, cfg.diffusion.num_inference_steps,
-                   dict(skill_texts or {}))
+                   dict(skill_texts or {}), cfg.action_smoothing)
 
 
 @dataclass

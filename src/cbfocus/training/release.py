@@ -3,7 +3,7 @@
     python -m cbfocus.training.release runs/cbf-cpu --out checkpoints/cbf-cpu-13skills \\
         [--dataset data/dataset.json] [--results results/] [--command "..."] [--denoise-steps N]
     python -m cbfocus.training.release --card-only --out checkpoints/cbf-cpu-13skills --results results/ \
-        [--denoise-steps N]
+        [--denoise-steps N] [--action-smoothing K]
 
 Writes ``<out>/`` (the EMA weights in float16, which halves the file; loading casts them back to
 float32), ``<out>/loss.png``, ``<out>/loss.csv`` and ``<out>/MODEL_CARD.md``: the training command,
@@ -12,16 +12,16 @@ evaluation numbers of ``results/table.json`` when given (only an evaluation of t
 this sampling). ``--denoise-steps`` sets the DDIM steps the checkpoint is served with (a serving
 setting, not a trained one: ``bench/denoiser_choice.py`` chooses it). ``--card-only`` rewrites
 only the evaluation section of a shipped card from a new evaluation of those weights; with
-``--denoise-steps`` it first sets the steps the shipped weights are served with (the weights and
-their sha256 stay as they are, the card's sampling line follows), so a closed-loop evaluation
-with another step count can become the served one without the training run.
+``--denoise-steps`` it first sets the steps the shipped weights are served with, and with
+``--action-smoothing`` the width of the filter run along the served chunks' joint targets (the
+weights and their sha256 stay as they are, the card's serving line follows), so a closed-loop
+evaluation served otherwise can become the served one without the training run.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import re
 import shutil
 import sys
 from pathlib import Path
@@ -55,6 +55,19 @@ def _text_input(meta: dict) -> str:
             "reach the policy as its focus, not as words)")
 
 
+SERVING_LINE = "- history: "
+
+
+def _serving_line(cfg) -> str:
+    """The card's line on what the policy sees and how its chunks are made (``serve_with``
+    rewrites it when the serving settings change)."""
+    return (f"{SERVING_LINE}{cfg.n_obs_steps} frames {cfg.obs_stride} steps apart; chunk: horizon {cfg.horizon}, "
+            f"{cfg.n_action_steps} executed; {cfg.points_per_node} points per node; "
+            f"{cfg.diffusion.prediction_type} prediction, DDIM {cfg.diffusion.num_inference_steps} steps"
+            + (f"; joint targets smoothed over {cfg.action_smoothing} actions (binomial filter)"
+               if cfg.action_smoothing > 1 else ""))
+
+
 def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, command: str | None) -> str:
     meta, cfg = ckpt.meta, ckpt.config
     train = meta.get("train", {})
@@ -69,9 +82,7 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
     lines += [f"- steps: {meta.get('step')}, global batch {train.get('batch_size')}, lr {train.get('lr')}, "
               f"warm-up {train.get('warmup_steps')}, seed {train.get('seed')}, {meta.get('processes', 1)} process(es), "
               f"precision {meta.get('precision', 'float32')}",
-              f"- history: {cfg.n_obs_steps} frames {cfg.obs_stride} steps apart; chunk: horizon {cfg.horizon}, "
-              f"{cfg.n_action_steps} executed; {cfg.points_per_node} points per node; "
-              f"{cfg.diffusion.prediction_type} prediction, DDIM {cfg.diffusion.num_inference_steps} steps",
+              _serving_line(cfg),
               f"- text input: {_text_input(meta)}"]
     if meta.get("init_from"):
         src = meta["init_from"]
@@ -107,7 +118,9 @@ def evaluation_section(results: dict | None) -> list[str]:
     sg = results["scene_graph"]
     lines = [f"{EVALUATION_HEAD} (closed loop over HTTP, `python -m clients.evaluate`)", "",
              f"{sg['seeds']} seeds per scene, disjoint from the demonstrations' seeds; sampling "
-             f"{sg.get('sampling') or 'not recorded'}; conditioned on the {sg.get('conditioning') or 'sub-goal text'}.",
+             f"{sg.get('sampling') or 'not recorded'}; conditioned on the {sg.get('conditioning') or 'sub-goal text'}"
+             + ("; between sub-goals the arm went back to its start pose (the planner's default)"
+                if sg.get("return_to_start") else "") + ".",
              "",
              "| family | single | composition | paper (composition) |", "|---|---|---|---|"]
     below = []
@@ -139,8 +152,8 @@ def _results_of(shipped, out: Path, results: str | Path | None) -> tuple[dict | 
     res = json.loads((Path(results) / "table.json").read_text())
     sg = res.get("scene_graph", {})
     cfg = shipped.config
-    served = f"{cfg.diffusion.sampler} {cfg.diffusion.num_inference_steps} step(s)"
-    conditioning = PolicyInfo.of(cfg, shipped.checkpoint_id, skill_texts_of(shipped.meta)).conditioning
+    info = PolicyInfo.of(cfg, shipped.checkpoint_id, skill_texts_of(shipped.meta))
+    served, conditioning = info.sampling, info.conditioning
     if sg.get("checkpoint_sha256") != sha256_file(out / WEIGHTS_FILE):
         return None, "it evaluated other weights (checkpoint_sha256)"
     if sg.get("sampling") != served:
@@ -155,28 +168,41 @@ def _check_steps(cfg, steps: int) -> None:
         raise ValueError(f"denoise_steps must be 1..{cfg.diffusion.num_train_timesteps}, got {steps}")
 
 
-def serve_with(out: str | Path, denoise_steps: int, results: str | Path | None = None) -> Path:
-    """Serve the shipped checkpoint ``out`` with ``denoise_steps`` DDIM steps: its config and its
-    card's sampling line change, its weights (and their sha256) do not. With ``results``, the
+def serve_with(out: str | Path, denoise_steps: int | None = None, results: str | Path | None = None,
+               action_smoothing: int | None = None) -> Path:
+    """Serve the shipped checkpoint ``out`` with ``denoise_steps`` DDIM steps and/or
+    ``action_smoothing`` (the filter's width along the chunks' joint targets): its config and its
+    card's serving line change, its weights (and their sha256) do not. With ``results``, the
     card's evaluation section is then rewritten from that evaluation (``refresh_card``), which
-    must have sampled with these steps. On any failure both files are put back byte for byte."""
+    must have sampled this way. On any failure both files are put back byte for byte."""
     from cbfocus.policy.checkpoint import CONFIG_FILE, load_checkpoint
 
     out = Path(out)
-    _check_steps(load_checkpoint(out).config, denoise_steps)
+    cfg = load_checkpoint(out).config
+    if denoise_steps is not None:
+        _check_steps(cfg, denoise_steps)
+    if action_smoothing is not None:
+        cfg.model_validate({**cfg.model_dump(), "action_smoothing": action_smoothing})   # odd, in range
     files = [out / CONFIG_FILE, out / "MODEL_CARD.md"]
     saved = {f: f.read_bytes() for f in files if f.is_file()}
     tmp = out / (CONFIG_FILE + ".tmp")
     try:
         doc = json.loads(files[0].read_text())
-        doc["policy"]["diffusion"]["num_inference_steps"] = denoise_steps
+        if denoise_steps is not None:
+            doc["policy"]["diffusion"]["num_inference_steps"] = denoise_steps
+        if action_smoothing is not None:
+            doc["policy"]["action_smoothing"] = action_smoothing
         tmp.write_text(json.dumps(doc, indent=2))
         tmp.replace(files[0])
-        load_checkpoint(out)    # still a valid checkpoint
+        cfg = load_checkpoint(out).config    # still a valid checkpoint
         card = files[1]
         if card.is_file():
-            card.write_text(re.sub(r"prediction, DDIM \d+ steps", f"prediction, DDIM {denoise_steps} steps",
-                                   card.read_text(), count=1))
+            lines = card.read_text().split("\n")
+            at = [i for i, line in enumerate(lines) if line.startswith(SERVING_LINE)]
+            if not at:
+                raise ValueError(f"{card} has no line starting {SERVING_LINE!r} to rewrite")
+            lines[at[0]] = _serving_line(cfg)
+            card.write_text("\n".join(lines))
         if results is not None:
             refresh_card(out, results)
     except BaseException:
@@ -205,7 +231,8 @@ def refresh_card(out: str | Path, results: str | Path) -> Path:
 
 
 def release(run: str | Path, out: str | Path, dataset: str | Path | None = None, results: str | Path | None = None,
-            command: str | None = None, denoise_steps: int | None = None, store: str | Path | None = None) -> Path:
+            command: str | None = None, denoise_steps: int | None = None, store: str | Path | None = None,
+            action_smoothing: int | None = None) -> Path:
     from cbfocus.policy.checkpoint import build_net, load_checkpoint, save_checkpoint
 
     run, out = Path(run), Path(out)
@@ -215,6 +242,8 @@ def release(run: str | Path, out: str | Path, dataset: str | Path | None = None,
     if denoise_steps is not None:
         _check_steps(cfg, denoise_steps)
         cfg = cfg.model_copy(update={"diffusion": cfg.diffusion.model_copy(update={"num_inference_steps": denoise_steps})})
+    if action_smoothing is not None:
+        cfg = cfg.model_validate({**cfg.model_dump(), "action_smoothing": action_smoothing})   # odd, in range
     meta = dict(ckpt.meta)
     if "skill_texts" not in meta:   # a run trained before the trainer recorded them: read its store
         store = store or meta.get("store")
@@ -246,11 +275,14 @@ def main(argv=None) -> int:
     ap.add_argument("--results", help="an evaluation's folder (its table.json goes into the card)")
     ap.add_argument("--command", help="the training command, for the card (default: made from the run's settings)")
     ap.add_argument("--denoise-steps", type=int, help="DDIM steps to serve with (default: the run's)")
+    ap.add_argument("--action-smoothing", type=int,
+                    help="the width of the binomial filter run along the served chunks' joint "
+                         "targets (odd; 1: none)")
     ap.add_argument("--store", help="the run's episode store, for the skill texts of a run that did not record them "
                                     "(default: the store the run names)")
     ap.add_argument("--card-only", action="store_true",
                     help="only rewrite the evaluation section of --out's card from --results (no run needed); "
-                         "with --denoise-steps, first serve --out's weights with that many steps")
+                         "with --denoise-steps or --action-smoothing, first serve --out's weights so")
     args = ap.parse_args(argv)
     if args.denoise_steps is not None and args.denoise_steps < 1:
         ap.error("--denoise-steps must be at least 1")
@@ -260,8 +292,8 @@ def main(argv=None) -> int:
         from cbfocus.policy.checkpoint import CheckpointError
 
         try:
-            if args.denoise_steps is not None:
-                serve_with(args.out, args.denoise_steps, args.results)
+            if args.denoise_steps is not None or args.action_smoothing is not None:
+                serve_with(args.out, args.denoise_steps, args.results, args.action_smoothing)
                 print(Path(args.out) / "MODEL_CARD.md")
             else:
                 print(refresh_card(args.out, args.results))
@@ -271,7 +303,8 @@ def main(argv=None) -> int:
     if args.run is None:
         ap.error("the run's folder is needed (or --card-only)")
     try:
-        print(release(args.run, args.out, args.dataset, args.results, args.command, args.denoise_steps, args.store))
+        print(release(args.run, args.out, args.dataset, args.results, args.command, args.denoise_steps, args.store,
+                      args.action_smoothing))
     except ValueError as exc:
         ap.error(str(exc))
     return 0

@@ -268,7 +268,8 @@ class Trainer:
         from cbfocus.policy.checkpoint import load_checkpoint
 
         ck = load_checkpoint(path)
-        inference = {"diffusion": {"sampler", "num_inference_steps"}}   # how it is served, not what it learned
+        # how it is served, not what it learned
+        inference = {"diffusion": {"sampler", "num_inference_steps"}, "action_smoothing": True}
         mine, theirs = self.cfg.model_dump(exclude=inference), ck.config.model_dump(exclude=inference)
         if mine != theirs:
             diff = sorted(k for k in mine if mine[k] != theirs.get(k))

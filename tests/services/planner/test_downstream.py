@@ -63,14 +63,15 @@ class FakePolicyService:
     """The policy service's /metadata, restarted on the same weights with another step count."""
 
     def __init__(self):
-        self.steps, self.reads, self.skill_texts = 1, 0, None
+        self.steps, self.reads, self.skill_texts, self.smoothing = 1, 0, None, None
 
     def call(self, service, method, path, body=None, request_id=None):
         assert (service, method, path) == ("policy", "GET", "/metadata")
         self.reads += 1
         return {"checkpoint_id": "abc", "state_dim": 9, "action_dim": 8, "n_obs_steps": 2, "n_action_steps": 8,
                 "obs_stride": 8, "points_per_node": 100, "sampler": "ddim", "steps": self.steps,
-                **({"skill_texts": self.skill_texts} if self.skill_texts is not None else {})}
+                **({"skill_texts": self.skill_texts} if self.skill_texts is not None else {}),
+                **({"action_smoothing": self.smoothing} if self.smoothing is not None else {})}
 
 
 def test_policy_metadata_follows_a_new_default_step_count():
@@ -83,6 +84,23 @@ def test_policy_metadata_follows_a_new_default_step_count():
     down.steps = 2                                    # restarted: /predict now answers 2 steps
     meta.check_sampling("ddim", 2)
     assert (meta.get(down).denoise_steps, down.reads) == (2, 2)
+
+
+def test_policy_metadata_follows_a_new_smoothing_of_the_chunks():
+    """An older policy service names no smoothing (its chunks are as sampled); restarted with a
+    filter, its /predict answers the width and the planner re-reads /metadata."""
+    from services.planner.downstream import PolicyMeta
+
+    down, meta = FakePolicyService(), PolicyMeta()
+    info = meta.get(down)
+    assert (info.action_smoothing, info.sampling) == (1, "ddim 1 step(s)")
+    meta.check_sampling("ddim", 1, "", 1)             # the same: the cache stays
+    assert (meta.get(down).action_smoothing, down.reads) == (1, 1)
+    down.smoothing = 5
+    meta.check_sampling("ddim", 1, "", 5)
+    info = meta.get(down)
+    assert down.reads == 2
+    assert (info.action_smoothing, info.sampling) == (5, "ddim 1 step(s), joint targets smoothed over 5 actions")
 
 
 def test_policy_metadata_follows_new_skill_texts_on_the_same_weights():
