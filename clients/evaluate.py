@@ -9,9 +9,10 @@ bricks included), ``single``, ``composition``, or ``--scenes`` by id. Seeds star
 ``EVAL_SEED_BASE`` (10000), apart from the demonstrations' (which count from 0); with ``--dataset``
 (a data set's ``dataset.json``) an overlap is refused. Episodes run in ``--workers`` processes,
 each with its own client and scene. Per episode a JSON file under ``<out>/episodes/``, with the
-served checkpoint's id, sampling and text conditioning (the planner's ``/metadata``); an
-interrupted run resumes, skipping the episodes already there of the same checkpoint, sampling,
-conditioning and step limit whose noise was seeded as now. Every chunk's diffusion noise is seeded from the episode's seed, so
+served checkpoint's id, sampling, text conditioning and whether the arm returned to its start
+pose between sub-goals (the planner's ``/metadata``); an interrupted run resumes, skipping the
+episodes already there of the same checkpoint, sampling, conditioning, return and step limit whose
+noise was seeded as now. Every chunk's diffusion noise is seeded from the episode's seed, so
 an episode replays exactly on the same machine. An episode the stack could not
 serve (it was down, refused the client, or a worker died) is not recorded, and the command
 exits 1 after the others. Then ``<out>/results.md`` (scores per
