@@ -346,9 +346,9 @@ def main(argv=None) -> int:
             print(f"error: the planner at {args.url} does not name its checkpoint and sampling in /metadata "
                   "(an older stack?)", file=sys.stderr)
             return 1
-        served, sampling = meta["checkpoint_id"], f"{meta['sampler']} {meta['denoise_steps']} step(s)"
-        if meta.get("action_smoothing", 1) > 1:   # the words of cbfocus.runner.stages.sampling_label
-            sampling += f", joint targets smoothed over {meta['action_smoothing']} actions"
+        # the planner words its sampling (an older one only names the sampler and steps)
+        served = meta["checkpoint_id"]
+        sampling = meta.get("sampling") or f"{meta['sampler']} {meta['denoise_steps']} step(s)"
         if args.execute:
             sampling += f", {args.execute} actions executed a chunk"
         conditioning = meta.get("conditioning", "sub-goal text")

@@ -154,6 +154,7 @@ class PlannerServing:
                                n_action_steps=info.n_action_steps, obs_stride=info.obs_stride,
                                points_per_node=info.points_per_node, sampler=info.sampler,
                                denoise_steps=info.denoise_steps, action_smoothing=info.action_smoothing,
+                               sampling=info.sampling,
                                return_to_start=self.settings.return_to_start,
                                skill_texts=dict(info.skill_texts),
                                conditioning=info.conditioning)

@@ -59,7 +59,7 @@ def test_evaluation_over_http(stack, tmp_path, capsys):
         meta = c.metadata()
     assert rec["checkpoint_id"] == meta["checkpoint_id"] == "fresh-tiny-seed0" and meta["n_action_steps"] == 8
     assert (meta["sampler"], meta["denoise_steps"], meta["action_smoothing"]) == ("ddim", 1, 1)
-    assert rec["sampling"] == "ddim 1 step(s)"
+    assert rec["sampling"] == meta["sampling"] == "ddim 1 step(s)"   # the planner's words
     table = json.loads((out / "table.json").read_text())["scene_graph"]
     assert table["seeds"] == 2 and set(table["composition"]) == {"cube_out_in"} and set(table["single"]) == {"cube_out_in"}
     assert (out / "scores.png").stat().st_size > 1000 and "| scene |" in (out / "results.md").read_text()

@@ -7,6 +7,7 @@ import torch
 from cbfocus.config import TrainConfig
 from cbfocus.graph.scene_graph import ROLES, Edge, Node, SceneGraph
 from cbfocus.graph.tensors import edges_from_bits
+from cbfocus.models.policy_net import longer_history
 from cbfocus.policy.checkpoint import load_checkpoint
 from cbfocus.policy.policy import FocusPolicy
 from cbfocus.relations.vocab import RELATIONS
@@ -56,10 +57,17 @@ def test_stop_at_a_step_of_the_schedule(tmp_path, minilm):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-6, msg=k)
 
 
+def _starts_with(trainer: Trainer, weights: dict) -> None:
+    for k, v in trainer.net.state_dict().items():
+        torch.testing.assert_close(v, weights[k], rtol=0, atol=0, msg=k)
+
+
 def test_init_from_a_checkpoint(tmp_path, minilm):
     """``init_from`` starts the weights from a policy checkpoint (fine-tuning): before the first
-    step the network is that policy; the normalizer is fitted on the new store; a checkpoint of
-    another architecture is refused, naming what differs."""
+    step the network is that policy; the normalizer is fitted on the new store; a store with
+    another count of points per node is taken, a longer history at the same spacing grows from
+    the shorter one's weights; a checkpoint of another architecture is refused, naming what
+    differs."""
     cfg = task_config()
     store = make_dataset(str(tmp_path / "data"), 4, True, cfg)
     tc = TrainConfig(num_steps=3, batch_size=8, warmup_steps=1, checkpoint_every=100, log_every=1)
@@ -68,12 +76,29 @@ def test_init_from_a_checkpoint(tmp_path, minilm):
     src = load_checkpoint(path)
     other = make_dataset(str(tmp_path / "other"), 3, True, cfg, seed=7)
     tuned = Trainer(other, cfg, tc, tmp_path / "tuned", minilm, progress=False, init_from=path)
-    for k, v in tuned.net.state_dict().items():
-        torch.testing.assert_close(v, src.state_dict[k], rtol=0, atol=0, msg=k)
+    _starts_with(tuned, src.state_dict)
     tuned.train()
     ck = load_checkpoint(tmp_path / "tuned" / "checkpoint")
     assert ck.meta["init_from"]["checkpoint_id"] == src.checkpoint_id and ck.meta["init_from"]["step"] == 3
     np.testing.assert_allclose(ck.normalizer.action.lo, other.load()["action"].min(0))
+    # the points per node shape no weight: a store with another count fine-tunes the same network
+    denser = cfg.model_copy(update={"points_per_node": 2 * cfg.points_per_node})
+    dense_store = make_dataset(str(tmp_path / "dense"), 3, True, denser, seed=7)
+    dense = Trainer(dense_store, denser, tc, tmp_path / "dense-tuned", minilm, progress=False, init_from=path)
+    _starts_with(dense, src.state_dict)
+    dense.train()
+    tuned_dense = load_checkpoint(tmp_path / "dense-tuned" / "checkpoint")
+    assert tuned_dense.config.points_per_node == 2 * cfg.points_per_node
+    assert tuned_dense.meta["init_from"]["checkpoint_id"] == src.checkpoint_id
+    # a longer history at the same spacing starts from the shorter one's weights, grown
+    longer = task_config(n_obs_steps=cfg.n_obs_steps + 1)
+    grown = Trainer(other, longer, tc, tmp_path / "longer", minilm, progress=False, init_from=path)
+    _starts_with(grown, longer_history(src.state_dict, src.config, longer))
+    grown.train()
+    assert load_checkpoint(tmp_path / "longer" / "checkpoint").config.n_obs_steps == cfg.n_obs_steps + 1
+    with pytest.raises(ValueError, match="same spacing"):
+        Trainer(other, task_config(n_obs_steps=cfg.n_obs_steps + 1, obs_stride=2 * cfg.obs_stride), tc,
+                tmp_path / "spaced", minilm, progress=False, init_from=path)
     wider = cfg.model_copy(update={"unet": cfg.unet.model_copy(update={"diffusion_step_embed_dim": 16})})
     with pytest.raises(ValueError, match="unet"):
         Trainer(store, wider, tc, tmp_path / "bad", minilm, progress=False, init_from=path)

@@ -85,6 +85,27 @@ class FocusPolicyNet(nn.Module):
         return F.linear(F.mish(obs), w["obs"]) + text_part
 
 
+def longer_history(state_dict: dict[str, torch.Tensor], frm: PolicyConfig, to: PolicyConfig) -> dict[str, torch.Tensor]:
+    """The weights of a policy trained with ``frm.n_obs_steps`` frames of history, for a network
+    of ``to`` that sees more frames at the same spacing. The global condition holds one block per
+    frame, oldest first; each U-Net block's FiLM weight keeps its columns for the frames both
+    histories share (the newest) and gets zero columns for the older ones, so the network starts
+    out computing what the shorter one did for the same newest frames and learns what the older
+    frames add from there. (The chunk still starts ``n_obs_steps - 1`` steps before the current
+    frame, so the targets shift by the added frames' count of steps.)"""
+    if to.n_obs_steps < frm.n_obs_steps or to.obs_stride != frm.obs_stride:
+        raise ValueError(f"a history of {frm.n_obs_steps} frames {frm.obs_stride} steps apart grows only into a "
+                         f"longer one at the same spacing, not {to.n_obs_steps} frames {to.obs_stride} steps apart")
+    new_cols = (to.n_obs_steps - frm.n_obs_steps) * frm.obs_feature_dim
+    step_dim = frm.unet.diffusion_step_embed_dim
+    out = dict(state_dict)
+    for k, w in state_dict.items():
+        if k.startswith("unet.") and k.endswith(".cond.weight"):
+            assert w.shape[1] == step_dim + frm.global_cond_dim, k
+            out[k] = torch.cat([w[:, :step_dim], w.new_zeros(w.shape[0], new_cols), w[:, step_dim:]], dim=1)
+    return out
+
+
 class Denoiser(nn.Module):
     """The trainable part of a :class:`FocusPolicyNet` whose graph encoder is frozen (its text
     projection and U-Net, sharing the net's parameters); ``forward`` is the net's

@@ -192,9 +192,7 @@ class EpisodeRunner:
         if st.returning_since is not None:
             back = self._return_chunk(st, step, state, info)
             if back is not None:
-                st.last_step = step
-                timings["total"] = round((time.perf_counter() - t0) * 1e3, 3)
-                return ActOutcome(back, st.index, st.sub_goal.text, False, False, timings_ms=timings)
+                return self._returning(st, step, back, memory, t0, timings)
         while not st.done:
             sg = st.sub_goal
             graph = self.observe(st, step, obs, [FocusObject(o.name, o.role) for o in sg.objects], memory, timings)
@@ -219,9 +217,7 @@ class EpisodeRunner:
                         st.gripper_target = st.gripper_targets[k]
                     back = self._return_chunk(st, step, state, info)
                     if back is not None:
-                        st.memory, st.last_step = memory.to_dict(), step
-                        timings["total"] = round((time.perf_counter() - t0) * 1e3, 3)
-                        return ActOutcome(back, st.index, st.sub_goal.text, True, False, completion, timings_ms=timings)
+                        return self._returning(st, step, back, memory, t0, timings, completion)
                 continue
             break
         st.memory = memory.to_dict()
@@ -246,6 +242,16 @@ class EpisodeRunner:
         timings["total"] = round((time.perf_counter() - t0) * 1e3, 3)
         return ActOutcome(np.asarray(actions, np.float32), st.index, sg.text, sub_goal_done, False, completion, graph,
                           enc.key, [int(h["step"]) for h in window], enc.cached, timings, text)
+
+    @staticmethod
+    def _returning(st: EpisodeState, step: int, chunk: np.ndarray, memory: NodeMemory, t0: float,
+                   timings: dict[str, float], completion: str | None = None) -> ActOutcome:
+        """This call's answer while the arm returns: a chunk of the way back, for the next sub-goal
+        (``completion``: the reason the one before it just ended, when it ended at this call)."""
+        st.memory, st.last_step = memory.to_dict(), step
+        timings["total"] = round((time.perf_counter() - t0) * 1e3, 3)
+        return ActOutcome(chunk, st.index, st.sub_goal.text, completion is not None, False, completion,
+                          timings_ms=timings)
 
     def _return_chunk(self, st: EpisodeState, step: int, state: np.ndarray, info: PolicyInfo) -> np.ndarray | None:
         """The next chunk back to the episode's start pose, or None once the arm is there (or

@@ -38,12 +38,18 @@ def main(argv=None) -> int:
     ap.add_argument("--freeze-encoder", action="store_true",
                     help="with --init-from: keep its graph encoder and state normalizer, train the text "
                          "projection and U-Net on graph features computed once per observed frame")
+    ap.add_argument("--n-obs-steps", type=int, help="frames of observation history (default: the preset's); with "
+                                                   "--init-from, at least that policy's")
     ap.add_argument("--stop-at", type=int, help="stop (and save) at this step of the --steps schedule; "
                                                "a later run with the same --steps resumes from it")
     args = ap.parse_args(argv)
     store = EpisodeStore(args.store)
-    cfg = preset(args.preset, state_dim=store.state_dim, action_dim=store.action_dim,
-                 points_per_node=store.points_per_node)
+    history = {} if args.n_obs_steps is None else {"n_obs_steps": args.n_obs_steps}
+    try:
+        cfg = preset(args.preset, state_dim=store.state_dim, action_dim=store.action_dim,
+                     points_per_node=store.points_per_node, **history)
+    except ValueError as exc:   # a history the chunk cannot hold
+        ap.error(str(exc))
     if store.max_nodes > cfg.gat.max_nodes:
         cfg = cfg.model_copy(update={"gat": cfg.gat.model_copy(update={"max_nodes": store.max_nodes})})
     tc = TrainConfig(num_steps=args.steps, batch_size=args.batch_size, lr=args.lr,

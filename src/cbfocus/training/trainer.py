@@ -36,7 +36,7 @@ from tqdm.auto import tqdm
 
 from cbfocus.config import PolicyConfig, TrainConfig
 from cbfocus.graph.tensors import NUM_RELATIONS, edges_from_bits
-from cbfocus.models.policy_net import Denoiser, FocusPolicyNet
+from cbfocus.models.policy_net import Denoiser, FocusPolicyNet, longer_history
 from cbfocus.models.text import TextEncoder
 from cbfocus.policy.checkpoint import save_checkpoint
 from cbfocus.policy.diffusion import training_scheduler
@@ -235,7 +235,10 @@ class Trainer:
         torch.manual_seed(tcfg.seed)
         self.net = FocusPolicyNet(cfg).to(self.device)
         if init is not None:
-            self.net.load_state_dict({k: v.to(self.device) for k, v in init.state_dict.items()})
+            weights = init.state_dict
+            if init.config.n_obs_steps != cfg.n_obs_steps:
+                weights = longer_history(weights, init.config, cfg)
+            self.net.load_state_dict({k: v.to(self.device) for k, v in weights.items()})
         trained: torch.nn.Module = self.net
         if self.frozen:
             for m in self.net.encoder_modules:
@@ -268,9 +271,18 @@ class Trainer:
         from cbfocus.policy.checkpoint import load_checkpoint
 
         ck = load_checkpoint(path)
-        # how it is served, not what it learned
-        inference = {"diffusion": {"sampler", "num_inference_steps"}, "action_smoothing": True}
-        mine, theirs = self.cfg.model_dump(exclude=inference), ck.config.model_dump(exclude=inference)
+        # What may differ: how it is served (not what it learned); the points per node, which
+        # shape no weight (the PointNet pools over any number of points), so a run may fine-tune
+        # on a store with another count and serves that count; and a longer history at the same
+        # spacing, which starts from the shorter one's weights (:func:`longer_history`).
+        free = {"diffusion": {"sampler", "num_inference_steps"}, "action_smoothing": True,
+                "points_per_node": True, "n_obs_steps": True}
+        mine, theirs = self.cfg.model_dump(exclude=free), ck.config.model_dump(exclude=free)
+        if self.cfg.n_obs_steps != ck.config.n_obs_steps:
+            try:
+                longer_history({}, ck.config, self.cfg)   # refuses a shorter history or another spacing
+            except ValueError as exc:
+                raise ValueError(f"{path}: {exc}") from None
         if mine != theirs:
             diff = sorted(k for k in mine if mine[k] != theirs.get(k))
             raise ValueError(f"{path}: its policy config differs from this run's in {', '.join(diff)}")
