@@ -12,7 +12,7 @@ from cbfocus.config import preset
 from cbfocus.models.policy_net import FocusPolicyNet
 from cbfocus.policy.checkpoint import WEIGHTS_FILE, build_net, load_checkpoint, save_checkpoint, sha256_file
 from cbfocus.policy.normalizer import PolicyNormalizer
-from cbfocus.training.release import main, release
+from cbfocus.training.release import main, release, training_command
 
 
 def _run(tmp_path, store=None):
@@ -220,3 +220,25 @@ def test_serving_steps_roll_back_on_any_failure(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["--card-only", "--out", str(tmp_path / "empty"), "--results", str(res), "--denoise-steps", "4"])
     assert exc.value.code == 2 and "Traceback" not in capsys.readouterr().err
+
+
+def test_card_command_carries_every_setting_that_differs_from_the_defaults(tmp_path):
+    """The card's command is the run's: a fine-tune with its own learning rate, warm-up, initial
+    weights, frozen encoder and history reads as those flags, and a run of the defaults as the
+    ``make train`` it is."""
+    run, _ = _run(tmp_path, store="data/skills.zarr")
+    ck = load_checkpoint(run / "checkpoint")
+    card = (release(run, tmp_path / "ship") / "MODEL_CARD.md").read_text()
+    assert f"python -m cbfocus.training --store data/skills.zarr --out {run} --preset tiny" in card
+    assert "--lr" not in card and "--init-from" not in card and "--n-obs-steps" not in card
+    cfg = ck.config.model_copy(update={"n_obs_steps": ck.config.n_obs_steps + 1})
+    train = {"num_steps": 1500, "batch_size": 64, "lr": 3e-5, "warmup_steps": 100, "seed": 0}
+    save_checkpoint(run / "checkpoint", FocusPolicyNet(cfg), cfg, ck.normalizer,
+                    {**ck.meta, "train": train, "init_from": {"checkpoint_id": "7c5182415e75cead", "step": 22000,
+                                                              "path": "checkpoints/x", "frozen_encoder": True}})
+    card = (release(run, tmp_path / "ship") / "MODEL_CARD.md").read_text()
+    assert (f"--steps 1500 --batch-size 64 --lr 3e-05 --warmup-steps 100 --init-from checkpoints/x "
+            f"--freeze-encoder --n-obs-steps {cfg.n_obs_steps}\n") in card
+    assert "--seed" not in card and "make train" not in card
+    shipped = {"store": "data/skills.zarr", "train": {**train, "lr": 1e-4, "warmup_steps": 500}}
+    assert training_command(shipped, preset("cpu"), "runs/cbf-cpu").startswith("make train STEPS=1500   # = python")

@@ -68,6 +68,33 @@ def _serving_line(cfg) -> str:
                if cfg.action_smoothing > 1 else ""))
 
 
+def training_command(meta: dict, cfg, run: Path | str) -> str:
+    """The ``python -m cbfocus.training`` command of a run, made from its recorded settings: every
+    flag that differs from the command's defaults (the learning rate, the warm-up, the seed, the
+    weights it started from, a frozen encoder, a history other than the preset's), so that the
+    card's command reproduces the run. A run of the defaults on the default store reads as the
+    ``make train`` it is."""
+    from cbfocus.config import TrainConfig, preset
+
+    train, base = meta.get("train", {}), TrainConfig()
+    steps = train.get("num_steps")
+    flags = [f"--store {meta.get('store')}", f"--out {run}", f"--preset {cfg.preset}", f"--steps {steps}",
+             f"--batch-size {train.get('batch_size')}"]
+    extra = [f"--{name.replace('_', '-')} {train[name]}" for name in ("lr", "warmup_steps", "seed")
+             if name in train and train[name] != getattr(base, name)]
+    src = meta.get("init_from")
+    if src:
+        extra.append(f"--init-from {src.get('path', src.get('checkpoint_id'))}")
+        if src.get("frozen_encoder"):
+            extra.append("--freeze-encoder")
+    if cfg.n_obs_steps != preset(cfg.preset).n_obs_steps:
+        extra.append(f"--n-obs-steps {cfg.n_obs_steps}")
+    line = f"python -m cbfocus.training {' '.join(flags + extra)}"
+    if extra or meta.get("store") != "data/skills.zarr" or str(run) != "runs/cbf-cpu" or cfg.preset != "cpu":
+        return line
+    return f"make train STEPS={steps}   # = {line}"
+
+
 def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, command: str | None) -> str:
     meta, cfg = ckpt.meta, ckpt.config
     train = meta.get("train", {})
@@ -75,9 +102,7 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
              f"One scene-graph diffusion policy over the benchmark's atomic skills ({len(meta.get('texts', []))} skill "
              f"texts), preset `{cfg.preset}`, trained by this project's pipeline only. Weights: the EMA, stored in "
              "float16.", "", "## How it was made", ""]
-    command = command or (f"make train STEPS={train.get('num_steps')}   # = python -m cbfocus.training --store "
-                          f"{meta.get('store')} --out {run} --preset {cfg.preset} --steps {train.get('num_steps')} "
-                          f"--batch-size {train.get('batch_size')}")
+    command = command or training_command(meta, cfg, run)
     lines += ["```", command, "```", ""]
     lines += [f"- steps: {meta.get('step')}, global batch {train.get('batch_size')}, lr {train.get('lr')}, "
               f"warm-up {train.get('warmup_steps')}, seed {train.get('seed')}, {meta.get('processes', 1)} process(es), "
