@@ -242,3 +242,5 @@ def test_card_command_carries_every_setting_that_differs_from_the_defaults(tmp_p
     assert "--seed" not in card and "make train" not in card
     shipped = {"store": "data/skills.zarr", "train": {**train, "lr": 1e-4, "warmup_steps": 500}}
     assert training_command(shipped, preset("cpu"), "runs/cbf-cpu").startswith("make train STEPS=1500   # = python")
+    fp32 = {**shipped, "train": {**shipped["train"], "precision": "fp32", "checkpoint_every": 2000}}
+    assert training_command(fp32, preset("cpu"), "runs/cbf-cpu").endswith("--precision fp32 --checkpoint-every 2000")

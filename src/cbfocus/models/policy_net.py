@@ -85,6 +85,14 @@ class FocusPolicyNet(nn.Module):
         return F.linear(F.mish(obs), w["obs"]) + text_part
 
 
+def check_history_growth(frm: PolicyConfig, to: PolicyConfig) -> None:
+    """Raise ValueError unless a policy of ``frm`` can grow into one of ``to`` (:func:`longer_history`):
+    the same or a longer history at the same spacing."""
+    if to.n_obs_steps < frm.n_obs_steps or to.obs_stride != frm.obs_stride:
+        raise ValueError(f"a history of {frm.n_obs_steps} frames {frm.obs_stride} steps apart grows only into a "
+                         f"longer one at the same spacing, not {to.n_obs_steps} frames {to.obs_stride} steps apart")
+
+
 def longer_history(state_dict: dict[str, torch.Tensor], frm: PolicyConfig, to: PolicyConfig) -> dict[str, torch.Tensor]:
     """The weights of a policy trained with ``frm.n_obs_steps`` frames of history, for a network
     of ``to`` that sees more frames at the same spacing. The global condition holds one block per
@@ -93,9 +101,7 @@ def longer_history(state_dict: dict[str, torch.Tensor], frm: PolicyConfig, to: P
     out computing what the shorter one did for the same newest frames and learns what the older
     frames add from there. (The chunk still starts ``n_obs_steps - 1`` steps before the current
     frame, so the targets shift by the added frames' count of steps.)"""
-    if to.n_obs_steps < frm.n_obs_steps or to.obs_stride != frm.obs_stride:
-        raise ValueError(f"a history of {frm.n_obs_steps} frames {frm.obs_stride} steps apart grows only into a "
-                         f"longer one at the same spacing, not {to.n_obs_steps} frames {to.obs_stride} steps apart")
+    check_history_growth(frm, to)
     new_cols = (to.n_obs_steps - frm.n_obs_steps) * frm.obs_feature_dim
     step_dim = frm.unet.diffusion_step_embed_dim
     out = dict(state_dict)

@@ -36,7 +36,7 @@ from tqdm.auto import tqdm
 
 from cbfocus.config import PolicyConfig, TrainConfig
 from cbfocus.graph.tensors import NUM_RELATIONS, edges_from_bits
-from cbfocus.models.policy_net import Denoiser, FocusPolicyNet, longer_history
+from cbfocus.models.policy_net import Denoiser, FocusPolicyNet, check_history_growth, longer_history
 from cbfocus.models.text import TextEncoder
 from cbfocus.policy.checkpoint import save_checkpoint
 from cbfocus.policy.diffusion import training_scheduler
@@ -280,7 +280,7 @@ class Trainer:
         mine, theirs = self.cfg.model_dump(exclude=free), ck.config.model_dump(exclude=free)
         if self.cfg.n_obs_steps != ck.config.n_obs_steps:
             try:
-                longer_history({}, ck.config, self.cfg)   # refuses a shorter history or another spacing
+                check_history_growth(ck.config, self.cfg)
             except ValueError as exc:
                 raise ValueError(f"{path}: {exc}") from None
         if mine != theirs:
