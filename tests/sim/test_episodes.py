@@ -71,3 +71,46 @@ def test_expert_episode_in_process_and_over_http(env_id, stack):  # noqa: F811
     assert [(r["skill"], r["success"], r["end_step"]) for r in local["planner"]] == \
         [(r["skill"], r["success"], r["end_step"]) for r in remote["planner"]]
     assert np.isclose(local["steps"], remote["steps"])
+
+
+class _Hold:
+    """Stages whose predict holds the arm where it is, the hand open: no sub-goal ever completes."""
+
+    def __init__(self, base) -> None:
+        self.base = base
+
+    def __getattr__(self, name: str):
+        return getattr(self.base, name)
+
+    def predict(self, features, states, text, options):
+        n = self.base.info().n_action_steps
+        return np.repeat(np.r_[np.asarray(states[-1][:7], np.float32), 0.04][None], n, 0)
+
+
+@pytest.mark.parametrize("on_budget", ["next", "end"])
+def test_a_spent_budget_moves_on_to_the_next_sub_goal(on_budget):
+    """The paper's scoring: the first sub-goal spends its budget and fails, the second still gets
+    its own, and the planner ends the episode after it (not the env at the first budget). The rule
+    before (``on_budget="end"``) ends the episode there."""
+    from cbfocus.planner.skills import SKILLS
+
+    torch.set_num_threads(1)
+    policy = FocusPolicy.fresh("tiny")
+    runner = EpisodeRunner(_Hold(LocalStages(default_builder(policy.cfg.points_per_node), policy)),
+                           RuleBasedDecomposer(), ReturnToStartConfig())
+    env = make_env("CBF-CubeOutAndIn-v1", {"variation": {}, "on_budget": on_budget})
+    try:
+        rec = run_episode(runner, env, EVAL_SEED)
+    finally:
+        env.close()
+    first, second = (SKILLS[s].step_budget for s in ("take_out_of_bin", "put_into_bin"))
+    assert rec["score"] == 0.0
+    if on_budget == "end":
+        assert rec["ended"] == "sub-skill budget" and rec["steps"] == first
+        assert [r["success"] for r in rec["planner"]][:1] in ([], [False])
+        return
+    assert rec["ended"] == "planner done"
+    assert [(r["skill"], r["success"]) for r in rec["planner"]] == [("take_out_of_bin", False), ("put_into_bin", False)]
+    assert all("step budget" in r["reason"] for r in rec["planner"])
+    assert rec["planner"][1]["end_step"] - rec["planner"][1]["start_step"] >= second
+    assert rec["steps"] >= first + second

@@ -1,6 +1,6 @@
 """Every scene of the benchmark builds, resets and renders offline, through ``gymnasium.make``;
 composition scenes vary (distractors, colours, light, camera) under the seed and can be made
-plain; step limits end an episode whose sub-skill runs past its budget."""
+plain; a spent sub-skill budget moves on to the next sub-skill, or (the rule before) ends the episode."""
 
 import gymnasium as gym
 import numpy as np
@@ -72,26 +72,51 @@ def test_composition_variation_is_seeded_and_switchable():
         plain.close()
 
 
-def test_sub_skill_step_limit_fails_the_episode():
-    """The first sub-skill idles past its budget: the episode ends there, long before its own limit."""
-    env = gym.make("CBF-CubeOutAndIn-v1", obs_mode="state", variation={})
+def _idle(on_budget: str):
+    """CubeOutAndIn with the arm held still from the reset: (steps run, terminated, last info, env
+    budgets, episode limit, the sub-skills that spent their budget)."""
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    env = gym.make("CBF-CubeOutAndIn-v1", obs_mode="state", variation={}, on_budget=on_budget)
     try:
         env.reset(seed=0)
         budgets = env.unwrapped.sub_skill_budgets()
-        assert budgets == {s: SKILLS[s].step_budget for s in ("take_out_of_bin", "put_into_bin")}
-        from mani_skill.utils.registration import REGISTERED_ENVS
-
         limit = REGISTERED_ENVS["CBF-CubeOutAndIn-v1"].max_episode_steps
-        assert limit == sum(budgets.values())
         hold = env.unwrapped.agent.robot.get_qpos()[0, :8].clone()
         hold[-1] = 0.04
-        t = 0
-        while t < limit:
+        t, terminated, truncated = 0, False, False
+        while t < limit + 5:
             t += 1
             _, _, terminated, truncated, info = env.step(hold.numpy())
             if terminated or truncated:
                 break
-        assert t == budgets["take_out_of_bin"] and bool(terminated) and bool(info["fail"][0])
-        assert float(info["score"][0]) == 0.0
+        return t, bool(terminated), bool(truncated), info, budgets, limit, env.unwrapped.budget_spent
     finally:
         env.close()
+
+
+def test_old_rule_a_spent_budget_ends_the_episode():
+    """``on_budget="end"``: the first sub-skill idles past its budget and the episode ends there,
+    long before its own limit."""
+    t, terminated, _, info, budgets, limit, _ = _idle("end")
+    assert budgets == {s: SKILLS[s].step_budget for s in ("take_out_of_bin", "put_into_bin")}
+    assert t == budgets["take_out_of_bin"] < limit and terminated and bool(info["fail"][0])
+    assert float(info["score"][0]) == 0.0
+
+
+def test_a_spent_budget_moves_on_to_the_next_sub_skill():
+    """The default rule: a spent budget fails that sub-skill only; the next gets its own budget and
+    the env never fails the episode (the planner ends it after its last sub-goal), so idling runs
+    to the episode limit, which holds both budgets and the steps between them."""
+    from cbfocus.sim.tasks.base import BETWEEN_SUB_SKILLS
+
+    t, terminated, truncated, info, budgets, limit, spent = _idle("next")
+    assert limit == sum(budgets.values()) + BETWEEN_SUB_SKILLS
+    assert t == limit and truncated and not terminated and not bool(info["fail"][0])
+    assert spent == ["take_out_of_bin", "put_into_bin"]
+    assert float(info["score"][0]) == 0.0
+
+
+def test_unknown_budget_rule_is_refused():
+    with pytest.raises(ValueError, match="on_budget"):
+        gym.make("CBF-CubeOutAndIn-v1", obs_mode="state", on_budget="retry")

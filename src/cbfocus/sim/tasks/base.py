@@ -7,10 +7,25 @@ skill's slots (``bindings``), builds its objects in ``_load_objects`` and places
 only its objects; composition scenes hold several skills, all objects and, by default, the
 variations of :class:`SceneVariation`.
 
-Step limits: every sub-skill has the step budget of its :class:`~cbfocus.planner.skills.AtomicSkill`;
-the episode limit (``max_episode_steps`` at registration) is their sum. The env tracks the
-first sub-skill not yet completed; when it has run past its budget, ``info["fail"]`` is true and
-the episode terminates.
+Step limits: every sub-skill has the step budget of its :class:`~cbfocus.planner.skills.AtomicSkill`.
+The env tracks the first sub-skill not yet completed and the step it began. What a spent budget
+does is the env's ``on_budget``:
+
+- ``"next"`` (the default, the paper's scoring): the env never fails an episode on a budget. The
+  planner gives each sub-goal its budget from the step it starts, moves on to the next when it
+  is spent, and ends the episode after the last one; the episode limit below is the backstop.
+  A sorting episode whose apple slips still tries the banana and the cube. The env's tracker
+  still moves past a spent sub-skill (:attr:`FocusTableEnv.budget_spent` lists them).
+- ``"end"`` (the rule before): ``info["fail"]`` is true, and the episode terminates, as soon as
+  the first sub-skill not yet completed has run past its budget (counted from the step the one
+  before it first held).
+
+Either way the score is the fraction of sub-skills whose predicate holds at the end (or when
+they first all hold): a later sub-goal can undo an earlier one.
+
+The episode limit (``max_episode_steps`` at registration) is the sum of the budgets plus
+:data:`BETWEEN_SUB_SKILLS` steps between each two sub-skills (a planner may move the arm back to its
+start pose there).
 """
 
 from __future__ import annotations
@@ -37,6 +52,12 @@ from cbfocus.sim.robot import FocusPanda
 
 CUBE_HALF = 0.02
 CAMERA_EYE, CAMERA_TARGET = (0.35, 0.0, 0.45), (-0.05, 0.0, 0.0)
+# what a spent sub-skill budget does (FocusTableEnv's on_budget): go on with the next sub-skill, or
+# end the episode
+BUDGET_RULES = ("next", "end")
+# steps between two sub-skills in the episode limit: a planner's return to the start pose takes at
+# most 96 (cbfocus.config.ReturnToStartConfig.max_steps)
+BETWEEN_SUB_SKILLS = 100
 # the region where objects may be placed (world frame; the robot base is at x = -0.615)
 TABLE_REGION = ((-0.22, 0.22), (-0.3, 0.3))
 
@@ -143,9 +164,12 @@ class FocusTableEnv(BaseEnv):
     default_variation = SceneVariation()
 
     def __init__(self, *args, robot_uids="panda", robot_init_qpos_noise=0.02, variation=None,
-                 robot_visuals: str = "decimated", **kwargs):
+                 robot_visuals: str = "decimated", on_budget: str = "next", **kwargs):
         if robot_visuals not in ("decimated", "original"):
             raise ValueError(f"robot_visuals must be 'decimated' or 'original', got {robot_visuals!r}")
+        if on_budget not in BUDGET_RULES:
+            raise ValueError(f"on_budget must be one of {BUDGET_RULES}, got {on_budget!r}")
+        self.on_budget = on_budget
         self.robot_visuals = robot_visuals
         self.robot_init_qpos_noise = robot_init_qpos_noise
         v = self.default_variation if variation is None else variation
@@ -153,6 +177,7 @@ class FocusTableEnv(BaseEnv):
         self._camera_offset = np.zeros(2 * 3)
         self._distractors: list = []
         self._sub_index = self._sub_start = 0   # the sub-skill in progress, and the step it began
+        self._budget_spent: list[str] = []      # sub-skills that spent their budget (rule "next")
         kwargs.setdefault("control_mode", "pd_joint_pos")
         if self.variation.active:
             kwargs.setdefault("reconfiguration_freq", 1)   # new distractors, colours and light each reset
@@ -258,6 +283,7 @@ class FocusTableEnv(BaseEnv):
             self._place_distractors(n)
         self._sub_index = 0
         self._sub_start = 0
+        self._budget_spent = []
 
     def keepout(self, name: str) -> float:
         """Radius around a task object that distractors keep clear of (its reach plus the hand)."""
@@ -287,14 +313,29 @@ class FocusTableEnv(BaseEnv):
         order = self.episode_skills()
         done = torch.stack([subs[s] for s in order], dim=1)
         steps = int(self.elapsed_steps[0]) if hasattr(self, "elapsed_steps") else 0
-        while self._sub_index < len(order) and bool(done[0, self._sub_index]):
+        over = False   # the first sub-skill not yet completed has spent its budget
+        while self._sub_index < len(order):
+            skill = order[self._sub_index]
+            if bool(done[0, self._sub_index]):
+                pass
+            elif steps - self._sub_start >= SKILLS[skill].step_budget:
+                over = True
+                if self.on_budget == "end":
+                    break
+                self._budget_spent.append(skill)
+            else:
+                break
             self._sub_index += 1
             self._sub_start = steps
         idx = self._sub_index
-        over = idx < len(order) and steps - self._sub_start >= SKILLS[order[idx]].step_budget
-        fail = torch.full((done.shape[0],), bool(over), dtype=torch.bool, device=done.device)
+        fail = torch.full((done.shape[0],), over and self.on_budget == "end", dtype=torch.bool, device=done.device)
         return {**subs, "score": done.float().mean(dim=1), "success": done.all(dim=1), "fail": fail & ~done.all(dim=1),
                 "sub_skill_index": torch.full_like(fail, idx, dtype=torch.int32)}
+
+    @property
+    def budget_spent(self) -> list[str]:
+        """The sub-skills of this episode that spent their step budget so far (rule ``"next"``)."""
+        return list(self._budget_spent)
 
     def _get_obs_extra(self, info: dict):
         return dict(tcp_pose=self.agent.tcp.pose.raw_pose)
@@ -323,8 +364,10 @@ def spread(k: int, min_dist: float, region=((-0.15, 0.15), (-0.25, 0.25)), fixed
 
 
 def episode_limit(skills) -> int:
-    """The episode step limit of a task: the sum of its sub-skills' budgets."""
-    return sum(SKILLS[s].step_budget for s in skills)
+    """The episode step limit of a task: the sum of its sub-skills' budgets, and
+    :data:`BETWEEN_SUB_SKILLS` steps between each two."""
+    skills = list(skills)
+    return sum(SKILLS[s].step_budget for s in skills) + BETWEEN_SUB_SKILLS * max(0, len(skills) - 1)
 
 
 def cube(scene, name: str, color, half: float = CUBE_HALF):
