@@ -34,7 +34,7 @@ TRAIN_CMD = $(PY) -m cbfocus.training --store $(DATA)/skills.zarr --out $(RUN) -
 ## driven over HTTP by the simulated robot client; sub-goal outcomes as they happen, an mp4 per episode,
 ## outputs/demo/results.md
 demo: venv sim-setup
-	@rm -rf outputs/demo/episodes outputs/demo/videos; mkdir -p outputs/demo
+	@rm -rf outputs/demo/episodes.jsonl.gz outputs/demo/episodes.jsonl outputs/demo/episodes outputs/demo/videos; mkdir -p outputs/demo
 	$(STACK_ENV) $(PY) -m services.launch --log outputs/demo/stack.log -- \
 	  $(PY) -m clients.evaluate --scenes $(DEMO_SCENE) --seeds $(DEMO_SEEDS) --workers 1 --video $(DEMO_SEEDS) \
 	    --verbose --checkpoint $(CKPT) --out outputs/demo

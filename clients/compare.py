@@ -2,7 +2,8 @@
 
     python -m clients.compare results/ results/try-ddim-steps/ddim4 [--min-seed 10010] [--max-seed N] [--out compare.md]
 
-Each folder is a ``python -m clients.evaluate`` output (``episodes/*.json`` and ``summary.json``).
+Each folder is a ``python -m clients.evaluate`` output (``episodes.jsonl.gz`` and ``summary.json``;
+an older one's ``episodes/*.json`` are read too, see clients.records).
 Only the (scene, seed) episodes both hold are compared. Since the two runs share the seeds, each
 episode starts from the same scene, and the difference of the two scores seed by seed is far less
 noisy than the difference of two independent means. Per scene: both means, their difference and
@@ -29,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from clients import records
 from clients.evaluate import HELD_OUT
 
 GROUPS = ("single", "composition", "held_out")
@@ -37,17 +39,16 @@ GROUPS = ("single", "composition", "held_out")
 def load_run(path: str | Path) -> tuple[dict[tuple[str, int], float], dict[str, str], dict]:
     """(scores by (scene, seed), each scene's group, the run's scene_graph header)."""
     path = Path(path)
-    eps, summary = path / "episodes", path / "summary.json"
-    if not eps.is_dir() or not summary.is_file():
-        raise ValueError(f"{path} is not an evaluation's folder (it needs episodes/ and summary.json)")
+    summary = path / "summary.json"
+    if not records.exists(path) or not summary.is_file():
+        raise ValueError(f"{path} is not an evaluation's folder (it needs {records.COMPACT} and summary.json)")
     doc = json.loads(summary.read_text())
     group = {r["env_id"]: ("held_out" if r["env_id"] in HELD_OUT else
                            "single" if r["kind"] == "training" else "composition") for r in doc.get("scenes", [])}
     scores = {}
-    for f in sorted(eps.glob("*.json")):
-        rec = json.loads(f.read_text())
+    for k, rec in records.load(path).items():
         if "score" in rec:
-            scores[(rec["env_id"], int(rec["seed"]))] = float(rec["score"])
+            scores[k] = float(rec["score"])
     return scores, group, doc.get("scene_graph", {})
 
 

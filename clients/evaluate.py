@@ -8,15 +8,16 @@ Suites: ``table`` (every atomic skill in its training scene, then every composit
 bricks included), ``single``, ``composition``, or ``--scenes`` by id. Seeds start at
 ``EVAL_SEED_BASE`` (10000), apart from the demonstrations' (which count from 0); with ``--dataset``
 (a data set's ``dataset.json``) an overlap is refused. Episodes run in ``--workers`` processes,
-each with its own client and scene. Per episode a JSON file under ``<out>/episodes/``, with the
-served checkpoint's id, sampling, text conditioning and whether the arm returned to its start
-pose between sub-goals (the planner's ``/metadata``); an interrupted run resumes, skipping the
-episodes already there of the same checkpoint, sampling, conditioning, return and step limit whose
-noise was seeded as now. Every chunk's diffusion noise is seeded from the episode's seed, so
-an episode replays exactly on the same machine. An episode the stack could not
-serve (it was down, refused the client, or a worker died) is not recorded, and the command
-exits 1 after the others. Then ``<out>/results.md`` (scores per
-scene and per sub-skill, the env's predicates), ``<out>/table.json`` (per family, the paper's
+each with its own client and scene. Per episode one JSON line in ``<out>/episodes.jsonl.gz``
+(clients.records: appended to ``<out>/episodes.jsonl`` as each episode ends, compacted at the end
+of the run), with the served checkpoint's id, sampling, text conditioning and whether the arm
+returned to its start pose between sub-goals (the planner's ``/metadata``); an interrupted run
+resumes, losing at most the episode being written and skipping the episodes already there of the
+same checkpoint, sampling, conditioning, return and step limit whose noise was seeded as now.
+Every chunk's diffusion noise is seeded from the episode's seed, so an episode replays exactly on
+the same machine. An episode the stack could not serve (it was down, refused the client, or a
+worker died) is not recorded, and the command exits 1 after the others. Then ``<out>/results.md``
+(scores per scene and per sub-skill, the env's predicates), ``<out>/table.json`` (per family, the paper's
 shape), ``<out>/scores.png``, and ``--video K`` mp4s (the first K seeds of each scene) with the
 current sub-goal drawn in. The score of an episode is the paper's: the fraction of its sub-skills
 completed under the step limits.
@@ -35,6 +36,8 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+
+from clients import records as episode_records
 
 EVAL_SEED_BASE = 10_000
 FAMILY_KEYS = {"cube_in_out": "cube_out_in", "sort_by_color": "sort_by_color", "stacking": "blocks_stacking",
@@ -101,13 +104,14 @@ def _init_worker(url: str, token: str | None, threads: int, verbose: bool = Fals
     _CLIENT["verbose"] = verbose
 
 
-def _episode(job: tuple[str, int, str | None, str, int | None, str | None, str | None, str | None, int | None]) -> dict:
+def _episode(job: tuple[str, int, str | None, int | None, str | None, str | None, str | None, int | None, bool]) -> dict:
+    """Run one episode in a worker; its record goes back to the parent, the one writer of the run's records."""
     import httpx
 
     from clients.client import FocusClientError
     from clients.sim import run_episode
 
-    env_id, seed, video, out, max_steps, checkpoint_id, sampling, conditioning, execute, returns = job
+    env_id, seed, video, max_steps, checkpoint_id, sampling, conditioning, execute, returns = job
     t0 = time.perf_counter()
 
     def say(text: str) -> None:
@@ -126,11 +130,6 @@ def _episode(job: tuple[str, int, str | None, str, int | None, str | None, str |
     if _CLIENT.get("verbose"):
         say(f"score {rec['score']:.2f} ({rec.get('ended', rec.get('error'))}), sub-skills {rec['sub_skills']}, "
             f"{rec.get('steps', 0)} steps in {rec['wall_s']:.0f} s")
-    path = Path(out) / "episodes" / f"{env_id}.{seed}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(rec))
-    tmp.replace(path)
     return rec
 
 
@@ -150,16 +149,16 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
 
     out = Path(out)
     jobs, records, unserved = [], [], []
+    have = episode_records.load(out)   # the .gz, the journal of a run cut short, or an older episodes/ folder
     for env_id, _, _ in scenes:
         for i, seed in enumerate(seeds):
-            path = out / "episodes" / f"{env_id}.{seed}.json"
-            old = json.loads(path.read_text()) if path.is_file() else None
+            old = have.get((env_id, seed))
             if old and (old.get("checkpoint_id"), old.get("sampling"), old.get("conditioning"), old.get("max_steps"),
                         old.get("sample_seed"), old.get("return_to_start", False)) \
                     == (checkpoint_id, sampling, conditioning, max_steps, seed, return_to_start):
                 records.append(old)
             else:
-                jobs.append((env_id, seed, str(out / "videos") if i < videos else None, str(out), max_steps,
+                jobs.append((env_id, seed, str(out / "videos") if i < videos else None, max_steps,
                              checkpoint_id, sampling, conditioning, execute, return_to_start))
     bar = tqdm(total=len(jobs) + len(records), initial=len(records), desc="episodes", disable=not progress,
                dynamic_ncols=True)
@@ -180,11 +179,15 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
                     unserved.append(rec)
                     bar.write(f"unserved: {rec['env_id']} seed {rec['seed']}: {rec['unserved']}")
                 else:
+                    episode_records.append(out, rec)   # on disk before the next one: a run killed loses none
                     records.append(rec)
                     scores.append(rec["score"])
                     bar.set_postfix(mean=f"{statistics.mean(scores):.2f}", last=f"{rec['env_id'][4:-3]}:{rec['score']:.2f}")
                 bar.update(1)
     bar.close()
+    # the journal (or an older episodes/ folder) into episodes.jsonl.gz; a run cut short leaves its
+    # journal, which the next one reads
+    episode_records.compact(out)
     return records, len(jobs) - len(unserved), unserved
 
 

@@ -78,7 +78,7 @@ class Block:
 
 sys.meta_path.insert(0, Block)
 import numpy as np
-import clients, clients.__main__, clients.broker, clients.client, clients.compare, clients.sim
+import clients, clients.__main__, clients.broker, clients.client, clients.compare, clients.records, clients.sim
 from clients import ActionChunkBroker, AsyncFocusClient, FocusClient
 from cbfocus import wire
 

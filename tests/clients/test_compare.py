@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from clients import records
 from clients.compare import compare, main
 
 SCENES = [("CBF-PutIntoBin-v1", "training", "cube_out_in"), ("CBF-StackCube-v1", "training", "blocks_stacking"),
@@ -12,11 +13,20 @@ SCENES = [("CBF-PutIntoBin-v1", "training", "cube_out_in"), ("CBF-StackCube-v1",
           ("CBF-ObstacleAvoidanceBricks-v1", "composition", "obstacle_avoidance")]
 
 
-def _run(path, scores, sampling="ddim 1 step(s)"):
-    """An evaluation folder as clients.evaluate writes it: scores[(env_id, seed)] -> score."""
-    (path / "episodes").mkdir(parents=True)
+def _run(path, scores, sampling="ddim 1 step(s)", old_layout=False):
+    """An evaluation folder as clients.evaluate writes it (episodes.jsonl.gz, or with ``old_layout``
+    one episodes/<env_id>.<seed>.json per episode, as it did before): scores[(env_id, seed)] -> score."""
+    path.mkdir(parents=True)
     for (env, seed), s in scores.items():
-        (path / "episodes" / f"{env}.{seed}.json").write_text(json.dumps({"env_id": env, "seed": seed, "score": s}))
+        rec = {"env_id": env, "seed": seed, "score": s}
+        if old_layout:
+            (path / "episodes").mkdir(exist_ok=True)
+            (path / "episodes" / f"{env}.{seed}.json").write_text(json.dumps(rec))
+        else:
+            records.append(path, rec)
+    if not old_layout:
+        records.compact(path)
+        assert sorted(p.name for p in path.iterdir()) == ["episodes.jsonl.gz"]
     (path / "summary.json").write_text(json.dumps({
         "scene_graph": {"sampling": sampling, "checkpoint_sha256": "ab" * 32},
         "scenes": [{"env_id": e, "kind": k, "family": f} for e, k, f in SCENES]}))
@@ -82,8 +92,12 @@ def test_a_scene_of_unknown_kind_is_refused(tmp_path):
     b = _run(tmp_path / "b", {("CBF-PutIntoBin-v1", 10000): 1.0, ("CBF-Other-v1", 10000): 1.0})
     with pytest.raises(ValueError, match="CBF-Other-v1: neither run's summary.json lists this scene"):
         compare(a, b)
-    for run in (a, b):
-        (run / "episodes" / "CBF-Other-v1.10000.json").unlink()
+    for run in (a, b):                                 # the runs without that scene
+        kept = [r for r in records.read(run) if r["env_id"] != "CBF-Other-v1"]
+        (run / "episodes.jsonl.gz").unlink()
+        for r in kept:
+            records.append(run, r)
+        records.compact(run)
     assert compare(a, b)["groups"]["single"]["diff"] == 1.0
     doc = json.loads((b / "summary.json").read_text())
     doc["scenes"][0]["kind"] = "composition"           # B calls PutIntoBin a composition scene
@@ -108,3 +122,21 @@ def test_cli_writes_the_tables_and_refuses_what_it_cannot_compare(tmp_path, caps
         with pytest.raises(SystemExit) as exc:
             main(args)
         assert exc.value.code == 2 and why in capsys.readouterr().err
+
+
+def test_runs_in_either_layout_and_one_under_way(tmp_path):
+    """A run in the new layout compared with an older folder (episodes/*.json), and with a run
+    still under way (its journal, episodes.jsonl, not compacted yet): the same numbers."""
+    seeds = range(10000, 10004)
+    a = {(e, s): 0.0 for e, _, _ in SCENES for s in seeds}
+    b = {k: (1.0 if k[0] == "CBF-PutIntoBin-v1" else 0.0) for k in a}
+    new = compare(_run(tmp_path / "a", a), _run(tmp_path / "b", b), boots=50)
+    old = compare(_run(tmp_path / "a_old", a, old_layout=True), tmp_path / "b", boots=50)
+    assert old["groups"] == new["groups"] and old["scenes"] == new["scenes"]
+    assert new["groups"]["single"]["diff"] == 0.5
+    live = tmp_path / "b_live"
+    live.mkdir()
+    (live / "summary.json").write_bytes((tmp_path / "b" / "summary.json").read_bytes())
+    for (env, seed), s in b.items():
+        records.append(live, {"env_id": env, "seed": seed, "score": s})
+    assert compare(tmp_path / "a", live, boots=50)["groups"] == new["groups"]

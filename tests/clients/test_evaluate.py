@@ -1,12 +1,12 @@
 """Closed-loop evaluation over HTTP: episodes in worker processes against a real stack, one JSON
-per episode, a resumed run skips what is there, and the table has the paper's shape; seeds that
-demonstrations used are refused."""
+line per episode in the run's episodes.jsonl.gz, a resumed run skips what is there, and the table
+has the paper's shape; seeds that demonstrations used are refused."""
 
 import json
 
 import pytest
 
-from clients import FocusClient
+from clients import FocusClient, records
 from clients.evaluate import EVAL_SEED_BASE, check_disjoint, eval_seeds, main, markdown, suite, summarize
 
 
@@ -50,10 +50,11 @@ def test_evaluation_over_http(stack, tmp_path, capsys):
     args = ["--url", stack.s.url("planner"), "--scenes", "CBF-PutIntoBin-v1", "CBF-CubeOutAndIn-v1", "--seeds", "2",
             "--workers", "2", "--max-steps", "16", "--out", str(out), "--dataset", str(tmp_path / "none.json")]
     assert main(args) == 0
-    eps = sorted(p.name for p in (out / "episodes").glob("*.json"))
-    assert eps == [f"{e}.{s}.json" for e in ("CBF-CubeOutAndIn-v1", "CBF-PutIntoBin-v1")
-                   for s in (EVAL_SEED_BASE, EVAL_SEED_BASE + 1)]
-    rec = json.loads((out / "episodes" / f"CBF-CubeOutAndIn-v1.{EVAL_SEED_BASE}.json").read_text())
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith("episodes")) == ["episodes.jsonl.gz"]
+    eps = records.load(out)
+    assert sorted(eps) == [(e, s) for e in ("CBF-CubeOutAndIn-v1", "CBF-PutIntoBin-v1")
+                           for s in (EVAL_SEED_BASE, EVAL_SEED_BASE + 1)]
+    rec = eps[("CBF-CubeOutAndIn-v1", EVAL_SEED_BASE)]
     assert rec["steps"] == 16 and rec["plan"] == rec["expected_plan"] and "wall_s" in rec
     with FocusClient(stack.s.url("planner")) as c:
         meta = c.metadata()
@@ -64,16 +65,69 @@ def test_evaluation_over_http(stack, tmp_path, capsys):
     assert table["seeds"] == 2 and set(table["composition"]) == {"cube_out_in"} and set(table["single"]) == {"cube_out_in"}
     assert (out / "scores.png").stat().st_size > 1000 and "| scene |" in (out / "results.md").read_text()
     capsys.readouterr()
-    before = {p: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.json")}
+    gz = out / "episodes.jsonl.gz"
+    before = (gz.stat().st_mtime_ns, gz.read_bytes())
     assert main(args) == 0                                   # resumed: every episode is there already
-    assert {p: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.json")} == before
+    assert (gz.stat().st_mtime_ns, gz.read_bytes()) == before and not (out / "episodes.jsonl").exists()
     assert capsys.readouterr().out.strip().splitlines()[-1].startswith("composition_mean: ")
     assert main([*args[:-4], "--max-steps", "8", *args[-4:]]) == 0   # another step limit: run again, not reused
-    assert json.loads((out / "episodes" / f"CBF-PutIntoBin-v1.{EVAL_SEED_BASE}.json").read_text())["steps"] == 8
-    path = out / "episodes" / f"CBF-PutIntoBin-v1.{EVAL_SEED_BASE}.json"   # other sampling: not reused either
-    path.write_text(json.dumps(json.loads(path.read_text()) | {"sampling": "ddim 2 step(s)"}))
+    eps = records.load(out)
+    assert len(eps) == 4 and {r["steps"] for r in eps.values()} == {8}
+    key = ("CBF-PutIntoBin-v1", EVAL_SEED_BASE)
+    # other sampling (a record of a run cut short, in its journal): not reused either
+    records.append(out, eps[key] | {"sampling": "ddim 2 step(s)"})
+    assert records.load(out)[key]["sampling"] == "ddim 2 step(s)"
     assert main([*args[:-4], "--max-steps", "8", *args[-4:]]) == 0
-    assert json.loads(path.read_text())["sampling"] == "ddim 1 step(s)"
+    assert records.load(out)[key]["sampling"] == "ddim 1 step(s)" and not (out / "episodes.jsonl").exists()
+    # an older run's folder (one JSON file per episode) resumes and is converted
+    old = tmp_path / "old"
+    (old / "episodes").mkdir(parents=True)
+    for (e, s), r in records.load(out).items():
+        (old / "episodes" / f"{e}.{s}.json").write_text(json.dumps(r))
+    assert main([*args[:-4], "--max-steps", "8", "--out", str(old), *args[-2:]]) == 0
+    assert records.load(old) == records.load(out) and not (old / "episodes").exists()
+
+
+def test_resume_skips_the_recorded_episodes_and_reruns_the_torn_one(tmp_path, monkeypatch):
+    """A run killed while it wrote an episode: the episodes recorded before are not run again,
+    the torn one is, and the run ends compacted."""
+    import clients.evaluate as ev
+
+    out = tmp_path / "eval"
+    settings = {"checkpoint_id": "ck", "sampling": "ddim 1 step(s)", "conditioning": "skill text", "max_steps": 8,
+                "return_to_start": False}
+    for seed in (EVAL_SEED_BASE, EVAL_SEED_BASE + 1):
+        records.append(out, {"env_id": "CBF-PutIntoBin-v1", "seed": seed, "score": 1.0, "sample_seed": seed, **settings})
+    with open(out / "episodes.jsonl", "ab") as f:            # the kill fell inside the third record's write
+        f.write(b'{"env_id": "CBF-PutIntoBin-v1", "seed": 10002, "sco')
+    ran = []
+
+    class Pool:    # the episodes in this process: what would run, and the records coming back
+        def __init__(self, *a, **k):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def submit(self, fn, job):
+            from concurrent.futures import Future
+
+            ran.append(job[:2])
+            fut = Future()
+            fut.set_result({"env_id": job[0], "seed": job[1], "score": 0.0, "sample_seed": job[1], **settings})
+            return fut
+
+    monkeypatch.setattr("concurrent.futures.ProcessPoolExecutor", Pool)
+    scenes = [("CBF-PutIntoBin-v1", "training", "cube_out_in")]
+    recs, n, unserved = ev.run("http://unused", scenes, eval_seeds(3), out, progress=False, max_steps=8,
+                               **{k: settings[k] for k in ("checkpoint_id", "sampling", "conditioning")})
+    assert ran == [("CBF-PutIntoBin-v1", EVAL_SEED_BASE + 2)] and n == 1 and not unserved
+    assert sorted(r["seed"] for r in recs) == eval_seeds(3)
+    assert [r["score"] for r in records.read(out)] == [1.0, 1.0, 0.0]
+    assert sorted(p.name for p in out.iterdir()) == ["episodes.jsonl.gz"]
 
 
 _ORPHAN = """
