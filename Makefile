@@ -56,11 +56,11 @@ release: venv
 	$(PY) -m cbfocus.training.release $(RUN) --out $(CKPT) --dataset $(DATA)/dataset.json --results results \
 	  --denoise-steps $(DENOISE_STEPS)
 
-## the scene-graph table: 13 atomic skills + 6 composition scenes x $(SEEDS) seeds, over HTTP -> results/
+## the scene-graph table: 13 atomic skills + 6 composition scenes x $(SEEDS) seeds of the test split, over HTTP -> results/
 eval: venv sim-setup
 	@mkdir -p results
 	$(STACK_ENV) $(PY) -m services.launch --log results/stack.log -- \
-	  $(PY) -m clients.evaluate --suite table --seeds $(SEEDS) --workers 2 --checkpoint $(CKPT) --out results
+	  $(PY) -m clients.evaluate --suite table --split test --seeds $(SEEDS) --workers 2 --checkpoint $(CKPT) --out results
 
 ## install + tests
 test: venv sim-setup

@@ -5,22 +5,28 @@ through the simulated robot client, as a real robot would drive the stack.
     python -m clients.evaluate --scenes CBF-CubeOutAndIn-v1 --seeds 10 --video 2 --out outputs/eval
 
 Suites: ``table`` (every atomic skill in its training scene, then every composition scene, held-out
-bricks included), ``single``, ``composition``, or ``--scenes`` by id. Seeds start at
-``EVAL_SEED_BASE`` (10000), apart from the demonstrations' (which count from 0); with ``--dataset``
-(a data set's ``dataset.json``) an overlap is refused. Episodes run in ``--workers`` processes,
+bricks included), ``single``, ``composition``, or ``--scenes`` by id. Seeds come from a split:
+``--split val`` (20000 up, the default) is where every try is chosen, ``--split test`` (10000 up)
+scores a shipped checkpoint once for its table; both lie apart from the demonstrations' (which
+count from 0). The seeds are checked against the demonstrations' manifest (``--dataset``, a data
+set's ``dataset.json``, and the checkpoint's own copy): an overlap is refused, and so is an
+evaluation with no manifest at all unless ``--no-seed-check``. ``--on-budget``: what a spent
+sub-skill budget does, ``next`` (the paper's scoring: the next sub-skill gets its budget, the
+episode ends after the last) or ``end`` (the rule before: the episode ends there). Episodes run in ``--workers`` processes,
 each with its own client and scene. Per episode one JSON line in ``<out>/episodes.jsonl.gz``
 (clients.records: appended to ``<out>/episodes.jsonl`` as each episode ends, compacted at the end
 of the run), with the served checkpoint's id, sampling, text conditioning and whether the arm
 returned to its start pose between sub-goals (the planner's ``/metadata``); an interrupted run
 resumes, losing at most the episode being written and skipping the episodes already there of the
-same checkpoint, sampling, conditioning, return and step limit whose noise was seeded as now.
+same checkpoint, sampling, conditioning, return, step limit, budget rule and sub-skill budgets
+whose noise was seeded as now.
 Every chunk's diffusion noise is seeded from the episode's seed, so an episode replays exactly on
 the same machine. An episode the stack could not serve (it was down, refused the client, or a
 worker died) is not recorded, and the command exits 1 after the others. Then ``<out>/results.md``
 (scores per scene and per sub-skill, the env's predicates), ``<out>/table.json`` (per family, the paper's
 shape), ``<out>/scores.png``, and ``--video K`` mp4s (the first K seeds of each scene) with the
 current sub-goal drawn in. The score of an episode is the paper's: the fraction of its sub-skills
-completed under the step limits.
+whose predicate holds at the end, under the step budgets. Every summary names its split and rule.
 """
 
 from __future__ import annotations
@@ -39,7 +45,15 @@ import httpx
 
 from clients import records as episode_records
 
-EVAL_SEED_BASE = 10_000
+EVAL_SEED_BASE = 10_000   # the test split
+# where each split's seeds start: tries are chosen on "val"; a shipped checkpoint is scored once on "test"
+SPLITS = {"val": 20_000, "test": EVAL_SEED_BASE}
+# what a spent sub-skill budget does (the scenes' on_budget, cbfocus.sim.tasks.base): "next", the paper's
+# scoring, goes on to the next sub-skill; "end", the rule before, ends the episode
+BUDGET_RULES = {"next": "a spent budget moves on to the next sub-skill",
+                "end": "a spent budget ends the episode"}
+# a checkpoint folder's manifest of the data set it was trained on (cbfocus.training.release)
+CHECKPOINT_DATASET = "dataset.json"
 FAMILY_KEYS = {"cube_in_out": "cube_out_in", "sort_by_color": "sort_by_color", "stacking": "blocks_stacking",
                "tools": "tools_usage", "obstacles": "obstacle_avoidance"}
 HELD_OUT = ("CBF-ObstacleAvoidanceBricks-v1",)
@@ -63,13 +77,43 @@ def eval_seeds(n: int, base: int = EVAL_SEED_BASE) -> list[int]:
     return list(range(base, base + n))
 
 
-def check_disjoint(seeds: list[int], manifest: str | Path | None) -> None:
-    if not manifest or not Path(manifest).is_file():
-        return
-    used = {s for v in json.loads(Path(manifest).read_text())["seeds"].values() for s in v}
-    clash = sorted(used & set(seeds))
-    if clash:
-        raise ValueError(f"evaluation seeds {clash[:5]}... were used for demonstrations in {manifest}")
+def split_of(seeds: list[int]) -> str:
+    """The split the seeds lie in ("val", "test"), or "custom"."""
+    for name, base in SPLITS.items():
+        if seeds and base <= min(seeds) and max(seeds) < base + SPLITS_SPAN:
+            return name
+    return "custom"
+
+
+SPLITS_SPAN = 10_000   # a split's seeds: base .. base + 9,999
+
+
+def seed_manifests(dataset: str | Path | None, checkpoint: str | Path | None) -> list[Path]:
+    """The demonstrations' manifests there are to check against: ``dataset`` (a data set's
+    ``dataset.json``) and the checkpoint's own copy, where they exist."""
+    found = [Path(dataset)] if dataset and Path(dataset).is_file() else []
+    if checkpoint and (Path(checkpoint) / CHECKPOINT_DATASET).is_file():
+        found.append(Path(checkpoint) / CHECKPOINT_DATASET)
+    return found
+
+
+def check_disjoint(seeds: list[int], manifests: list[str | Path] | str | Path | None) -> None:
+    """Refuse seeds a demonstration used, and refuse to judge without knowing them: at least one
+    manifest must be given (``--no-seed-check`` skips the check instead)."""
+    if isinstance(manifests, (str, Path)):
+        manifests = [manifests]
+    manifests = [Path(m) for m in manifests or []]
+    missing = [str(m) for m in manifests if not m.is_file()]
+    if not manifests or missing:
+        where = ", ".join(missing) or "none given"
+        raise ValueError(f"no demonstrations' manifest to check the evaluation seeds against ({where}): give a "
+                         "data set's dataset.json with --dataset or a checkpoint that holds one (--checkpoint), "
+                         "or --no-seed-check")
+    for manifest in manifests:
+        used = {s for v in json.loads(manifest.read_text())["seeds"].values() for s in v}
+        clash = sorted(used & set(seeds))
+        if clash:
+            raise ValueError(f"evaluation seeds {clash[:5]}... were used for demonstrations in {manifest}")
 
 
 # ---- workers --------------------------------------------------------------------------------
@@ -104,14 +148,15 @@ def _init_worker(url: str, token: str | None, threads: int, verbose: bool = Fals
     _CLIENT["verbose"] = verbose
 
 
-def _episode(job: tuple[str, int, str | None, int | None, str | None, str | None, str | None, int | None, bool]) -> dict:
+def _episode(job: tuple[str, int, str | None, int | None, str | None, str | None, str | None, int | None, bool,
+                        str]) -> dict:
     """Run one episode in a worker; its record goes back to the parent, the one writer of the run's records."""
     import httpx
 
     from clients.client import FocusClientError
     from clients.sim import run_episode
 
-    env_id, seed, video, max_steps, checkpoint_id, sampling, conditioning, execute, returns = job
+    env_id, seed, video, max_steps, checkpoint_id, sampling, conditioning, execute, returns, on_budget = job
     t0 = time.perf_counter()
 
     def say(text: str) -> None:
@@ -120,7 +165,7 @@ def _episode(job: tuple[str, int, str | None, int | None, str | None, str | None
     if _CLIENT.get("verbose"):
         say("started")
     try:
-        rec = run_episode(_CLIENT["c"], env_id, seed, max_steps, video=video,
+        rec = run_episode(_CLIENT["c"], env_id, seed, max_steps, video=video, env_kwargs={"on_budget": on_budget},
                           on_event=say if _CLIENT.get("verbose") else None, sample_seed=seed, execute=execute)
     except (FocusClientError, httpx.HTTPError) as exc:   # the stack could not serve: not the episode's outcome
         return {"env_id": env_id, "seed": seed, "unserved": f"{type(exc).__name__}: {exc}"}
@@ -133,15 +178,23 @@ def _episode(job: tuple[str, int, str | None, int | None, str | None, str | None
     return rec
 
 
+def current_budgets(record: dict) -> dict[str, int]:
+    """The step budgets the sub-skills of a recorded episode have now (an episode recorded under
+    other budgets is run again)."""
+    from cbfocus.planner.skills import SKILLS
+
+    return {s: SKILLS[s].step_budget for s in record.get("sub_skills", {}) if s in SKILLS}
+
+
 def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str | Path, workers: int = 2,
         videos: int = 0, token: str | None = None, threads: int = 1, progress: bool = True,
         max_steps: int | None = None, verbose: bool = False,
         checkpoint_id: str | None = None, sampling: str | None = None,
         conditioning: str | None = None, execute: int | None = None,
-        return_to_start: bool = False) -> tuple[list[dict], int, list[dict]]:
+        return_to_start: bool = False, on_budget: str = "next") -> tuple[list[dict], int, list[dict]]:
     """Every (scene, seed) episode not yet under ``out`` for this checkpoint, sampling (the
-    executed actions a chunk included), text conditioning, return between sub-goals and step limit;
-    returns the records of these scenes and seeds, how many ran now, and the unserved ones."""
+    executed actions a chunk included), text conditioning, return between sub-goals, step limit,
+    budget rule and sub-skill budgets; returns the records of these scenes and seeds, how many ran now, and the unserved ones."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
 
@@ -154,12 +207,13 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
         for i, seed in enumerate(seeds):
             old = have.get((env_id, seed))
             if old and (old.get("checkpoint_id"), old.get("sampling"), old.get("conditioning"), old.get("max_steps"),
-                        old.get("sample_seed"), old.get("return_to_start", False)) \
-                    == (checkpoint_id, sampling, conditioning, max_steps, seed, return_to_start):
+                        old.get("sample_seed"), old.get("return_to_start", False), old.get("on_budget", "end")) \
+                    == (checkpoint_id, sampling, conditioning, max_steps, seed, return_to_start, on_budget) \
+                    and old.get("budgets") == current_budgets(old):
                 records.append(old)
             else:
                 jobs.append((env_id, seed, str(out / "videos") if i < videos else None, max_steps,
-                             checkpoint_id, sampling, conditioning, execute, return_to_start))
+                             checkpoint_id, sampling, conditioning, execute, return_to_start, on_budget))
     bar = tqdm(total=len(jobs) + len(records), initial=len(records), desc="episodes", disable=not progress,
                dynamic_ncols=True)
     scores: list[float] = [r["score"] for r in records]
@@ -196,8 +250,9 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
 def summarize(records: list[dict], scenes: list[tuple[str, str, str]], checkpoint_sha: str | None,
               seeds: list[int], wall_s: float | None = None, ran: int | None = None,
               sampling: str | None = None, conditioning: str | None = None,
-              return_to_start: bool | None = None) -> dict:
-    """Per scene and per family; ``ran`` episodes took ``wall_s`` (the episodes per hour)."""
+              return_to_start: bool | None = None, on_budget: str = "next") -> dict:
+    """Per scene and per family; ``ran`` episodes took ``wall_s`` (the episodes per hour). The
+    summary names the split its seeds lie in and the scoring (the budget rule)."""
     by_scene: dict[str, list[dict]] = {}
     for r in records:
         by_scene.setdefault(r["env_id"], []).append(r)
@@ -225,10 +280,12 @@ def summarize(records: list[dict], scenes: list[tuple[str, str, str]], checkpoin
                 fams.setdefault(row["family"], []).append(row["score"])
         table[key] = {f: round(statistics.mean(v), 4) for f, v in fams.items()}
     held = {row["env_id"]: round(row["score"], 4) for row in rows if row["env_id"] in HELD_OUT}
-    out = {"scene_graph": {**table, "held_out": held, "seeds": len(seeds), "checkpoint_sha256": checkpoint_sha,
-                           "sampling": sampling, "conditioning": conditioning,
+    out = {"scene_graph": {**table, "held_out": held, "seeds": len(seeds), "split": split_of(seeds),
+                           "seed_range": [min(seeds), max(seeds)] if seeds else [],
+                           "on_budget": on_budget, "scoring": BUDGET_RULES[on_budget],
+                           "checkpoint_sha256": checkpoint_sha, "sampling": sampling, "conditioning": conditioning,
                            **({} if return_to_start is None else {"return_to_start": return_to_start})},
-           "scenes": rows, "seed_range": [min(seeds), max(seeds)] if seeds else []}
+           "scenes": rows, "seed_range": [min(seeds), max(seeds)] if seeds else [], "split": split_of(seeds)}
     if wall_s and ran:
         out["episodes_per_hour"] = round(ran / wall_s * 3600, 1)
     return out
@@ -236,14 +293,16 @@ def summarize(records: list[dict], scenes: list[tuple[str, str, str]], checkpoin
 
 def markdown(summary: dict) -> str:
     sg = summary["scene_graph"]
-    lines = [f"# Closed-loop evaluation over HTTP ({sg['seeds']} seeds per scene, seeds "
+    split = summary.get("split") or sg.get("split") or "custom"
+    lines = [f"# Closed-loop evaluation over HTTP, {split} split ({sg['seeds']} seeds per scene, seeds "
              f"{summary['seed_range'][0]}–{summary['seed_range'][1]})", "",
              f"Checkpoint sha256: `{sg['checkpoint_sha256']}`"
              + (f", sampling {sg['sampling']}" if sg.get("sampling") else "")
              + (f", conditioned on the {sg['conditioning']}" if sg.get("conditioning") else "")
              + (", the arm back to its start pose between sub-goals" if sg.get("return_to_start") else "")
              + ". Score: the fraction of the episode's sub-skills "
-             "completed under the step limits (the env's predicates), mean over seeds.", ""]
+             "completed under the step limits (the env's predicates), mean over seeds; "
+             + BUDGET_RULES.get(sg.get("on_budget", "end"), "") + ".", ""]
     if summary.get("episodes_per_hour"):
         lines += [f"Throughput: {summary['episodes_per_hour']} episodes per hour.", ""]
     from cbfocus.sim.registry import PAPER_COMPOSITION as PAPER
@@ -282,7 +341,7 @@ def plot(summary: dict, path: str | Path) -> None:
     ax.set_xticks(x, [f.replace("_", "\n") for f in fams], fontsize=8)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("score")
-    ax.set_title(f"scene-graph policy, {sg['seeds']} seeds per scene")
+    ax.set_title(f"scene-graph policy, {sg.get('split', 'custom')} split, {sg['seeds']} seeds per scene")
     ax.legend(fontsize=7, loc="lower right")
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
@@ -308,12 +367,19 @@ def main(argv=None) -> int:
     g.add_argument("--suite", choices=["table", "single", "composition"], default="table")
     g.add_argument("--scenes", nargs="+", help="scene ids")
     ap.add_argument("--seeds", type=int, default=50, help="seeds per scene")
-    ap.add_argument("--seed-base", type=int, default=EVAL_SEED_BASE)
+    ap.add_argument("--split", choices=sorted(SPLITS), default="val",
+                    help="the seeds: val (20000 up) to choose a try on, test (10000 up) for a shipped checkpoint's table")
+    ap.add_argument("--seed-base", type=int, help="the first seed, in place of the split's (a custom range)")
+    ap.add_argument("--on-budget", choices=sorted(BUDGET_RULES), default="next",
+                    help="what a spent sub-skill budget does: next (the paper's scoring) or end (the rule before)")
     ap.add_argument("--workers", type=int, default=2, help="episode processes")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per episode process")
     ap.add_argument("--video", type=int, default=0, help="mp4s of the first K seeds of each scene")
     ap.add_argument("--checkpoint", help="the served checkpoint folder (its weights' sha256 goes into the table)")
-    ap.add_argument("--dataset", default="data/dataset.json", help="refuse seeds the demonstrations used")
+    ap.add_argument("--dataset", default="data/dataset.json",
+                    help="refuse seeds the demonstrations used (also checked: the checkpoint's own dataset.json)")
+    ap.add_argument("--no-seed-check", action="store_true",
+                    help="evaluate without a demonstrations' manifest to keep the seeds apart from")
     ap.add_argument("--max-steps", type=int, help="cut every episode at this many steps (default: the scene's limit)")
     ap.add_argument("--execute", type=int, help="execute only the first K actions of each chunk, then ask again "
                     "(default: all the policy returns, its n_action_steps)")
@@ -331,15 +397,20 @@ def main(argv=None) -> int:
         chosen = [known[s] for s in args.scenes]
     else:
         chosen = suite(args.suite)
-    seeds = eval_seeds(args.seeds, args.seed_base)
+    seeds = eval_seeds(args.seeds, SPLITS[args.split] if args.seed_base is None else args.seed_base)
     if args.execute is not None and args.execute < 1:
         print(f"error: --execute must be at least 1 action a chunk, got {args.execute}", file=sys.stderr)
         return 2
-    try:
-        check_disjoint(seeds, args.dataset)
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    if args.no_seed_check:
+        print("warning: --no-seed-check: the evaluation seeds are not checked against the demonstrations'",
+              file=sys.stderr)
+    else:
+        try:
+            check_disjoint(seeds, seed_manifests(args.dataset, args.checkpoint)
+                           or [args.dataset] + ([Path(args.checkpoint) / CHECKPOINT_DATASET] if args.checkpoint else []))
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     from clients.client import FocusClient, FocusClientError
 
     try:
@@ -371,9 +442,9 @@ def main(argv=None) -> int:
     records, ran, unserved = run(args.url, chosen, seeds, args.out, args.workers, args.video, args.token, args.threads,
                                  max_steps=args.max_steps, verbose=args.verbose, progress=not args.verbose,
                                  checkpoint_id=served, sampling=sampling, conditioning=conditioning,
-                                 execute=args.execute, return_to_start=returns)
+                                 execute=args.execute, return_to_start=returns, on_budget=args.on_budget)
     summary = summarize(records, chosen, sha or served, seeds, time.perf_counter() - t0, ran, sampling, conditioning,
-                        returns)
+                        returns, args.on_budget)
     summary["unserved"] = len(unserved)
     write(summary, args.out)
     print(markdown(summary))

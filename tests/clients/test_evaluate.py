@@ -7,7 +7,10 @@ import json
 import pytest
 
 from clients import FocusClient, records
-from clients.evaluate import EVAL_SEED_BASE, check_disjoint, eval_seeds, main, markdown, suite, summarize
+from cbfocus.planner.skills import SKILLS
+from clients.evaluate import (
+    EVAL_SEED_BASE, SPLITS, check_disjoint, eval_seeds, main, markdown, seed_manifests, split_of, suite, summarize,
+)
 
 
 def test_suites_and_seeds(tmp_path):
@@ -21,6 +24,33 @@ def test_suites_and_seeds(tmp_path):
     with pytest.raises(ValueError, match="10001"):
         check_disjoint(eval_seeds(3), m)
     check_disjoint(eval_seeds(3, 20_000), m)
+    assert split_of(eval_seeds(50)) == "test" and split_of(eval_seeds(50, SPLITS["val"])) == "val"
+    assert SPLITS["val"] == 20_000 and split_of([5]) == "custom"
+
+
+def test_the_seed_check_refuses_without_a_manifest(tmp_path, capsys):
+    """No demonstrations' manifest, no evaluation: a missing data set is refused (exit 2, before
+    any request), unless --no-seed-check; a checkpoint's own dataset.json counts."""
+    with pytest.raises(ValueError, match="no-seed-check"):
+        check_disjoint(eval_seeds(3), tmp_path / "none.json")
+    with pytest.raises(ValueError, match="none given"):
+        check_disjoint(eval_seeds(3), [])
+    assert main(["--url", "http://127.0.0.1:9", "--scenes", "CBF-PutIntoBin-v1", "--seeds", "1",
+                 "--dataset", str(tmp_path / "none.json"), "--out", str(tmp_path / "e")]) == 2
+    assert "no-seed-check" in capsys.readouterr().err and not (tmp_path / "e").exists()
+    ck = tmp_path / "ck"
+    ck.mkdir()
+    (ck / "dataset.json").write_text(json.dumps({"seeds": {"stack_cube": [20_001]}}))
+    assert seed_manifests(tmp_path / "none.json", ck) == [ck / "dataset.json"]
+    assert main(["--url", "http://127.0.0.1:9", "--scenes", "CBF-PutIntoBin-v1", "--seeds", "2",
+                 "--dataset", str(tmp_path / "none.json"), "--checkpoint", str(ck), "--out", str(tmp_path / "e")]) == 2
+    assert "20001" in capsys.readouterr().err
+    # the shipped checkpoint carries its data set's manifest, so make eval and make demo check on a clean clone
+    from pathlib import Path
+
+    shipped = Path(__file__).resolve().parents[2] / "checkpoints" / "cbf-cpu-13skills"
+    assert seed_manifests(None, shipped) == [shipped / "dataset.json"]
+    check_disjoint(eval_seeds(50) + eval_seeds(50, SPLITS["val"]), seed_manifests(None, shipped))
 
 
 def test_summary_scores_by_family():
@@ -47,8 +77,10 @@ def test_summary_scores_by_family():
 
 def test_evaluation_over_http(stack, tmp_path, capsys):
     out = tmp_path / "eval"
+    manifest = tmp_path / "dataset.json"
+    manifest.write_text(json.dumps({"seeds": {"put_into_bin": [0, 1]}}))
     args = ["--url", stack.s.url("planner"), "--scenes", "CBF-PutIntoBin-v1", "CBF-CubeOutAndIn-v1", "--seeds", "2",
-            "--workers", "2", "--max-steps", "16", "--out", str(out), "--dataset", str(tmp_path / "none.json")]
+            "--split", "test", "--workers", "2", "--max-steps", "16", "--out", str(out), "--dataset", str(manifest)]
     assert main(args) == 0
     assert sorted(p.name for p in out.iterdir() if p.name.startswith("episodes")) == ["episodes.jsonl.gz"]
     eps = records.load(out)
@@ -63,6 +95,9 @@ def test_evaluation_over_http(stack, tmp_path, capsys):
     assert rec["sampling"] == meta["sampling"] == "ddim 1 step(s)"   # the planner's words
     table = json.loads((out / "table.json").read_text())["scene_graph"]
     assert table["seeds"] == 2 and set(table["composition"]) == {"cube_out_in"} and set(table["single"]) == {"cube_out_in"}
+    assert (table["split"], table["seed_range"], table["on_budget"]) == ("test", [EVAL_SEED_BASE, EVAL_SEED_BASE + 1], "next")
+    assert rec["on_budget"] == "next" and rec["budgets"] == {s: SKILLS[s].step_budget for s in ("take_out_of_bin", "put_into_bin")}
+    assert "test split" in (out / "results.md").read_text()
     assert (out / "scores.png").stat().st_size > 1000 and "| scene |" in (out / "results.md").read_text()
     capsys.readouterr()
     gz = out / "episodes.jsonl.gz"
@@ -95,7 +130,7 @@ def test_resume_skips_the_recorded_episodes_and_reruns_the_torn_one(tmp_path, mo
 
     out = tmp_path / "eval"
     settings = {"checkpoint_id": "ck", "sampling": "ddim 1 step(s)", "conditioning": "skill text", "max_steps": 8,
-                "return_to_start": False}
+                "return_to_start": False, "on_budget": "next", "budgets": {}}
     for seed in (EVAL_SEED_BASE, EVAL_SEED_BASE + 1):
         records.append(out, {"env_id": "CBF-PutIntoBin-v1", "seed": seed, "score": 1.0, "sample_seed": seed, **settings})
     with open(out / "episodes.jsonl", "ab") as f:            # the kill fell inside the third record's write

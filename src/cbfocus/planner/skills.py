@@ -7,6 +7,7 @@ scenes; a sub-goal may bind other names to the same roles.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -48,6 +49,34 @@ def _around(direction, side):
         StillPredicate(node=obstacle, tolerance=STILL), _let_go(tool)])
 
 
+# A sub-skill's step budget is this many times the scripted expert's median demonstration length,
+# rounded up to 10 steps: the same allowance for every skill, short or long.
+BUDGET_MULTIPLE = 2.0
+# control steps (pd_joint_pos, 20 Hz) of the scripted expert's demonstrations in the skill's plain
+# training scene, median over the data set's 100 (seeds from 0): ``python -m cbfocus.sim lengths``
+# measures them (bench/results/expert_lengths.json, with the 95th percentiles)
+EXPERT_MEDIAN_STEPS: dict[str, float] = {
+    "take_out_of_bin": 169.0,
+    "put_into_bin": 156.0,
+    "place_apple_on_ellipse": 163.5,
+    "place_banana_on_ellipse": 174.0,
+    "place_cube_on_ellipse": 165.0,
+    "push_stack_to_center": 192.5,
+    "lift_cube_to_center": 181.0,
+    "stack_cube": 155.0,
+    "pull_cube_with_tool": 328.0,
+    "push_cube_with_stick": 311.5,
+    "pull_around_obstacle_left": 378.0,
+    "pull_around_obstacle_right": 359.0,
+    "push_past_obstacle": 360.0,
+}
+
+
+def budget_from_length(expert_median_steps: float) -> int:
+    """The step budget of a skill whose expert takes ``expert_median_steps`` (median)."""
+    return int(math.ceil(BUDGET_MULTIPLE * expert_median_steps / 10.0)) * 10
+
+
 @dataclass(frozen=True)
 class AtomicSkill:
     name: str
@@ -55,16 +84,16 @@ class AtomicSkill:
     description: str                       # template; {slots} filled with object names
     roles: tuple[tuple[str, Role], ...]    # (slot, role) in node order after the gripper
     predicate: Callable[..., Predicate]     # slot values -> completion predicate
-    # control steps (pd_joint_pos, 20 Hz) a sub-skill may take: 1.4-2x what the scripted expert
-    # needs (150-215 steps for pick-and-place skills and the stack push, 240-390 with a tool)
+    # control steps (pd_joint_pos, 20 Hz) a sub-skill may take: for the benchmark's skills
+    # budget_from_length of the expert's median (BUDGET_MULTIPLE times it)
     step_budget: int = 350
 
     def text(self, **names: str) -> str:
         return self.description.format(**names)
 
 
-def _s(name, family, description, roles, predicate, budget=350):
-    return AtomicSkill(name, family, description, tuple(roles), predicate, budget)
+def _s(name, family, description, roles, predicate):
+    return AtomicSkill(name, family, description, tuple(roles), predicate, budget_from_length(EXPERT_MEDIAN_STEPS[name]))
 
 
 SKILLS: dict[str, AtomicSkill] = {s.name: s for s in [
@@ -95,17 +124,17 @@ SKILLS: dict[str, AtomicSkill] = {s.name: s for s in [
     # 4. tools usage
     _s("pull_cube_with_tool", "tools", "pull back the {obj} with the {tool}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL)],
-       lambda obj, tool: AllOf(of=[_stroke(obj, TOWARDS_ROBOT), _let_go(tool)]), 500),
+       lambda obj, tool: AllOf(of=[_stroke(obj, TOWARDS_ROBOT), _let_go(tool)])),
     _s("push_cube_with_stick", "tools", "push away the {obj} with the {tool}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL)],
-       lambda obj, tool: AllOf(of=[_stroke(obj, AWAY_FROM_ROBOT), _let_go(tool)]), 500),
+       lambda obj, tool: AllOf(of=[_stroke(obj, AWAY_FROM_ROBOT), _let_go(tool)])),
     # 5. obstacle avoidance
     _s("pull_around_obstacle_left", "obstacles", "pull back the {obj} with the {tool} around the left of the {obstacle}",
-       [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)], _around(TOWARDS_ROBOT, LEFT), 500),
+       [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)], _around(TOWARDS_ROBOT, LEFT)),
     _s("pull_around_obstacle_right", "obstacles", "pull back the {obj} with the {tool} around the right of the {obstacle}",
-       [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)], _around(TOWARDS_ROBOT, RIGHT), 500),
+       [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)], _around(TOWARDS_ROBOT, RIGHT)),
     _s("push_past_obstacle", "obstacles", "push away the {obj} with the {tool} avoiding the {obstacle}",
-       [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)], _around(AWAY_FROM_ROBOT, LEFT), 500),
+       [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)], _around(AWAY_FROM_ROBOT, LEFT)),
 ]}
 
 FAMILIES = ("cube_in_out", "sort_by_color", "stacking", "tools", "obstacles")

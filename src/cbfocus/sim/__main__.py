@@ -6,6 +6,7 @@
     python -m cbfocus.sim dataset [--out data] [-n 100] [--workers 2] [--frame-stride 4]   all 13 skills -> data/skills.zarr
     python -m cbfocus.sim demos --skill put_into_bin -n 100 --workers 2 --out demos/
     python -m cbfocus.sim convert demos/ --skill put_into_bin --out data/put_into_bin.zarr [--workers 2] [--frame-stride 4]
+    python -m cbfocus.sim lengths [--demos data/demos] [--out bench/results/expert_lengths.json]
     python -m cbfocus.sim replay demos/CBF-PutIntoBin-v1.put_into_bin.w0.<run>.h5 [--episode 0] [--out x.mp4]
 
 Every command runs the setup step first: scripts/setup_vulkan.sh (apt-get), only while
@@ -93,6 +94,37 @@ def _dataset(args) -> int:
     return 0
 
 
+def _lengths(args) -> int:
+    """The experts' demonstration lengths per skill beside the step budgets they set."""
+    from cbfocus.planner.skills import SKILLS, budget_from_length
+    from cbfocus.sim.demos import recorded_lengths
+    from cbfocus.sim.registry import TRAINING
+
+    import numpy as np
+
+    rows = {}
+    for skill in TRAINING:
+        steps = list(recorded_lengths(Path(args.demos) / skill, skill).values())
+        if not steps:
+            print(f"error: no demonstrations of {skill} in {args.demos}/{skill} (python -m cbfocus.sim dataset)",
+                  file=sys.stderr)
+            return 1
+        q = np.percentile(steps, [50, 95])
+        rows[skill] = {"demonstrations": len(steps), "median": float(q[0]), "p95": float(q[1]), "max": max(steps),
+                       "budget": SKILLS[skill].step_budget, "budget_from_median": budget_from_length(float(q[0]))}
+    print("| skill | demonstrations | median steps | 95th percentile | max | budget | budget / median |")
+    print("|---|---|---|---|---|---|---|")
+    for skill, r in rows.items():
+        print(f"| {skill} | {r['demonstrations']} | {r['median']:.0f} | {r['p95']:.0f} | {r['max']} | {r['budget']} | "
+              f"{r['budget'] / r['median']:.2f} |")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(rows, indent=1) + "\n")
+    stale = [s for s, r in rows.items() if r["budget"] != r["budget_from_median"]]
+    print(f"budgets_off_rule: {len(stale)}" + (f" ({', '.join(stale)})" if stale else ""))
+    return 0
+
+
 def _replay(args) -> int:
     from cbfocus.sim.pictures import replay_video
 
@@ -139,6 +171,9 @@ def main(argv=None) -> int:
     d.add_argument("--frame-stride", type=_positive, default=4, help="render every k-th step (a divisor of obs_stride)")
     d.add_argument("--points", type=int, default=100, help="points per node")
     d.add_argument("--skills", nargs="+", choices=sorted(TRAINING), help="default: all 13")
+    le = sub.add_parser("lengths", help="the experts' demonstration lengths per skill beside the step budgets")
+    le.add_argument("--demos", default="data/demos", help="a data set's demos/ folder (one folder per skill)")
+    le.add_argument("--out", help="also write the table as JSON here")
     p = sub.add_parser("replay", help="replay a demonstration to mp4")
     p.add_argument("h5")
     p.add_argument("--episode", type=int, default=0)
@@ -155,7 +190,7 @@ def main(argv=None) -> int:
     if rc := _sim_setup():
         return rc
     return {"setup": _setup, "list": _list, "render": _render, "convert": _convert, "dataset": _dataset,
-            "replay": _replay}[args.verb](args)
+            "lengths": _lengths, "replay": _replay}[args.verb](args)
 
 
 if __name__ == "__main__":

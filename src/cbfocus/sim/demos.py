@@ -30,6 +30,18 @@ def recorded_seeds(out: Path, skill: str) -> set[int]:
     return seeds
 
 
+def recorded_lengths(out: Path, skill: str) -> dict[int, int]:
+    """Seed -> control steps of every successful demonstration of ``skill`` recorded in ``out``."""
+    lengths: dict[int, int] = {}
+    for f in sorted(Path(out).glob(f"*.{skill}.w*.json")):
+        if not f.with_suffix(".h5").exists():
+            continue
+        for e in json.loads(f.read_text()).get("episodes", []):
+            if e.get("success", True):
+                lengths[int(e["episode_seed"])] = int(e["elapsed_steps"])
+    return lengths
+
+
 def _worker(skill: str, out: str, seeds: list[int], need: int, run: str, k: int, q) -> None:
     import gymnasium as gym
     from mani_skill.utils.wrappers.record import RecordEpisode
@@ -56,8 +68,10 @@ def _worker(skill: str, out: str, seeds: list[int], need: int, run: str, k: int,
         env.close()
 
 
-def generate(skill: str, out: str | Path, n: int, workers: int = 1, max_tries: int = 3, progress: bool = True) -> int:
-    """Make ``n`` successful demonstrations of ``skill`` in ``out`` (counting those already there)."""
+def generate(skill: str, out: str | Path, n: int, workers: int = 1, max_tries: int = 3, progress: bool = True,
+             first_seed: int = 0) -> int:
+    """Make ``n`` successful demonstrations of ``skill`` in ``out`` (counting those already there),
+    from seed ``first_seed`` up (a training set starts at 0; fresh demonstrations elsewhere)."""
     from tqdm.auto import tqdm
 
     if skill not in SKILL_ENVS:
@@ -69,7 +83,7 @@ def generate(skill: str, out: str | Path, n: int, workers: int = 1, max_tries: i
     if missing == 0:
         return len(done)
     run = time.strftime("%Y%m%d-%H%M%S")
-    candidates = [s for s in range(n * max_tries + len(done)) if s not in done]
+    candidates = [s for s in range(first_seed, first_seed + n * max_tries + len(done)) if s not in done]
     workers = max(1, min(workers, missing))
     per = [missing // workers + (i < missing % workers) for i in range(workers)]
     ctx = mp.get_context("spawn")
@@ -100,8 +114,10 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default="demos")
     ap.add_argument("--max-tries", type=int, default=3)
+    ap.add_argument("--first-seed", type=int, default=0, help="seeds from here up (fresh demonstrations: beyond a "
+                    "training set's)")
     args = ap.parse_args(argv)
-    total = generate(args.skill, args.out, args.n, args.workers, args.max_tries)
+    total = generate(args.skill, args.out, args.n, args.workers, args.max_tries, first_seed=args.first_seed)
     print(f"{args.skill}: {total} successful demonstrations in {args.out}")
     return 0 if total >= args.n else 1
 

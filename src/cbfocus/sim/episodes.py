@@ -191,6 +191,8 @@ def drive(env, seed: int, start: Callable[[dict], dict], act: Callable[[int, dic
         "expected_plan": [[s, [u.episode_bindings()[s][slot] for slot, _ in SKILLS[s].roles]] for s in u.episode_skills()],
         "plan": [[g["skill"], [o["name"] for o in g["objects"]]] for g in plan["sub_goals"]],
         "steps": steps, "requests": requests, "ended": ended,
+        # the scoring: each sub-skill's step budget, what a spent one did, and which spent theirs
+        "budgets": u.sub_skill_budgets(), "on_budget": u.on_budget, "budget_spent": u.budget_spent,
         # when each sub-skill's predicate first held (None: never), beside its value at the end:
         # a later sub-goal can undo an earlier one (the score counts it only if it still holds)
         "first_held": {s: env_done.get(s) for s in u.episode_skills()}}

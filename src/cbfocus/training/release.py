@@ -6,7 +6,9 @@
         [--denoise-steps N] [--action-smoothing K]
 
 Writes ``<out>/`` (the EMA weights in float16, which halves the file; loading casts them back to
-float32), ``<out>/loss.png``, ``<out>/loss.csv`` and ``<out>/MODEL_CARD.md``: the training command,
+float32), ``<out>/loss.png``, ``<out>/loss.csv``, ``<out>/dataset.json`` (the data set's manifest:
+the demonstrations' seeds, which an evaluation of the checkpoint keeps clear of) and
+``<out>/MODEL_CARD.md``: the training command,
 the data set (skills, demonstrations, seeds, frame stride), the steps, the loss curve, and the
 evaluation numbers of ``results/table.json`` when given (only an evaluation of these weights with
 this sampling). ``--denoise-steps`` sets the DDIM steps the checkpoint is served with (a serving
@@ -29,6 +31,8 @@ from pathlib import Path
 import torch
 
 from cbfocus.sim.registry import PAPER_COMPOSITION
+
+DATASET_FILE = "dataset.json"   # in a checkpoint folder: the manifest of the data set it was trained on
 
 
 def _ranges(seeds: list[int]) -> str:
@@ -287,6 +291,11 @@ def release(run: str | Path, out: str | Path, dataset: str | Path | None = None,
         if (run / name).is_file():
             shutil.copy(run / name, out / name)
     ds = json.loads(Path(dataset).read_text()) if dataset and Path(dataset).is_file() else None
+    if ds is not None:
+        (out / DATASET_FILE).write_text(json.dumps(ds, indent=1) + "\n")
+    else:
+        print(f"warning: no data set manifest at {dataset!r}: the checkpoint names no demonstration seeds, and an "
+              "evaluation of it needs --dataset or --no-seed-check", file=sys.stderr)
     res, _ = _results_of(shipped, out, results)   # an evaluation of other weights, sampling or text input is left out
     (out / "MODEL_CARD.md").write_text(model_card(shipped, run, ds, res, command))
     return out
