@@ -181,6 +181,13 @@ class TrainConfig(_Cfg):
     # bf16 autocast of forward and loss (weights, optimizer and EMA stay fp32); "auto": on where the
     # hardware does bf16 matrix products (CUDA with bf16, or a CPU with oneDNN bf16: AVX512-BF16 / AMX)
     precision: Literal["auto", "bf16", "fp32"] = "auto"
+    # the diffusion timestep of each training sample is drawn uniformly from [min_timestep,
+    # num_train_timesteps - 1]; one DDIM step at serving denoises from the last only, so a
+    # min_timestep near it trains what is served (0: the whole schedule, as Diffusion Policy)
+    min_timestep: int = Field(0, ge=0)
+    # draw each batch's sequences evenly over the store's skill texts (a text first, then one of its
+    # sequences) instead of in proportion to their frames
+    balance_skills: bool = False
 
 
 def preset(name: str, **overrides) -> PolicyConfig:

@@ -96,7 +96,8 @@ def test_evaluation_over_http(stack, tmp_path, capsys):
     table = json.loads((out / "table.json").read_text())["scene_graph"]
     assert table["seeds"] == 2 and set(table["composition"]) == {"cube_out_in"} and set(table["single"]) == {"cube_out_in"}
     assert (table["split"], table["seed_range"], table["on_budget"]) == ("test", [EVAL_SEED_BASE, EVAL_SEED_BASE + 1], "next")
-    assert rec["on_budget"] == "next" and rec["budgets"] == {s: SKILLS[s].step_budget for s in ("take_out_of_bin", "put_into_bin")}
+    assert rec["on_budget"] == "next"
+    assert rec["budgets"] == {s: SKILLS[s].step_budget for s in ("take_out_of_bin", "put_into_bin")}
     assert "test split" in (out / "results.md").read_text()
     assert (out / "scores.png").stat().st_size > 1000 and "| scene |" in (out / "results.md").read_text()
     capsys.readouterr()

@@ -244,3 +244,12 @@ def test_card_command_carries_every_setting_that_differs_from_the_defaults(tmp_p
     assert training_command(shipped, preset("cpu"), "runs/cbf-cpu").startswith("make train STEPS=1500   # = python")
     fp32 = {**shipped, "train": {**shipped["train"], "precision": "fp32", "checkpoint_every": 2000}}
     assert training_command(fp32, preset("cpu"), "runs/cbf-cpu").endswith("--precision fp32 --checkpoint-every 2000")
+
+
+def test_card_command_carries_the_timesteps_and_the_skill_balance():
+    train = {"num_steps": 1500, "batch_size": 64, "min_timestep": 90, "balance_skills": True}
+    line = training_command({"store": "data/skills.zarr", "train": train}, preset("cpu"), "runs/x")
+    assert line.endswith("--min-timestep 90 --balance-skills") and not line.startswith("make")
+    plain = {**train, "min_timestep": 0, "balance_skills": False}
+    assert training_command({"store": "data/skills.zarr", "train": plain}, preset("cpu"), "runs/cbf-cpu") \
+        .startswith("make train")

@@ -151,3 +151,26 @@ def test_a_frozen_encoder_trains_the_denoiser_on_the_served_features(tmp_path, m
                 init_from=path)
     with pytest.raises(ValueError, match=f"end to end.*graph encoder of policy {src.checkpoint_id} frozen"):
         Trainer(other, cfg, tc, tmp_path / "base", minilm, progress=False, init_from=path, freeze_encoder=True)
+
+
+def test_balanced_skills_and_the_served_timesteps(tmp_path, minilm):
+    """``balance_skills`` draws every skill text about equally often, whatever its share of the
+    frames; ``min_timestep`` keeps the drawn timesteps at the served end of the schedule."""
+    cfg = task_config()
+    store = make_dataset(str(tmp_path / "data"), 8, True, cfg)
+    draws = {}
+    for balance in (False, True):
+        tc = TrainConfig(num_steps=2, batch_size=4096, warmup_steps=1, min_timestep=95, balance_skills=balance)
+        tr = Trainer(store, cfg, tc, tmp_path / f"run{balance}", minilm, progress=False)
+        picks, noise, t = tr.draw(np.random.default_rng(0), torch.Generator().manual_seed(0))
+        assert noise.shape == (4096, cfg.horizon, cfg.action_dim)
+        assert int(t.min()) == 95 and int(t.max()) == tr.noise_sched.config.num_train_timesteps - 1
+        text = np.asarray(store.load()["text_id"])[tr.sampler.indices[picks, 0]]
+        draws[balance] = np.bincount(text) / len(text)
+        frames = np.bincount(np.asarray(store.load()["text_id"])[tr.sampler.indices[:, 0]])
+    assert len(frames) >= 2 and frames.min() != frames.max()          # the texts' shares differ
+    np.testing.assert_allclose(draws[False], frames / frames.sum(), atol=0.03)
+    np.testing.assert_allclose(draws[True], 1 / len(frames), atol=0.03)
+    with pytest.raises(ValueError, match="min_timestep"):
+        Trainer(store, cfg, TrainConfig(num_steps=1, batch_size=4, min_timestep=100), tmp_path / "bad", minilm,
+                progress=False)

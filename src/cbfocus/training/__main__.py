@@ -32,6 +32,10 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default=TrainConfig().precision)
     ap.add_argument("--warmup-steps", type=int, default=TrainConfig().warmup_steps)
+    ap.add_argument("--min-timestep", type=int, default=TrainConfig().min_timestep,
+                    help="draw the diffusion timesteps from here to the last (served) one (default: the whole schedule)")
+    ap.add_argument("--balance-skills", action="store_true",
+                    help="draw each batch evenly over the skills (default: in proportion to their frames)")
     ap.add_argument("--fresh", action="store_true", help="discard an existing training state in --out")
     ap.add_argument("--init-from", help="a policy checkpoint to start the weights from (fine-tuning); "
                                         "the optimizer, schedule and normalizer start anew")
@@ -52,9 +56,13 @@ def main(argv=None) -> int:
         ap.error(str(exc))
     if store.max_nodes > cfg.gat.max_nodes:
         cfg = cfg.model_copy(update={"gat": cfg.gat.model_copy(update={"max_nodes": store.max_nodes})})
-    tc = TrainConfig(num_steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                     checkpoint_every=args.checkpoint_every, seed=args.seed, device=args.device,
-                     precision=args.precision, warmup_steps=args.warmup_steps, log_every=args.log_every)
+    try:
+        tc = TrainConfig(num_steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                         checkpoint_every=args.checkpoint_every, seed=args.seed, device=args.device,
+                         precision=args.precision, warmup_steps=args.warmup_steps, log_every=args.log_every,
+                         min_timestep=args.min_timestep, balance_skills=args.balance_skills)
+    except ValueError as exc:   # pydantic's ValidationError: a negative --min-timestep, say
+        ap.error(str(exc))
     if args.stop_at is not None and args.stop_at < 1:
         ap.error("--stop-at must be at least 1")
     try:

@@ -75,7 +75,7 @@ def _serving_line(cfg) -> str:
 def training_command(meta: dict, cfg, run: Path | str) -> str:
     """The ``python -m cbfocus.training`` command of a run, made from its recorded settings: every
     flag that differs from the command's defaults (the learning rate, the warm-up, the seed, the
-    precision, the device, the checkpoint and log intervals, the weights it started from, a frozen
+    precision, the device, the checkpoint and log intervals, the timesteps drawn, balanced skills, the weights it started from, a frozen
     encoder, a history other than the preset's), so that the card's command reproduces the run. A
     run of the defaults on the default store reads as the ``make train`` it is."""
     from cbfocus.config import TrainConfig, preset
@@ -85,8 +85,11 @@ def training_command(meta: dict, cfg, run: Path | str) -> str:
     flags = [f"--store {meta.get('store')}", f"--out {run}", f"--preset {cfg.preset}", f"--steps {steps}",
              f"--batch-size {train.get('batch_size')}"]
     extra = [f"--{name.replace('_', '-')} {train[name]}"
-             for name in ("lr", "warmup_steps", "seed", "precision", "device", "checkpoint_every", "log_every")
+             for name in ("lr", "warmup_steps", "seed", "precision", "device", "checkpoint_every", "log_every",
+                          "min_timestep")
              if name in train and train[name] != getattr(base, name)]
+    if train.get("balance_skills"):
+        extra.append("--balance-skills")
     src = meta.get("init_from")
     if src:
         extra.append(f"--init-from {src.get('path', src.get('checkpoint_id'))}")

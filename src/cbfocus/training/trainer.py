@@ -256,6 +256,12 @@ class Trainer:
         self.lr_sched = get_scheduler("cosine", optimizer=self.opt, num_warmup_steps=tcfg.warmup_steps,
                                       num_training_steps=tcfg.num_steps)
         self.noise_sched = training_scheduler(cfg.diffusion)
+        if not tcfg.min_timestep < cfg.diffusion.num_train_timesteps:
+            raise ValueError(f"min_timestep {tcfg.min_timestep} must be below num_train_timesteps "
+                             f"{cfg.diffusion.num_train_timesteps}")
+        # the sequences of each skill text, for balance_skills
+        seq_text = np.asarray(data["text_id"])[self.sampler.indices[:, 0]]
+        self.groups = [np.flatnonzero(seq_text == k) for k in np.unique(seq_text)]
         self.step = 0
         self.meta = {"texts": self.texts, "skill_texts": store.skill_texts(episodes), "store": str(store.path),
                      "episodes": store.n_episodes if episodes is None else [int(e) for e in episodes],
@@ -365,6 +371,20 @@ class Trainer:
     def _tensor_batch(self, b: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         return {k: torch.from_numpy(v).to(self.device) for k, v in b.items() if k != "text_id"}
 
+    def draw(self, rng: np.random.Generator, gen: torch.Generator) -> tuple[np.ndarray, torch.Tensor, torch.Tensor]:
+        """A step's global batch: the sequences (in proportion to frames, or evenly over the skill
+        texts with ``balance_skills``), the noise, and the timesteps from ``min_timestep`` up."""
+        tc, T = self.tcfg, self.noise_sched.config.num_train_timesteps
+        if tc.balance_skills:
+            group = rng.integers(0, len(self.groups), size=tc.batch_size)
+            within = rng.random(tc.batch_size)
+            picks = np.array([self.groups[g][int(u * len(self.groups[g]))] for g, u in zip(group, within)], np.int64)
+        else:
+            picks = rng.integers(0, len(self.sampler), size=tc.batch_size)
+        noise = torch.randn((tc.batch_size, self.cfg.horizon, self.cfg.action_dim), generator=gen)
+        t = torch.randint(tc.min_timestep, T, (tc.batch_size,), generator=gen)
+        return picks, noise, t
+
     def _loss(self, batch: dict[str, torch.Tensor], text: torch.Tensor, noise: torch.Tensor,
               t: torch.Tensor) -> torch.Tensor:
         if not self.frozen:
@@ -400,9 +420,7 @@ class Trainer:
                 gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
                 # the global batch's rows (the draw of SequenceSampler.sample), noise and timesteps, the
                 # same in every process; each decodes only its own rows
-                picks = rng.integers(0, len(self.sampler), size=tc.batch_size)
-                noise = torch.randn((tc.batch_size, self.cfg.horizon, self.cfg.action_dim), generator=gen)
-                t = torch.randint(0, self.noise_sched.config.num_train_timesteps, (tc.batch_size,), generator=gen)
+                picks, noise, t = self.draw(rng, gen)
                 nb = self.sampler.batch(picks[rows])
                 batch = self._tensor_batch(nb)
                 text = self.text_table[torch.from_numpy(nb["text_id"]).long().to(self.device)]
