@@ -75,7 +75,8 @@ def _serving_line(cfg) -> str:
 def training_command(meta: dict, cfg, run: Path | str) -> str:
     """The ``python -m cbfocus.training`` command of a run, made from its recorded settings: every
     flag that differs from the command's defaults (the learning rate, the warm-up, the seed, the
-    precision, the device, the checkpoint and log intervals, the timesteps drawn, balanced skills, the weights it started from, a frozen
+    precision, the device, the checkpoint and log intervals, the timesteps drawn, balanced skills,
+    the weights it started from, a frozen
     encoder, a history other than the preset's), so that the card's command reproduces the run. A
     run of the defaults on the default store reads as the ``make train`` it is."""
     from cbfocus.config import TrainConfig, preset
