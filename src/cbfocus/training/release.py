@@ -151,7 +151,12 @@ def evaluation_section(results: dict | None) -> list[str]:
         return [EVALUATION_HEAD, "", "Not evaluated yet.", ""]
     sg = results["scene_graph"]
     lines = [f"{EVALUATION_HEAD} (closed loop over HTTP, `python -m clients.evaluate`)", "",
-             f"{sg['seeds']} seeds per scene, disjoint from the demonstrations' seeds; sampling "
+             f"{sg['seeds']} seeds per scene"
+             + (f" of the {sg['split']} split (seeds {sg['seed_range'][0]}–{sg['seed_range'][1]})"
+                if sg.get("split") and sg.get("seed_range") else "")
+             + ", disjoint from the demonstrations' seeds; "
+             + (f"{sg['scoring']}; " if sg.get("scoring") else "a spent budget ended the episode; ")
+             + "sampling "
              f"{sg.get('sampling') or 'not recorded'}; conditioned on the {sg.get('conditioning') or 'sub-goal text'}"
              + ("; between sub-goals the arm went back to its start pose (the planner's default)"
                 if sg.get("return_to_start") else "") + ".",
@@ -168,9 +173,9 @@ def evaluation_section(results: dict | None) -> list[str]:
         lines.append(f"| held out: {env_id} | | {v:.2f} | |")
     lines.append("")
     if below:
-        lines += [f"Below the paper's composition success on {', '.join(below)}. The failure modes seen in the "
-                  "episodes and videos, and what was tried with each try's numbers, are in the project README "
-                  "(\"Training and evaluation on the benchmark\").", ""]
+        lines += [f"Below the paper's composition success on {', '.join(below)}. What was tried, with each try's "
+                  "numbers, and the failure modes seen in the episodes and videos: the project's docs/experiments.md.",
+                  ""]
     return lines
 
 
