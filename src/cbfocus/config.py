@@ -116,6 +116,10 @@ class PolicyConfig(_Cfg):
     # (every action dimension but the last, the gripper) before it is executed; 1 leaves the
     # chunk as sampled. Odd, so that a filtered action stays centred on its own step
     action_smoothing: int = Field(1, ge=1, le=15)
+    # what the chunk's arm targets are: "absolute" joint positions, or "relative": offsets from the
+    # joint positions of the newest observed frame (the first action_dim - 1 dimensions; the
+    # gripper, the last, stays absolute); serving adds the current joints back
+    action_space: Literal["absolute", "relative"] = "absolute"
     pointnet: PointNetConfig = Field(default_factory=PointNetConfig)
     node: NodeConfig = Field(default_factory=NodeConfig)
     gat: GATConfig = Field(default_factory=GATConfig)
@@ -132,6 +136,9 @@ class PolicyConfig(_Cfg):
 
     @model_validator(mode="after")
     def _check(self) -> "PolicyConfig":
+        if self.action_space == "relative" and not 1 <= self.action_dim - 1 <= self.state_dim:
+            raise ValueError(f"relative actions offset the first action_dim - 1 = {self.action_dim - 1} targets from "
+                             f"as many joints of the robot state ({self.state_dim})")
         if self.action_smoothing % 2 == 0:
             raise ValueError(f"action_smoothing must be odd, got {self.action_smoothing}")
         if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:

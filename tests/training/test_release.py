@@ -256,3 +256,6 @@ def test_card_command_carries_the_timesteps_and_the_skill_balance():
     plain = {**train, "min_timestep": 0, "balance_skills": False}
     assert training_command({"store": "data/skills.zarr", "train": plain}, preset("cpu"), "runs/cbf-cpu") \
         .startswith("make train")
+    relative = preset("cpu", action_space="relative")
+    assert training_command({"store": "data/skills.zarr", "train": train}, relative, "runs/x") \
+        .endswith("--min-timestep 90 --balance-skills --action-space relative")

@@ -174,3 +174,35 @@ def test_balanced_skills_and_the_served_timesteps(tmp_path, minilm):
     with pytest.raises(ValueError, match="min_timestep"):
         Trainer(store, cfg, TrainConfig(num_steps=1, batch_size=4, min_timestep=100), tmp_path / "bad", minilm,
                 progress=False)
+
+
+def test_relative_actions_train_as_they_serve(tmp_path, minilm):
+    """Relative actions: the loss fits each chunk's arm targets as offsets from its newest observed
+    frame's joints, and a served policy that samples those normalized offsets adds the current
+    joints back, giving the demonstrated absolute chunk; the gripper stays absolute."""
+    cfg = task_config(action_space="relative")
+    store = make_dataset(str(tmp_path / "data"), 4, True, cfg)
+    tr = Trainer(store, cfg, TrainConfig(num_steps=2, batch_size=8, warmup_steps=1, log_every=1), tmp_path / "run",
+                 minilm, progress=False)
+    tr.train()
+    raw = store.load()
+    policy = FocusPolicy.from_checkpoint(tmp_path / "run" / "checkpoint")
+    assert policy.cfg.action_space == "relative"
+    np.testing.assert_array_equal(policy.normalizer.action.lo, tr.normalizer.action.lo)
+    rows = np.arange(0, len(tr.sampler), 5)
+    target = tr.normalizer.action.normalize(tr.sampler.chunks(rows))     # what the loss fits
+    J = cfg.action_dim - 1
+    absolute = raw["action"][tr.sampler.indices[rows]]
+    newest = raw["state"][tr.sampler.obs_indices[rows, -1]]
+    np.testing.assert_allclose(tr.sampler.chunks(rows)[..., :J], absolute[..., :J] - newest[:, None, :J], atol=1e-6)
+    np.testing.assert_array_equal(tr.sampler.chunks(rows)[..., J:], absolute[..., J:])
+    for r, y, want in zip(rows, target, absolute):
+        policy.sample = lambda cache, sched, gen=None, y=y: torch.from_numpy(y[None])
+        obs = tr.sampler.obs_indices[r]
+        chunk = policy.predict_from_features(np.zeros((len(obs), cfg.gat.out_dim), np.float32), raw["state"][obs], "t")
+        np.testing.assert_allclose(chunk.actions, want, atol=1e-5)
+    # an absolute policy's chunk does not move with the joints; a relative one's does, by as much
+    shifted = raw["state"][tr.sampler.obs_indices[rows[0]]] + np.r_[np.full(J, 0.1), np.zeros(cfg.state_dim - J)]
+    policy.sample = lambda cache, sched, gen=None: torch.from_numpy(target[0][None])
+    moved = policy.predict_from_features(np.zeros((cfg.n_obs_steps, cfg.gat.out_dim), np.float32), shifted, "t")
+    np.testing.assert_allclose(moved.actions[:, :J], absolute[0][:, :J] + 0.1, atol=1e-5)

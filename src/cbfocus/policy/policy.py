@@ -216,7 +216,11 @@ class FocusPolicy:
         gen = torch.Generator().manual_seed(int(seed)) if seed is not None else None
         x = self.sample(cache, sched, gen)
         t3 = time.perf_counter()
-        actions = smooth_joint_targets(self.normalizer.action.unnormalize(x[0].numpy()), cfg.action_smoothing)
+        actions = self.normalizer.action.unnormalize(x[0].numpy())
+        if cfg.action_space == "relative":   # offsets from the newest frame's joints: add them back
+            J = cfg.action_dim - 1
+            actions[:, :J] += states[-1, :J]
+        actions = smooth_joint_targets(actions, cfg.action_smoothing)
         start = cfg.n_obs_steps - 1
         return ActionChunk(actions, actions[start:start + cfg.n_action_steps], sampler, steps,
                            {"text_ms": (t1 - t0) * 1e3, "cond_ms": (t2 - t1) * 1e3, "denoise_ms": (t3 - t2) * 1e3})

@@ -36,6 +36,9 @@ def main(argv=None) -> int:
                     help="draw the diffusion timesteps from here to the last (served) one (default: the whole schedule)")
     ap.add_argument("--balance-skills", action="store_true",
                     help="draw each batch evenly over the skills (default: in proportion to their frames)")
+    ap.add_argument("--action-space", choices=["absolute", "relative"],
+                    help="the chunk's arm targets as joint positions or as offsets from the current joints "
+                         "(default: the preset's)")
     ap.add_argument("--fresh", action="store_true", help="discard an existing training state in --out")
     ap.add_argument("--init-from", help="a policy checkpoint to start the weights from (fine-tuning); "
                                         "the optimizer, schedule and normalizer start anew")
@@ -48,10 +51,12 @@ def main(argv=None) -> int:
                                                "a later run with the same --steps resumes from it")
     args = ap.parse_args(argv)
     store = EpisodeStore(args.store)
-    history = {} if args.n_obs_steps is None else {"n_obs_steps": args.n_obs_steps}
+    overrides = {} if args.n_obs_steps is None else {"n_obs_steps": args.n_obs_steps}
+    if args.action_space is not None:
+        overrides["action_space"] = args.action_space
     try:
         cfg = preset(args.preset, state_dim=store.state_dim, action_dim=store.action_dim,
-                     points_per_node=store.points_per_node, **history)
+                     points_per_node=store.points_per_node, **overrides)
     except ValueError as exc:   # a history the chunk cannot hold
         ap.error(str(exc))
     if store.max_nodes > cfg.gat.max_nodes:

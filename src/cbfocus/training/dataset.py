@@ -213,6 +213,15 @@ def sequence_indices(episode_ends: np.ndarray, horizon: int, pad_before: int, pa
     return np.asarray(out, np.int64).reshape(-1, horizon)
 
 
+def with_joint_ref(data: dict[str, np.ndarray], cfg) -> dict[str, np.ndarray]:
+    """``data`` with ``joint_ref``, the raw joint positions relative actions are offset from (the
+    first ``action_dim - 1`` robot-state entries), for a policy with relative actions; call it
+    before the states are normalized."""
+    if getattr(cfg, "action_space", "absolute") != "relative":
+        return data
+    return {**data, "joint_ref": np.asarray(data["state"][:, :cfg.action_dim - 1], np.float32).copy()}
+
+
 class SequenceSampler:
     """Random batches of (observation history, action chunk) from an in-memory store.
 
@@ -223,9 +232,15 @@ class SequenceSampler:
     only sequences whose current frame and history are all observed are kept."""
 
     def __init__(self, data: dict[str, np.ndarray], episode_ends: np.ndarray, horizon: int,
-                 n_obs_steps: int, n_action_steps: int, history_offsets: Sequence[int] | None = None) -> None:
+                 n_obs_steps: int, n_action_steps: int, history_offsets: Sequence[int] | None = None,
+                 relative_joints: int = 0) -> None:
         self.data = data
         self.n_obs_steps = n_obs_steps
+        # relative actions: the first ``relative_joints`` targets of every chunk minus the joints of its
+        # newest observed frame, ``data["joint_ref"]`` (the raw joint positions: :func:`with_joint_ref`)
+        self.relative_joints = int(relative_joints)
+        if self.relative_joints and "joint_ref" not in data:
+            raise ValueError("relative actions need data['joint_ref'], the raw joint positions (with_joint_ref)")
         self.indices = sequence_indices(episode_ends, horizon, n_obs_steps - 1, n_action_steps - 1)
         if len(self.indices) == 0:
             raise ValueError("the store has no frames")
@@ -244,8 +259,21 @@ class SequenceSampler:
 
     @classmethod
     def for_policy(cls, data: dict[str, np.ndarray], episode_ends: np.ndarray, cfg) -> "SequenceSampler":
-        """The sampler of a :class:`~cbfocus.config.PolicyConfig`: its horizon, chunk and history spacing."""
-        return cls(data, episode_ends, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps, cfg.history_offsets())
+        """The sampler of a :class:`~cbfocus.config.PolicyConfig`: its horizon, chunk, history
+        spacing and action space (relative actions need ``data["joint_ref"]``)."""
+        relative = cfg.action_dim - 1 if getattr(cfg, "action_space", "absolute") == "relative" else 0
+        return cls(data, episode_ends, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps, cfg.history_offsets(),
+                   relative_joints=relative)
+
+    def chunks(self, rows: np.ndarray) -> np.ndarray:
+        """(B, horizon, A) action chunks of the sequences ``rows`` (relative ones offset from the
+        newest observed frame's joints, as the policy is trained on them and serving adds back)."""
+        action = self.data["action"][self.indices[rows]]
+        J = self.relative_joints
+        if J:
+            action = action.copy()
+            action[..., :J] -= self.data["joint_ref"][self.obs_indices[rows, -1]][:, None, :J]
+        return action
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -257,13 +285,14 @@ class SequenceSampler:
         idx = self.indices[rows]                    # (B, H)
         obs = self.obs_indices[rows]                # (B, To)
         d = self.data
+        action = self.chunks(rows)
         if "feature" in d:
-            return {"feature": d["feature"][obs], "state": d["state"][obs], "action": d["action"][idx],
+            return {"feature": d["feature"][obs], "state": d["state"][obs], "action": action,
                     "text_id": d["text_id"][idx[:, 0]]}
         return {
             "points": d["points"][obs], "node_mask": d["node_mask"][obs], "roles": d["roles"][obs].astype(np.int64),
             "edges": edges_from_bits(d["edge_bits"][obs], NUM_RELATIONS), "state": d["state"][obs],
-            "action": d["action"][idx], "text_id": d["text_id"][idx[:, 0]],
+            "action": action, "text_id": d["text_id"][idx[:, 0]],
         }
 
     def sample(self, rng: np.random.Generator, batch_size: int) -> dict[str, np.ndarray]:

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from cbfocus.policy.policy import FocusPolicy
-from cbfocus.training.dataset import EpisodeStore, SequenceSampler
+from cbfocus.training.dataset import EpisodeStore, SequenceSampler, with_joint_ref
 
 
 @dataclass
@@ -34,7 +34,7 @@ def chunk_error(policy: FocusPolicy, store: EpisodeStore, episodes: Sequence[int
                 steps: int | None = None, stride: int = 4, batch_size: int = 128, seed: int = 0) -> ChunkError:
     cfg = policy.cfg
     data, ends = store.load_episodes(episodes)
-    seqs = SequenceSampler.for_policy(data, ends, cfg)
+    seqs = SequenceSampler.for_policy(with_joint_ref(data, cfg), ends, cfg)   # raw states: relative chunks as trained
     rows = np.arange(0, len(seqs), max(1, int(stride)))
     sched = policy.schedulers.get(sampler or cfg.diffusion.sampler, int(steps or cfg.diffusion.num_inference_steps))
     text_table = policy.text_parts(store.texts)

@@ -98,6 +98,8 @@ def training_command(meta: dict, cfg, run: Path | str) -> str:
             extra.append("--freeze-encoder")
     if cfg.n_obs_steps != preset(cfg.preset).n_obs_steps:
         extra.append(f"--n-obs-steps {cfg.n_obs_steps}")
+    if cfg.action_space != preset(cfg.preset).action_space:
+        extra.append(f"--action-space {cfg.action_space}")
     line = f"python -m cbfocus.training {' '.join(flags + extra)}"
     if extra or meta.get("store") != "data/skills.zarr" or str(run) != "runs/cbf-cpu" or cfg.preset != "cpu":
         return line

@@ -40,8 +40,8 @@ from cbfocus.models.policy_net import Denoiser, FocusPolicyNet, check_history_gr
 from cbfocus.models.text import TextEncoder
 from cbfocus.policy.checkpoint import save_checkpoint
 from cbfocus.policy.diffusion import training_scheduler
-from cbfocus.policy.normalizer import PolicyNormalizer
-from cbfocus.training.dataset import EpisodeStore, SequenceSampler
+from cbfocus.policy.normalizer import PolicyNormalizer, RangeNormalizer
+from cbfocus.training.dataset import EpisodeStore, SequenceSampler, with_joint_ref
 
 STATE_FILE, STATE_JSON = "train_state.safetensors", "train_state.json"
 
@@ -225,11 +225,19 @@ class Trainer:
             data, ends = store.load(), store.episode_ends
         else:
             data, ends = store.load_episodes(episodes)
-        self.normalizer = PolicyNormalizer.fit(data["state"], data["action"])
+        self.relative = cfg.action_space == "relative"
+        if self.relative:   # chunks offset from the newest frame's raw joints: fitted on every sequence's
+            data = with_joint_ref(data, cfg)
+            chunks = SequenceSampler.for_policy(data, ends, cfg)
+            self.normalizer = PolicyNormalizer(RangeNormalizer.fit(data["state"]),
+                                               RangeNormalizer.fit(chunks.chunks(np.arange(len(chunks)))))
+        else:
+            self.normalizer = PolicyNormalizer.fit(data["state"], data["action"])
         if self.frozen:   # the encoder reads normalized states: keep the scaling it was trained with
             self.normalizer = PolicyNormalizer(init.normalizer.state, self.normalizer.action)
         data["state"] = self.normalizer.state.normalize(data["state"])
-        data["action"] = self.normalizer.action.normalize(data["action"])
+        if not self.relative:   # relative chunks are normalized as they are drawn (each its own offset)
+            data["action"] = self.normalizer.action.normalize(data["action"])
         self.texts = store.texts
         self.text_table = torch.as_tensor(text_encoder.encode(self.texts), dtype=torch.float32, device=self.device)
         torch.manual_seed(tcfg.seed)
@@ -280,9 +288,10 @@ class Trainer:
         # What may differ: how it is served (not what it learned); the points per node, which
         # shape no weight (the PointNet pools over any number of points), so a run may fine-tune
         # on a store with another count and serves that count; and a longer history at the same
-        # spacing, which starts from the shorter one's weights (:func:`longer_history`).
+        # spacing, which starts from the shorter one's weights (:func:`longer_history`); and the
+        # action space, which shapes no weight either (the run learns the new targets).
         free = {"diffusion": {"sampler", "num_inference_steps"}, "action_smoothing": True,
-                "points_per_node": True, "n_obs_steps": True}
+                "points_per_node": True, "n_obs_steps": True, "action_space": True}
         mine, theirs = self.cfg.model_dump(exclude=free), ck.config.model_dump(exclude=free)
         if self.cfg.n_obs_steps != ck.config.n_obs_steps:
             try:
@@ -422,6 +431,8 @@ class Trainer:
                 # same in every process; each decodes only its own rows
                 picks, noise, t = self.draw(rng, gen)
                 nb = self.sampler.batch(picks[rows])
+                if self.relative:
+                    nb["action"] = self.normalizer.action.normalize(nb["action"])
                 batch = self._tensor_batch(nb)
                 text = self.text_table[torch.from_numpy(nb["text_id"]).long().to(self.device)]
                 with torch.autocast(self.device.type, dtype=self.amp or torch.float32, enabled=self.amp is not None):
