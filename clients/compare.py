@@ -45,11 +45,29 @@ def load_run(path: str | Path) -> tuple[dict[tuple[str, int], float], dict[str, 
     doc = json.loads(summary.read_text())
     group = {r["env_id"]: ("held_out" if r["env_id"] in HELD_OUT else
                            "single" if r["kind"] == "training" else "composition") for r in doc.get("scenes", [])}
-    scores = {}
+    scores, rules = {}, {}
     for k, rec in records.load(path).items():
         if "score" in rec:
             scores[k] = float(rec["score"])
-    return scores, group, doc.get("scene_graph", {})
+            rules[k] = scoring_of(rec)
+    return scores, group, {**doc.get("scene_graph", {}), "_rules": rules}
+
+
+def scoring_of(rec: dict) -> str:
+    """How an episode was scored: its budget rule (a record from before the rule was recorded ran
+    under "end") and its sub-skills' budgets (``"?"`` where not recorded)."""
+    budgets = rec.get("budgets")
+    words = ", ".join(f"{k} {v}" for k, v in budgets.items()) if budgets else "budgets not recorded"
+    return f"on_budget {rec.get('on_budget', 'end')} ({words})"
+
+
+def _rule_of(rules: dict, keys: list, side: str) -> str:
+    """The one budget rule of a run's compared episodes (refusing a run that mixes rules)."""
+    found = {rules[k].split(" (")[0] for k in keys}
+    if len(found) > 1:
+        raise ValueError(f"run {side} mixes scoring rules over the compared episodes ({sorted(found)}): "
+                         "evaluate it again into a fresh folder")
+    return found.pop()
 
 
 def _seed_range(min_seed: int | None, max_seed: int | None) -> str:
@@ -102,7 +120,10 @@ def compare(a: str | Path, b: str | Path, min_seed: int | None = None, boots: in
                      "b": float(np.mean([r["b"] for r in rows if r["env_id"] in members])),
                      "diff": float(np.mean([x.mean() for x in d])), "se": float(draws.std()),
                      "ci95": [float(np.quantile(draws, 0.025)), float(np.quantile(draws, 0.975))]}
+    rule_a, rule_b = _rule_of(ha["_rules"], keys, "A"), _rule_of(hb["_rules"], keys, "B")
+    budgets_differ = sum(ha["_rules"][k] != hb["_rules"][k] for k in keys)
     return {"a": str(a), "b": str(b), "a_sampling": ha.get("sampling"), "b_sampling": hb.get("sampling"),
+            "a_scoring": rule_a, "b_scoring": rule_b, "scoring_differs": budgets_differ,
             "a_return_to_start": bool(ha.get("return_to_start")), "b_return_to_start": bool(hb.get("return_to_start")),
             "a_checkpoint": ha.get("checkpoint_sha256"), "b_checkpoint": hb.get("checkpoint_sha256"),
             "min_seed": min_seed, "max_seed": max_seed, "seeds": sorted({k[1] for k in keys}), "scenes": rows,
@@ -120,6 +141,9 @@ def markdown(c: dict) -> str:
              f"A: sampling {c['a_sampling']}{_returns(c, 'a')}, weights `{str(c['a_checkpoint'])[:16]}`; "
              f"B: sampling {c['b_sampling']}{_returns(c, 'b')}, weights `{str(c['b_checkpoint'])[:16]}`. "
              "Standard errors from a paired bootstrap over the seeds.", "",
+             *([f"**The runs were scored differently** in {c['scoring_differs']} of the compared episodes "
+                f"(A: {c['a_scoring']}, B: {c['b_scoring']}, or other step budgets): the difference holds the "
+                "scoring's change too.", ""] if c.get("scoring_differs") else []),
              "| group | scenes | episodes | A | B | B − A | s.e. | 95 % interval | bootstrap over |",
              "|---|---|---|---|---|---|---|---|---|"]
     for g, v in c["groups"].items():
@@ -156,6 +180,9 @@ def main(argv=None) -> int:
     except ValueError as exc:
         ap.error(str(exc))
     md = markdown(c)
+    if c["scoring_differs"]:
+        print(f"warning: the runs were scored differently in {c['scoring_differs']} of the compared episodes "
+              f"(A: {c['a_scoring']}, B: {c['b_scoring']}, or other budgets)", file=sys.stderr)
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -54,6 +54,7 @@ BUDGET_RULES = {"next": "a spent budget moves on to the next sub-skill",
                 "end": "a spent budget ends the episode"}
 # a checkpoint folder's manifest of the data set it was trained on (cbfocus.training.release)
 CHECKPOINT_DATASET = "dataset.json"
+DEFAULT_DATASET = "data/dataset.json"   # make dataset's manifest
 FAMILY_KEYS = {"cube_in_out": "cube_out_in", "sort_by_color": "sort_by_color", "stacking": "blocks_stacking",
                "tools": "tools_usage", "obstacles": "obstacle_avoidance"}
 HELD_OUT = ("CBF-ObstacleAvoidanceBricks-v1",)
@@ -376,8 +377,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch threads per episode process")
     ap.add_argument("--video", type=int, default=0, help="mp4s of the first K seeds of each scene")
     ap.add_argument("--checkpoint", help="the served checkpoint folder (its weights' sha256 goes into the table)")
-    ap.add_argument("--dataset", default="data/dataset.json",
-                    help="refuse seeds the demonstrations used (also checked: the checkpoint's own dataset.json)")
+    ap.add_argument("--dataset", help="refuse seeds the demonstrations used in this data set's dataset.json "
+                    f"(default: {DEFAULT_DATASET} where it exists; also checked: the checkpoint's own dataset.json)")
     ap.add_argument("--no-seed-check", action="store_true",
                     help="evaluate without a demonstrations' manifest to keep the seeds apart from")
     ap.add_argument("--max-steps", type=int, help="cut every episode at this many steps (default: the scene's limit)")
@@ -405,9 +406,13 @@ def main(argv=None) -> int:
         print("warning: --no-seed-check: the evaluation seeds are not checked against the demonstrations'",
               file=sys.stderr)
     else:
+        if args.dataset and not Path(args.dataset).is_file():   # named, so it must be there
+            print(f"error: --dataset {args.dataset}: no such file", file=sys.stderr)
+            return 2
+        dataset = args.dataset or DEFAULT_DATASET
         try:
-            check_disjoint(seeds, seed_manifests(args.dataset, args.checkpoint)
-                           or [args.dataset] + ([Path(args.checkpoint) / CHECKPOINT_DATASET] if args.checkpoint else []))
+            check_disjoint(seeds, seed_manifests(dataset, args.checkpoint)
+                           or [dataset] + ([Path(args.checkpoint) / CHECKPOINT_DATASET] if args.checkpoint else []))
         except ValueError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2

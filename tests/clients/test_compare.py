@@ -13,12 +13,12 @@ SCENES = [("CBF-PutIntoBin-v1", "training", "cube_out_in"), ("CBF-StackCube-v1",
           ("CBF-ObstacleAvoidanceBricks-v1", "composition", "obstacle_avoidance")]
 
 
-def _run(path, scores, sampling="ddim 1 step(s)", old_layout=False):
+def _run(path, scores, sampling="ddim 1 step(s)", old_layout=False, extra=None):
     """An evaluation folder as clients.evaluate writes it (episodes.jsonl.gz, or with ``old_layout``
     one episodes/<env_id>.<seed>.json per episode, as it did before): scores[(env_id, seed)] -> score."""
     path.mkdir(parents=True)
     for (env, seed), s in scores.items():
-        rec = {"env_id": env, "seed": seed, "score": s}
+        rec = {"env_id": env, "seed": seed, "score": s, **(extra or {})}
         if old_layout:
             (path / "episodes").mkdir(exist_ok=True)
             (path / "episodes" / f"{env}.{seed}.json").write_text(json.dumps(rec))
@@ -140,3 +140,24 @@ def test_runs_in_either_layout_and_one_under_way(tmp_path):
     for (env, seed), s in b.items():
         records.append(live, {"env_id": env, "seed": seed, "score": s})
     assert compare(tmp_path / "a", live, boots=50)["groups"] == new["groups"]
+
+
+def test_the_scoring_rule_is_named_and_a_mixed_run_refused(tmp_path, capsys):
+    """Runs scored under other budget rules or budgets compare with a warning that names both; a
+    run whose own episodes mix rules is refused (a record without the rule ran under "end")."""
+    keys = [(e, s) for e, _, _ in SCENES for s in range(20000, 20004)]
+    new = {"on_budget": "next", "budgets": {"put_into_bin": 320}}
+    old = _run(tmp_path / "old", {k: 0.0 for k in keys})
+    moved = _run(tmp_path / "new", {k: 0.5 for k in keys}, extra=new)
+    same = _run(tmp_path / "same", {k: 1.0 for k in keys}, extra=new)
+    c = compare(moved, same)
+    assert c["scoring_differs"] == 0 and c["a_scoring"] == c["b_scoring"] == "on_budget next"
+    c = compare(old, moved)
+    assert c["scoring_differs"] == len(keys) and (c["a_scoring"], c["b_scoring"]) == ("on_budget end", "on_budget next")
+    assert main([str(old), str(moved)]) == 0
+    assert "scored differently" in capsys.readouterr().err
+    mixed = _run(tmp_path / "mixed", {k: 0.0 for k in keys[:4]}, extra=new)
+    for k in keys[4:]:
+        records.append(mixed, {"env_id": k[0], "seed": k[1], "score": 0.0})
+    with pytest.raises(ValueError, match="mixes scoring rules"):
+        compare(mixed, moved)

@@ -28,22 +28,29 @@ def test_suites_and_seeds(tmp_path):
     assert SPLITS["val"] == 20_000 and split_of([5]) == "custom"
 
 
-def test_the_seed_check_refuses_without_a_manifest(tmp_path, capsys):
+def test_the_seed_check_refuses_without_a_manifest(tmp_path, capsys, monkeypatch):
     """No demonstrations' manifest, no evaluation: a missing data set is refused (exit 2, before
-    any request), unless --no-seed-check; a checkpoint's own dataset.json counts."""
+    any request), unless --no-seed-check; a checkpoint's own dataset.json counts; a --dataset
+    named but not there is refused even then."""
+    import clients.evaluate as ev
+
+    monkeypatch.setattr(ev, "DEFAULT_DATASET", str(tmp_path / "data" / "dataset.json"))   # no data set here
     with pytest.raises(ValueError, match="no-seed-check"):
         check_disjoint(eval_seeds(3), tmp_path / "none.json")
     with pytest.raises(ValueError, match="none given"):
         check_disjoint(eval_seeds(3), [])
     assert main(["--url", "http://127.0.0.1:9", "--scenes", "CBF-PutIntoBin-v1", "--seeds", "1",
-                 "--dataset", str(tmp_path / "none.json"), "--out", str(tmp_path / "e")]) == 2
+                 "--out", str(tmp_path / "e")]) == 2
     assert "no-seed-check" in capsys.readouterr().err and not (tmp_path / "e").exists()
+    assert main(["--url", "http://127.0.0.1:9", "--scenes", "CBF-PutIntoBin-v1", "--seeds", "1",
+                 "--dataset", str(tmp_path / "none.json"), "--out", str(tmp_path / "e")]) == 2
+    assert "no such file" in capsys.readouterr().err and not (tmp_path / "e").exists()
     ck = tmp_path / "ck"
     ck.mkdir()
     (ck / "dataset.json").write_text(json.dumps({"seeds": {"stack_cube": [20_001]}}))
     assert seed_manifests(tmp_path / "none.json", ck) == [ck / "dataset.json"]
     assert main(["--url", "http://127.0.0.1:9", "--scenes", "CBF-PutIntoBin-v1", "--seeds", "2",
-                 "--dataset", str(tmp_path / "none.json"), "--checkpoint", str(ck), "--out", str(tmp_path / "e")]) == 2
+                 "--checkpoint", str(ck), "--out", str(tmp_path / "e")]) == 2
     assert "20001" in capsys.readouterr().err
     # the shipped checkpoint carries its data set's manifest, so make eval and make demo check on a clean clone
     from pathlib import Path
@@ -164,6 +171,53 @@ def test_resume_skips_the_recorded_episodes_and_reruns_the_torn_one(tmp_path, mo
     assert sorted(r["seed"] for r in recs) == eval_seeds(3)
     assert [r["score"] for r in records.read(out)] == [1.0, 1.0, 0.0]
     assert sorted(p.name for p in out.iterdir()) == ["episodes.jsonl.gz"]
+
+
+def test_resume_reruns_episodes_scored_otherwise(tmp_path, monkeypatch):
+    """A recorded episode is reused only under the same budget rule and the sub-skills' budgets of
+    now: one from before the rule was recorded (it ran under "end"), one of the other rule and one
+    under other budgets run again."""
+    import clients.evaluate as ev
+
+    out = tmp_path / "eval"
+    base = {"checkpoint_id": "ck", "sampling": "s", "conditioning": "c", "max_steps": None, "return_to_start": True,
+            "score": 1.0, "sub_skills": {"put_into_bin": True}}
+    now = {"put_into_bin": SKILLS["put_into_bin"].step_budget}
+    variants = [{"on_budget": "next", "budgets": now},                       # reused
+                {"budgets": now},                                             # no rule recorded: "end"
+                {"on_budget": "end", "budgets": now},                         # the other rule
+                {"on_budget": "next", "budgets": {"put_into_bin": 350}},      # the old budget
+                {"on_budget": "next"}]                                        # no budgets recorded
+    seeds = eval_seeds(len(variants), SPLITS["val"])
+    for seed, v in zip(seeds, variants):
+        records.append(out, {"env_id": "CBF-PutIntoBin-v1", "seed": seed, "sample_seed": seed, **base, **v})
+    ran = []
+
+    class Pool:
+        def __init__(self, *a, **k):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def submit(self, fn, job):
+            from concurrent.futures import Future
+
+            ran.append(job[1])
+            fut = Future()
+            fut.set_result({"env_id": job[0], "seed": job[1], "sample_seed": job[1], **base, "on_budget": job[-1],
+                            "budgets": now, "score": 0.0})
+            return fut
+
+    monkeypatch.setattr("concurrent.futures.ProcessPoolExecutor", Pool)
+    recs, n, _ = ev.run("http://unused", [("CBF-PutIntoBin-v1", "training", "cube_out_in")], seeds, out,
+                        progress=False, checkpoint_id="ck", sampling="s", conditioning="c", return_to_start=True,
+                        on_budget="next")
+    assert ran == seeds[1:] and n == 4
+    assert [r["score"] for r in sorted(recs, key=lambda r: r["seed"])] == [1.0, 0.0, 0.0, 0.0, 0.0]
 
 
 _ORPHAN = """

@@ -107,7 +107,8 @@ def test_a_spent_budget_moves_on_to_the_next_sub_goal(on_budget):
     assert rec["score"] == 0.0
     if on_budget == "end":
         assert rec["ended"] == "sub-skill budget" and rec["steps"] == first
-        assert [r["success"] for r in rec["planner"]][:1] in ([], [False])
+        # the one last look at the end: the planner too finds the first budget spent; the second never starts
+        assert [(r["skill"], r["success"]) for r in rec["planner"]] == [("take_out_of_bin", False)]
         return
     assert rec["ended"] == "planner done"
     assert [(r["skill"], r["success"]) for r in rec["planner"]] == [("take_out_of_bin", False), ("put_into_bin", False)]

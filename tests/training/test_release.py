@@ -259,3 +259,19 @@ def test_card_command_carries_the_timesteps_and_the_skill_balance():
     relative = preset("cpu", action_space="relative")
     assert training_command({"store": "data/skills.zarr", "train": train}, relative, "runs/x") \
         .endswith("--min-timestep 90 --balance-skills --action-space relative")
+
+
+def test_the_checkpoint_carries_its_data_sets_manifest(tmp_path, capsys):
+    """The release copies the data set's manifest (the demonstrations' seeds) into the checkpoint,
+    which an evaluation checks its seeds against; without one it says the evaluation will need it."""
+    from clients.evaluate import seed_manifests
+
+    run, _ = _run(tmp_path)
+    manifest = {"seeds": {"put_into_bin": [0, 1, 3]}, "store_seeds": {"put_into_bin": [0, 1, 3]}, "frame_stride": 4,
+                "demos_per_skill": 3, "episodes": 3, "frames": 30}
+    (tmp_path / "dataset.json").write_text(json.dumps(manifest))
+    out = release(run, tmp_path / "ship", dataset=tmp_path / "dataset.json")
+    assert json.loads((out / "dataset.json").read_text()) == manifest
+    assert seed_manifests(None, out) == [out / "dataset.json"]
+    bare = release(run, tmp_path / "bare", dataset=tmp_path / "none.json")
+    assert not (bare / "dataset.json").exists() and "--no-seed-check" in capsys.readouterr().err

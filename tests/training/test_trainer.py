@@ -206,3 +206,19 @@ def test_relative_actions_train_as_they_serve(tmp_path, minilm):
     policy.sample = lambda cache, sched, gen=None: torch.from_numpy(target[0][None])
     moved = policy.predict_from_features(np.zeros((cfg.n_obs_steps, cfg.gat.out_dim), np.float32), shifted, "t")
     np.testing.assert_allclose(moved.actions[:, :J], absolute[0][:, :J] + 0.1, atol=1e-5)
+
+
+def test_a_resumed_run_keeps_its_targets_and_draws(tmp_path, minilm):
+    """A training state goes on only with the action space, timesteps and skill balance it was
+    trained with: another would resume weights that learned other targets or draws."""
+    cfg = task_config()
+    store = make_dataset(str(tmp_path / "data"), 3, True, cfg)
+    tc = TrainConfig(num_steps=2, batch_size=4, warmup_steps=1, log_every=1)
+    Trainer(store, cfg, tc, tmp_path / "run", minilm, progress=False).train()
+    for other_cfg, other_tc, what in ((task_config(action_space="relative"), tc, "action_space"),
+                                      (cfg, tc.model_copy(update={"min_timestep": 50}), "min_timestep"),
+                                      (cfg, tc.model_copy(update={"balance_skills": True}), "balance_skills")):
+        with pytest.raises(ValueError, match=what):
+            Trainer(store, other_cfg, other_tc, tmp_path / "run", minilm, progress=False)
+    Trainer(store, cfg, tc, tmp_path / "run", minilm, progress=False)          # the same recipe goes on
+    Trainer(store, task_config(action_space="relative"), tc, tmp_path / "run", minilm, progress=False, fresh=True)

@@ -193,6 +193,7 @@ def drive(env, seed: int, start: Callable[[dict], dict], act: Callable[[int, dic
         "steps": steps, "requests": requests, "ended": ended,
         # the scoring: each sub-skill's step budget, what a spent one did, and which spent theirs
         "budgets": u.sub_skill_budgets(), "on_budget": u.on_budget, "budget_spent": u.budget_spent,
+        "episode_limit": limit,
         # when each sub-skill's predicate first held (None: never), beside its value at the end:
         # a later sub-goal can undo an earlier one (the score counts it only if it still holds)
         "first_held": {s: env_done.get(s) for s in u.episode_skills()}}

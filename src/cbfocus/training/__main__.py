@@ -38,7 +38,7 @@ def main(argv=None) -> int:
                     help="draw each batch evenly over the skills (default: in proportion to their frames)")
     ap.add_argument("--action-space", choices=["absolute", "relative"],
                     help="the chunk's arm targets as joint positions or as offsets from the current joints "
-                         "(default: the preset's)")
+                         "(default: the --init-from policy's, else the preset's)")
     ap.add_argument("--fresh", action="store_true", help="discard an existing training state in --out")
     ap.add_argument("--init-from", help="a policy checkpoint to start the weights from (fine-tuning); "
                                         "the optimizer, schedule and normalizer start anew")
@@ -54,6 +54,13 @@ def main(argv=None) -> int:
     overrides = {} if args.n_obs_steps is None else {"n_obs_steps": args.n_obs_steps}
     if args.action_space is not None:
         overrides["action_space"] = args.action_space
+    elif args.init_from:   # a fine-tune keeps the targets of the policy it starts from unless told otherwise
+        from cbfocus.policy.checkpoint import load_checkpoint
+
+        try:
+            overrides["action_space"] = load_checkpoint(args.init_from).config.action_space
+        except (CheckpointError, OSError) as exc:
+            ap.error(str(exc))
     try:
         cfg = preset(args.preset, state_dim=store.state_dim, action_dim=store.action_dim,
                      points_per_node=store.points_per_node, **overrides)

@@ -199,6 +199,9 @@ class Trainer:
         PointNet and the GAT, forward and backward."""
         if freeze_encoder and init_from is None:
             raise ValueError("freeze_encoder needs init_from: the checkpoint whose graph encoder is kept")
+        if not tcfg.min_timestep < cfg.diffusion.num_train_timesteps:
+            raise ValueError(f"min_timestep {tcfg.min_timestep} must be below num_train_timesteps "
+                             f"{cfg.diffusion.num_train_timesteps}")
         if store.max_nodes > cfg.gat.max_nodes or store.points_per_node != cfg.points_per_node:
             raise ValueError(f"store (max_nodes={store.max_nodes}, points={store.points_per_node}) does not fit "
                              f"the config (max_nodes={cfg.gat.max_nodes}, points={cfg.points_per_node})")
@@ -264,9 +267,6 @@ class Trainer:
         self.lr_sched = get_scheduler("cosine", optimizer=self.opt, num_warmup_steps=tcfg.warmup_steps,
                                       num_training_steps=tcfg.num_steps)
         self.noise_sched = training_scheduler(cfg.diffusion)
-        if not tcfg.min_timestep < cfg.diffusion.num_train_timesteps:
-            raise ValueError(f"min_timestep {tcfg.min_timestep} must be below num_train_timesteps "
-                             f"{cfg.diffusion.num_train_timesteps}")
         # the sequences of each skill text, for balance_skills
         seq_text = np.asarray(data["text_id"])[self.sampler.indices[:, 0]]
         self.groups = [np.flatnonzero(seq_text == k) for k in np.unique(seq_text)]
@@ -313,7 +313,7 @@ class Trainer:
             for name, v in st.items():
                 tensors[f"opt.{pid}.{name}"] = torch.as_tensor(v).detach().cpu().contiguous()
         doc = {"step": self.step, "ema_optimization_step": int(self.ema.optimization_step),
-               "param_groups": opt["param_groups"], "frozen_encoder": self.frozen_on}
+               "param_groups": opt["param_groups"], "frozen_encoder": self.frozen_on, **self._recipe()}
         tmp = self.out / (STATE_FILE + ".tmp")
         # the step and the optimizer's settings travel inside the tensor file: one atomic rename
         save_file(tensors, str(tmp), metadata={"train_state": json.dumps(doc)})
@@ -334,11 +334,25 @@ class Trainer:
             return json.loads((self.out / STATE_JSON).read_text())
         return None
 
+    def _recipe(self) -> dict:
+        """What a resumed run must share with the state it goes on from, beside the encoder setting:
+        the targets (the action space) and how batches and timesteps are drawn."""
+        return {"action_space": self.cfg.action_space, "min_timestep": self.tcfg.min_timestep,
+                "balance_skills": self.tcfg.balance_skills}
+
     def _check_saved_state(self) -> None:
-        """Refuse to go on from a state made with another graph encoder setting, before any work."""
+        """Refuse to go on from a state made with another graph encoder setting, action space or
+        draw of batches and timesteps, before any work (a state saved before these were recorded
+        ran with the defaults)."""
         doc = self._saved_doc()
         if doc is None:
             return
+        defaults = {"action_space": "absolute", "min_timestep": 0, "balance_skills": False}
+        differ = {k: (doc.get(k, defaults[k]), v) for k, v in self._recipe().items() if doc.get(k, defaults[k]) != v}
+        if differ:
+            what = ", ".join(f"{k} {a!r} (this run: {b!r})" for k, (a, b) in differ.items())
+            raise ValueError(f"the training state in {str(self.out)!r} was trained with {what}: resume it the same "
+                             "way, or start anew (--fresh)")
         saved = doc.get("frozen_encoder") or None
         if saved != self.frozen_on:
             how = lambda f: f"with the graph encoder of policy {f} frozen" if f else "end to end"  # noqa: E731

@@ -334,7 +334,11 @@ class FocusTableEnv(BaseEnv):
 
     @property
     def budget_spent(self) -> list[str]:
-        """The sub-skills of this episode that spent their step budget so far (rule ``"next"``)."""
+        """The sub-skills of this episode that spent their step budget so far on the env's own clock
+        (rule ``"next"``): each sub-skill's clock starts when the one before first held or spent its
+        budget, so it runs ahead of a planner's by the return between them and the planner's
+        chunk rounding; a sub-skill listed here may still hold at the end. The planner's own
+        verdicts are in its sub-goal results."""
         return list(self._budget_spent)
 
     def _get_obs_extra(self, info: dict):
