@@ -131,6 +131,29 @@ def test_evaluation_over_http(stack, tmp_path, capsys):
     assert records.load(old) == records.load(out) and not (old / "episodes").exists()
 
 
+def _run_inline(monkeypatch, episode):
+    """The evaluation's episodes in this process: ``episode(job)`` gives each job's record (and
+    notes what would run) in place of a worker."""
+    from concurrent.futures import Future
+
+    class Pool:
+        def __init__(self, *a, **k):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def submit(self, fn, job):
+            fut = Future()
+            fut.set_result(episode(job))
+            return fut
+
+    monkeypatch.setattr("concurrent.futures.ProcessPoolExecutor", Pool)
+
+
 def test_resume_skips_the_recorded_episodes_and_reruns_the_torn_one(tmp_path, monkeypatch):
     """A run killed while it wrote an episode: the episodes recorded before are not run again,
     the torn one is, and the run ends compacted."""
@@ -145,25 +168,11 @@ def test_resume_skips_the_recorded_episodes_and_reruns_the_torn_one(tmp_path, mo
         f.write(b'{"env_id": "CBF-PutIntoBin-v1", "seed": 10002, "sco')
     ran = []
 
-    class Pool:    # the episodes in this process: what would run, and the records coming back
-        def __init__(self, *a, **k):
-            pass
+    def episode(job):
+        ran.append(job[:2])
+        return {"env_id": job[0], "seed": job[1], "score": 0.0, "sample_seed": job[1], **settings}
 
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *exc):
-            return False
-
-        def submit(self, fn, job):
-            from concurrent.futures import Future
-
-            ran.append(job[:2])
-            fut = Future()
-            fut.set_result({"env_id": job[0], "seed": job[1], "score": 0.0, "sample_seed": job[1], **settings})
-            return fut
-
-    monkeypatch.setattr("concurrent.futures.ProcessPoolExecutor", Pool)
+    _run_inline(monkeypatch, episode)
     scenes = [("CBF-PutIntoBin-v1", "training", "cube_out_in")]
     recs, n, unserved = ev.run("http://unused", scenes, eval_seeds(3), out, progress=False, max_steps=8,
                                **{k: settings[k] for k in ("checkpoint_id", "sampling", "conditioning")})
@@ -193,26 +202,12 @@ def test_resume_reruns_episodes_scored_otherwise(tmp_path, monkeypatch):
         records.append(out, {"env_id": "CBF-PutIntoBin-v1", "seed": seed, "sample_seed": seed, **base, **v})
     ran = []
 
-    class Pool:
-        def __init__(self, *a, **k):
-            pass
+    def episode(job):
+        ran.append(job[1])
+        return {"env_id": job[0], "seed": job[1], "sample_seed": job[1], **base, "on_budget": job[-1], "budgets": now,
+                "score": 0.0}
 
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *exc):
-            return False
-
-        def submit(self, fn, job):
-            from concurrent.futures import Future
-
-            ran.append(job[1])
-            fut = Future()
-            fut.set_result({"env_id": job[0], "seed": job[1], "sample_seed": job[1], **base, "on_budget": job[-1],
-                            "budgets": now, "score": 0.0})
-            return fut
-
-    monkeypatch.setattr("concurrent.futures.ProcessPoolExecutor", Pool)
+    _run_inline(monkeypatch, episode)
     recs, n, _ = ev.run("http://unused", [("CBF-PutIntoBin-v1", "training", "cube_out_in")], seeds, out,
                         progress=False, checkpoint_id="ck", sampling="s", conditioning="c", return_to_start=True,
                         on_budget="next")
