@@ -53,21 +53,21 @@ def load_run(path: str | Path) -> tuple[dict[tuple[str, int], float], dict[str, 
     return scores, group, {**doc.get("scene_graph", {}), "_rules": rules}
 
 
-def scoring_of(rec: dict) -> str:
+def scoring_of(rec: dict) -> tuple[str, str]:
     """How an episode was scored: its budget rule (a record from before the rule was recorded ran
-    under "end") and its sub-skills' budgets (``"?"`` where not recorded)."""
+    under "end") and its sub-skills' budgets ("budgets not recorded" where missing)."""
     budgets = rec.get("budgets")
-    words = ", ".join(f"{k} {v}" for k, v in budgets.items()) if budgets else "budgets not recorded"
-    return f"on_budget {rec.get('on_budget', 'end')} ({words})"
+    return rec.get("on_budget", "end"), ", ".join(f"{k} {v}" for k, v in budgets.items()) if budgets else \
+        "budgets not recorded"
 
 
 def _rule_of(rules: dict, keys: list, side: str) -> str:
     """The one budget rule of a run's compared episodes (refusing a run that mixes rules)."""
-    found = {rules[k].split(" (")[0] for k in keys}
+    found = {rules[k][0] for k in keys}
     if len(found) > 1:
         raise ValueError(f"run {side} mixes scoring rules over the compared episodes ({sorted(found)}): "
                          "evaluate it again into a fresh folder")
-    return found.pop()
+    return f"on_budget {found.pop()}"
 
 
 def _seed_range(min_seed: int | None, max_seed: int | None) -> str:

@@ -347,7 +347,8 @@ class Trainer:
         doc = self._saved_doc()
         if doc is None:
             return
-        defaults = {"action_space": "absolute", "min_timestep": 0, "balance_skills": False}
+        defaults = {"action_space": PolicyConfig.model_fields["action_space"].default,
+                    **{k: TrainConfig.model_fields[k].default for k in ("min_timestep", "balance_skills")}}
         differ = {k: (doc.get(k, defaults[k]), v) for k, v in self._recipe().items() if doc.get(k, defaults[k]) != v}
         if differ:
             what = ", ".join(f"{k} {a!r} (this run: {b!r})" for k, (a, b) in differ.items())
