@@ -17,8 +17,11 @@ Variants, the first being the reference of the ratios:
                 with bf16 matrix units, ``precision: auto``)
   frozen        fast with the graph encoder frozen (``--freeze-encoder``): the text projection and
                 U-Net train on graph features computed once per frame (that pass is timed apart)
+  low-rank      fast with the U-Net's FiLM layers reading the condition through one shared map to
+                256 entries and a 64-wide step embedding (``--cond-rank 256 --step-embed-dim 64``)
 The last line is ``train_steps_per_s: <x>`` of the trainer's end-to-end settings (``fast``, what
-``make train`` runs) with the ratio to the reference, then the frozen encoder's rate and ratio.
+``make train`` runs) with the ratio to the reference, then the frozen encoder's and the low-rank
+FiLM's rates and ratios.
 """
 
 from __future__ import annotations
@@ -38,7 +41,8 @@ from cbfocus.policy.diffusion import training_scheduler
 from cbfocus.training.dataset import EpisodeStore, SequenceSampler
 from cbfocus.training.trainer import autocast_dtype, denoising_loss, make_optimizer, with_graph_features
 
-VARIANTS = ("reference", "skip-padding", "fused", "fast", "frozen")
+VARIANTS = ("reference", "skip-padding", "fused", "fast", "frozen", "low-rank")
+LOW_RANK = {"cond_rank": 256, "diffusion_step_embed_dim": 64}
 
 
 def synthetic_data(cfg, frames: int = 4000) -> tuple[dict[str, np.ndarray], np.ndarray]:
@@ -58,10 +62,12 @@ def synthetic_data(cfg, frames: int = 4000) -> tuple[dict[str, np.ndarray], np.n
 class Variant:
     def __init__(self, name: str, cfg, sampler: SequenceSampler, ends: np.ndarray, batch: int) -> None:
         torch.manual_seed(0)
+        if name == "low-rank":
+            cfg = cfg.model_copy(update={"unet": cfg.unet.model_copy(update=LOW_RANK)})
         self.name, self.cfg, self.sampler, self.batch = name, cfg, sampler, batch
         self.net = FocusPolicyNet(cfg)
-        fused = name in ("fused", "fast", "frozen")
-        self.amp = autocast_dtype("auto", torch.device("cpu")) if name in ("fast", "frozen") else None
+        fused = name in ("fused", "fast", "frozen", "low-rank")
+        self.amp = autocast_dtype("auto", torch.device("cpu")) if name in ("fast", "frozen", "low-rank") else None
         self.frozen = name == "frozen"
         trained = self.net
         if self.frozen:   # the trainer's frozen-encoder pass: graph features once, then the denoiser only
@@ -176,7 +182,8 @@ def main(argv=None) -> int:
     print(text)
     print(f"train_steps_per_s: {1e3 / ms['fast']:.2f} reference_steps_per_s: {1e3 / ref:.2f} "
           f"ratio: {ref / ms['fast']:.2f}x frozen_encoder_steps_per_s: {1e3 / ms['frozen']:.2f} "
-          f"frozen_ratio: {ref / ms['frozen']:.2f}x")
+          f"frozen_ratio: {ref / ms['frozen']:.2f}x low_rank_steps_per_s: {1e3 / ms['low-rank']:.2f} "
+          f"low_rank_ratio: {ref / ms['low-rank']:.2f}x")
     return 0
 
 

@@ -68,6 +68,10 @@ class UNetConfig(_Cfg):
     n_groups: int = 8
     diffusion_step_embed_dim: int = 256
     cond_predict_scale: bool = True  # FiLM with scale and bias
+    # the global condition's rank in the FiLM layers: None maps it straight into every block's FiLM
+    # (Diffusion Policy); r first projects it linearly to r entries that every block shares, a
+    # low-rank factor of the same map, cheaper to train (serving folds the two into one)
+    cond_rank: int | None = Field(None, ge=1)
 
     @model_validator(mode="after")
     def _check(self) -> "UNetConfig":

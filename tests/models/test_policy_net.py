@@ -19,11 +19,17 @@ def _inputs(cfg, frames: int, gen: torch.Generator):
     return points, mask, roles, edges, state, text, noisy, torch.tensor([0, 40, 99])
 
 
-def test_a_longer_history_starts_from_the_shorter_ones_prediction():
+def _low_rank(cfg, rank: int):
+    return cfg.model_copy(update={"unet": cfg.unet.model_copy(update={"cond_rank": rank})})
+
+
+@pytest.mark.parametrize("rank", [None, 16])
+def test_a_longer_history_starts_from_the_shorter_ones_prediction(rank):
     """A 2-frame policy's weights, grown to 3 frames, predict for any oldest frame what the
-    2-frame policy predicts from the two newest; the oldest frame's columns then learn."""
-    short_cfg = preset("tiny", state_dim=4, action_dim=4)
-    long_cfg = preset("tiny", state_dim=4, action_dim=4, n_obs_steps=3)
+    2-frame policy predicts from the two newest; the oldest frame's columns then learn (in the
+    blocks' FiLM weights, or with a low-rank FiLM in the shared factor's)."""
+    short_cfg = _low_rank(preset("tiny", state_dim=4, action_dim=4), rank)
+    long_cfg = _low_rank(preset("tiny", state_dim=4, action_dim=4, n_obs_steps=3), rank)
     torch.manual_seed(0)
     short = FocusPolicyNet(short_cfg).eval()
     for p in short.parameters():   # no zero columns to begin with
@@ -42,8 +48,10 @@ def test_a_longer_history_starts_from_the_shorter_ones_prediction():
     torch.testing.assert_close(again, want, rtol=1e-5, atol=1e-5)
     loss = grown(points, mask, roles, edges, state, text, noisy, t).square().mean()
     loss.backward()
-    w = grown.unet.blocks[0].cond.weight.grad
-    step = long_cfg.unet.diffusion_step_embed_dim
+    if rank:
+        w, step = grown.unet.cond_down.weight.grad, 0
+    else:
+        w, step = grown.unet.blocks[0].cond.weight.grad, long_cfg.unet.diffusion_step_embed_dim
     assert w[:, step: step + long_cfg.obs_feature_dim].abs().sum() > 0   # the oldest frame's columns learn
 
 

@@ -86,10 +86,35 @@ def test_module_apply_initializes_the_whole_policy_net():
     assert torch.isfinite(net.unet(x, torch.tensor([0, 99]), torch.randn(2, cfg.global_cond_dim))).all()
 
 
-@pytest.mark.parametrize("name", ["tiny", "cpu"])
+def test_a_low_rank_film_is_the_product_of_its_factors():
+    """With ``cond_rank`` every block's FiLM reads the condition through one shared linear map: the
+    network computes Linear_b(cond_down(Mish(cond))), the blocks hold far fewer weights, and the
+    folded weights of ``global_columns`` give the same conditioning."""
+    torch.manual_seed(0)
+    full = ConditionalUnet1D(8, 400, UNetConfig(down_dims=(32, 64, 128)))
+    low = ConditionalUnet1D(8, 400, UNetConfig(down_dims=(32, 64, 128), cond_rank=24)).eval()
+    on_cond = lambda u: sum(b.cond.weight[:, b.step_dim:].numel() for b in u.blocks)  # noqa: E731
+    assert on_cond(low) + low.cond_down.weight.numel() < on_cond(full) / 4
+    assert all(b.cond.in_features == low.blocks[0].step_dim + 24 for b in low.blocks)
+    x, t, g = torch.randn(3, 16, 8), torch.tensor([0, 5, 99]), torch.randn(3, 400)
+    with torch.no_grad():
+        cache = low.project_global(g)
+        h = low.cond_down(F.mish(g))
+        want = torch.cat([b.project_global(h) for b in low.blocks], -1)
+        torch.testing.assert_close(cache, want)
+        folded = F.linear(F.mish(g), low.global_columns([(0, 150), (150, 400)]), low.global_bias())
+        torch.testing.assert_close(folded, cache, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(low.denoise(x, t, cache), low(x, t, g))
+        assert (low(x, t, g + 1) - low(x, t, g)).abs().max() > 1e-4
+
+
+@pytest.mark.parametrize("name", ["tiny", "cpu", "cpu-low-rank"])
 def test_text_part_plus_observation_part_is_the_whole_conditioning(name):
     torch.manual_seed(0)
-    cfg = preset(name)
+    cfg = preset(name.removesuffix("-low-rank"))
+    if name.endswith("-low-rank"):
+        cfg = cfg.model_copy(update={"unet": cfg.unet.model_copy(update={"cond_rank": 256,
+                                                                          "diffusion_step_embed_dim": 64})})
     net = FocusPolicyNet(cfg).eval()
     g, s = torch.randn(3, cfg.n_obs_steps, cfg.gat.out_dim), torch.randn(3, cfg.n_obs_steps, cfg.state_dim)
     t = torch.randn(3, cfg.text.embed_dim)

@@ -166,6 +166,27 @@ def test_onnx_backend_matches_torch(tmp_path, tiny, minilm, rng):
             assert np.abs(a - b).max() < ONNX_TOL
 
 
+def test_a_low_rank_film_policy_exports_and_reloads(tmp_path, minilm, rng):
+    """A policy whose FiLM layers read the condition through a shared low-rank map: its checkpoint
+    rebuilds the same network, and ONNX serves what torch does (the export folds the factors)."""
+    torch.manual_seed(1)
+    cfg = preset("tiny")
+    cfg = cfg.model_copy(update={"unet": cfg.unet.model_copy(update={"cond_rank": 24, "diffusion_step_embed_dim": 16})})
+    net = FocusPolicyNet(cfg).eval()
+    norm = PolicyNormalizer.fit(rng.normal(size=(100, 9)), rng.uniform(-2, 3, size=(100, 8)))
+    save_checkpoint(tmp_path / "ck", net, cfg, norm, {"step": 1})
+    ck = load_checkpoint(tmp_path / "ck")
+    assert ck.config.unet.cond_rank == 24
+    again = build_net(ck)
+    export_onnx(again, ck.config, tmp_path / "onnx")
+    pt = FocusPolicy(cfg, norm, TorchBackend(net), minilm)
+    ox = FocusPolicy(ck.config, ck.normalizer, OnnxBackend(tmp_path / "onnx"), minilm)
+    hist = graphs(cfg, rng)
+    a = pt.predict(hist, "stack the purple cube", steps=3, seed=2).actions
+    b = ox.predict(hist, "stack the purple cube", steps=3, seed=2).actions
+    assert np.abs(a - b).max() < ONNX_TOL
+
+
 def test_from_checkpoint_both_backends(tmp_path, monkeypatch, tiny, minilm, rng):
     cfg, net, norm = tiny
     monkeypatch.setenv("CBF_CACHE", str(tmp_path / "cache"))

@@ -259,6 +259,11 @@ def test_card_command_carries_the_timesteps_and_the_skill_balance():
     relative = preset("cpu", action_space="relative")
     assert training_command({"store": "data/skills.zarr", "train": train}, relative, "runs/x") \
         .endswith("--min-timestep 90 --balance-skills --action-space relative")
+    cheap = preset("cpu")
+    cheap = cheap.model_copy(update={"unet": cheap.unet.model_copy(update={"cond_rank": 256,
+                                                                          "diffusion_step_embed_dim": 64})})
+    assert training_command({"store": "data/skills.zarr", "train": plain}, cheap, "runs/cbf-cpu") \
+        .endswith("--cond-rank 256 --step-embed-dim 64")
 
 
 def test_the_checkpoint_carries_its_data_sets_manifest(tmp_path, capsys):

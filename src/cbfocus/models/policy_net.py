@@ -103,8 +103,12 @@ def longer_history(state_dict: dict[str, torch.Tensor], frm: PolicyConfig, to: P
     frame, so the targets shift by the added frames' count of steps.)"""
     check_history_growth(frm, to)
     new_cols = (to.n_obs_steps - frm.n_obs_steps) * frm.obs_feature_dim
-    step_dim = frm.unet.diffusion_step_embed_dim
     out = dict(state_dict)
+    if frm.unet.cond_rank:   # the blocks read the shared low-rank factor: it alone reads the condition
+        w = state_dict["unet.cond_down.weight"]
+        out["unet.cond_down.weight"] = torch.cat([w.new_zeros(w.shape[0], new_cols), w], dim=1)
+        return out
+    step_dim = frm.unet.diffusion_step_embed_dim
     for k, w in state_dict.items():
         if k.startswith("unet.") and k.endswith(".cond.weight"):
             assert w.shape[1] == step_dim + frm.global_cond_dim, k

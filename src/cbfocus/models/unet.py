@@ -6,6 +6,11 @@ linear map splits into a part on the step embedding and a part on the global con
 action chunk, :meth:`ConditionalUnet1D.step_film` the step part (a table over the training
 timesteps, in the backends) and :meth:`ConditionalUnet1D.denoise_film` runs the network on
 their sum. ``forward`` is the plain one-shot form used in training.
+
+With ``cond_rank`` r the global condition first goes through one linear map to r entries, without
+bias or activation, that every block's FiLM reads instead of the whole condition: a rank-r
+factor of the same linear map, so everything above holds of its product (the caches, the split
+by input) while a training step multiplies far fewer weights.
 """
 
 from __future__ import annotations
@@ -77,7 +82,10 @@ class ConditionalUnet1D(nn.Module):
         self.step_encoder = nn.Sequential(SinusoidalPosEmb(sd), nn.Linear(sd, sd * 4), nn.Mish(), nn.Linear(sd * 4, sd))
         k, g, sc = cfg.kernel_size, cfg.n_groups, cfg.cond_predict_scale
         pairs = list(zip(dims[:-1], dims[1:]))
-        blk = lambda a, b: CondResBlock(a, b, sd, global_cond_dim, k, g, sc)  # noqa: E731
+        r = cfg.cond_rank
+        # the shared low-rank factor of the global condition's FiLM map (None: full rank)
+        self.cond_down = nn.Linear(global_cond_dim, r, bias=False) if r else None
+        blk = lambda a, b: CondResBlock(a, b, sd, r or global_cond_dim, k, g, sc)  # noqa: E731
         self.down = nn.ModuleList()
         for i, (a, b) in enumerate(pairs):
             last = i == len(pairs) - 1
@@ -101,15 +109,21 @@ class ConditionalUnet1D(nn.Module):
     def project_global(self, global_cond: torch.Tensor) -> torch.Tensor:
         """(B, G) -> (B, cache_dim): the global part of every block's FiLM, Mish applied first."""
         g = F.mish(global_cond)
+        if self.cond_down is not None:
+            g = self.cond_down(g)
         return torch.cat([b.project_global(g) for b in self.blocks], dim=-1)
 
     def global_columns(self, columns: list[tuple[int, int]]) -> torch.Tensor:
         """Every block's FiLM weight on the global-condition entries ``start:stop`` of each of
         ``columns``, stacked: (cache_dim, total width). Mish is elementwise and the projection
         linear, so :meth:`project_global` is the sum of such parts over a partition of the
-        entries (plus :meth:`global_bias`)."""
-        return torch.cat([torch.cat([b.cond.weight[:, b.step_dim + a: b.step_dim + z] for a, z in columns], dim=1)
-                          for b in self.blocks], dim=0)
+        entries (plus :meth:`global_bias`). With ``cond_rank`` the weights are the product of the
+        blocks' and the shared factor's."""
+        if self.cond_down is None:
+            return torch.cat([torch.cat([b.cond.weight[:, b.step_dim + a: b.step_dim + z] for a, z in columns], dim=1)
+                              for b in self.blocks], dim=0)
+        blocks = torch.cat([b.cond.weight[:, b.step_dim:] for b in self.blocks], dim=0)
+        return blocks @ torch.cat([self.cond_down.weight[:, a:z] for a, z in columns], dim=1)
 
     def global_bias(self) -> torch.Tensor:
         return torch.cat([b.cond.bias for b in self.blocks])

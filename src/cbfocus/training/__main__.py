@@ -39,6 +39,10 @@ def main(argv=None) -> int:
     ap.add_argument("--action-space", choices=["absolute", "relative"],
                     help="the chunk's arm targets as joint positions or as offsets from the current joints "
                          "(default: the --init-from policy's, else the preset's)")
+    ap.add_argument("--cond-rank", type=int,
+                    help="the U-Net's FiLM layers read the global condition through one shared linear map to "
+                         "this many entries (default: the preset's, the full condition)")
+    ap.add_argument("--step-embed-dim", type=int, help="the diffusion step embedding's width (default: the preset's)")
     ap.add_argument("--fresh", action="store_true", help="discard an existing training state in --out")
     ap.add_argument("--init-from", help="a policy checkpoint to start the weights from (fine-tuning); "
                                         "the optimizer, schedule and normalizer start anew")
@@ -66,6 +70,13 @@ def main(argv=None) -> int:
                      points_per_node=store.points_per_node, **overrides)
     except ValueError as exc:   # a history the chunk cannot hold
         ap.error(str(exc))
+    unet = {k: v for k, v in (("cond_rank", args.cond_rank), ("diffusion_step_embed_dim", args.step_embed_dim))
+            if v is not None}
+    if unet:
+        try:
+            cfg = cfg.model_copy(update={"unet": type(cfg.unet).model_validate({**cfg.unet.model_dump(), **unet})})
+        except ValueError as exc:   # a rank below 1, say
+            ap.error(str(exc))
     if store.max_nodes > cfg.gat.max_nodes:
         cfg = cfg.model_copy(update={"gat": cfg.gat.model_copy(update={"max_nodes": store.max_nodes})})
     try:
