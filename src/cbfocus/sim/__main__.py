@@ -5,6 +5,7 @@
     python -m cbfocus.sim render CBF-SortByColor-v1 [--skill S] [--seed 0] [--plain] [--out x.png]
     python -m cbfocus.sim dataset [--out data] [-n 100] [--workers 2] [--frame-stride 4]   all 13 skills -> data/skills.zarr
     python -m cbfocus.sim demos --skill put_into_bin -n 100 --workers 2 --out demos/
+    python -m cbfocus.sim corrections --skill stack_cube -n 30 --checkpoint CKPT --out data/corrections
     python -m cbfocus.sim convert demos/ --skill put_into_bin --out data/put_into_bin.zarr [--workers 2] [--frame-stride 4]
     python -m cbfocus.sim lengths [--demos data/demos] [--out bench/results/expert_lengths.json]
     python -m cbfocus.sim replay demos/CBF-PutIntoBin-v1.put_into_bin.w0.<run>.h5 [--episode 0] [--out x.mp4]
@@ -156,6 +157,8 @@ def main(argv=None) -> int:
     r.add_argument("--plain", action="store_true", help="no distractors or other variation")
     r.add_argument("--out")
     sub.add_parser("demos", help="generate expert demonstrations (see its --help)", add_help=False)
+    sub.add_parser("corrections", help="the policy drives, the expert takes over: correction episodes (see its --help)",
+                   add_help=False)
     c = sub.add_parser("convert", help="demonstrations -> scene-graph episode store (zarr)")
     c.add_argument("demo_dir")
     c.add_argument("--skill", required=True, choices=sorted(TRAINING))
@@ -179,13 +182,16 @@ def main(argv=None) -> int:
     p.add_argument("--episode", type=int, default=0)
     p.add_argument("--out")
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["demos"]:
-        from cbfocus.sim.demos import main as demos_main
+    if argv[:1] in (["demos"], ["corrections"]):
+        if argv[0] == "demos":
+            from cbfocus.sim.demos import main as verb_main
+        else:
+            from cbfocus.sim.corrections import main as verb_main
 
         if not {"-h", "--help"} & set(argv):
             if rc := _sim_setup():
                 return rc
-        return demos_main(argv[1:])
+        return verb_main(argv[1:])
     args = ap.parse_args(argv)
     if rc := _sim_setup():
         return rc

@@ -13,12 +13,18 @@ without this library. Layout of one store (a zarr v3 group)::
     text_id    (T,)         int32     index into attrs["texts"] (the skill description)
     observed   (T,)         bool      the frame was seen by the camera (its graph is stored)
     attrs: format, max_nodes, points_per_node, state_dim, action_dim, texts, frame_stride,
-           episode_ends (cumulative frame counts), episodes (per-episode skill, seed, node names)
+           episode_ends (cumulative frame counts), episodes (per-episode skill, seed, node names,
+           and ``first_target`` where the episode's first frames are history only)
 
 Every control step of a demonstration is a frame (its action and robot state), but only the
 observed ones hold a graph: conversion may render every k-th step only (``frame_stride``), as
 serving looks at the scene only when it asks for a new action chunk. The sampler then starts
 sequences only at observed frames whose whole history is observed.
+
+An expert correction (:mod:`cbfocus.sim.corrections`) begins with frames of the policy's own
+driving, kept as the history of its first chunks: its episode's ``first_target`` is the frame the
+expert's actions start at, and no training sequence's current frame lies before it (``load``
+then adds a ``target`` field, (T,) bool, false on those frames).
 """
 
 from __future__ import annotations
@@ -175,10 +181,23 @@ class EpisodeStore:
         return len(ends) - 1
 
     def load(self) -> dict[str, np.ndarray]:
-        """All frames in memory, cut to the recorded episodes."""
+        """All frames in memory, cut to the recorded episodes (with ``target`` where an episode's
+        first frames are history only)."""
         if not self.n_episodes:
             return {k: np.asarray(self.root[k][:0]) if k in self.root else np.zeros(0, bool) for k in FIELDS}
-        return {k: self._field(k) for k in FIELDS}
+        return self._with_targets({k: self._field(k) for k in FIELDS}, range(self.n_episodes))
+
+    def _with_targets(self, data: dict[str, np.ndarray], episodes: Sequence[int]) -> dict[str, np.ndarray]:
+        """``data`` (the frames of ``episodes``, in that order) with ``target``: false on the frames
+        before each episode's ``first_target``; unchanged when no episode has one."""
+        eps, ends = self.episodes, self.episode_ends
+        first = [int(eps[e].get("first_target", 0)) for e in episodes]
+        if not any(first):
+            return data
+        starts = np.r_[0, ends[:-1]]
+        lengths = [int(ends[e] - starts[e]) for e in episodes]
+        data["target"] = np.concatenate([np.arange(n) >= f for n, f in zip(lengths, first)])
+        return data
 
     def load_episodes(self, episodes: Sequence[int]) -> tuple[dict[str, np.ndarray], np.ndarray]:
         """The frames of the given episodes (in that order) and their cumulative ends, e.g. a
@@ -191,7 +210,8 @@ class EpisodeStore:
         starts = np.r_[0, ends[:-1]]
         rows = np.concatenate([np.arange(starts[e], ends[e]) for e in eps])
         # only the chunks that hold these rows are read
-        return {k: self._field(k, rows) for k in FIELDS}, np.cumsum([ends[e] - starts[e] for e in eps])
+        return (self._with_targets({k: self._field(k, rows) for k in FIELDS}, eps),
+                np.cumsum([ends[e] - starts[e] for e in eps]))
 
     def episodes_of(self, skills: Sequence[str]) -> list[int]:
         """The indices of the episodes of these skills."""
@@ -229,7 +249,10 @@ class SequenceSampler:
     Policy's window); the observation history is the frames at ``t + offset`` for each of
     ``history_offsets`` (default: consecutive frames), clamped to the episode's first frame,
     as serving pads the history at a sub-goal's start. With an ``observed`` field in ``data``,
-    only sequences whose current frame and history are all observed are kept."""
+    only sequences whose current frame and history are all observed are kept; with a ``target``
+    field, only those whose current frame is a target: an expert correction's frames before the
+    hand-over are seen as history, and none of the policy's actions is in the part of a chunk that
+    serving executes (the one step of the past a chunk begins with may hold the last of them)."""
 
     def __init__(self, data: dict[str, np.ndarray], episode_ends: np.ndarray, horizon: int,
                  n_obs_steps: int, n_action_steps: int, history_offsets: Sequence[int] | None = None,
@@ -256,6 +279,11 @@ class SequenceSampler:
             self.indices, self.obs_indices = self.indices[keep], self.obs_indices[keep]
             if len(self.indices) == 0:
                 raise ValueError("no sequence has its whole observation history observed (frame stride vs obs_stride?)")
+        if "target" in data:   # the chunk's executed part, from its current frame on
+            keep = np.asarray(data["target"], bool)[self.indices[:, n_obs_steps - 1]]
+            self.indices, self.obs_indices = self.indices[keep], self.obs_indices[keep]
+            if len(self.indices) == 0:
+                raise ValueError("no sequence's chunk starts at a target frame")
 
     @classmethod
     def for_policy(cls, data: dict[str, np.ndarray], episode_ends: np.ndarray, cfg) -> "SequenceSampler":

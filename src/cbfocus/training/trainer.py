@@ -234,8 +234,8 @@ class Trainer:
             chunks = SequenceSampler.for_policy(data, ends, cfg)
             self.normalizer = PolicyNormalizer(RangeNormalizer.fit(data["state"]),
                                                RangeNormalizer.fit(chunks.chunks(np.arange(len(chunks)))))
-        else:
-            self.normalizer = PolicyNormalizer.fit(data["state"], data["action"])
+        else:   # the actions a chunk can hold (not an expert correction's history frames)
+            self.normalizer = PolicyNormalizer.fit(data["state"], data["action"][data.get("target", slice(None))])
         if self.frozen:   # the encoder reads normalized states: keep the scaling it was trained with
             self.normalizer = PolicyNormalizer(init.normalizer.state, self.normalizer.action)
         data["state"] = self.normalizer.state.normalize(data["state"])
