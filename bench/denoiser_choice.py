@@ -98,7 +98,7 @@ def train_denoiser(net: FocusPolicyNet, feats: np.ndarray, data: dict, ends: np.
     """Train ``net.unet`` from scratch on frozen features; EMA weights copied in at the end."""
     cfg = net.cfg
     # the training windows and history spacing (indices only; only sequences whose history was observed)
-    seqs = SequenceSampler.for_policy({"observed": data["observed"]}, ends, cfg)
+    seqs = SequenceSampler.for_policy({k: data[k] for k in ("observed", "target") if k in data}, ends, cfg)
     state_n = torch.from_numpy(normalizer.state.normalize(data["state"]))
     action_n = torch.from_numpy(normalizer.action.normalize(data["action"]))
     feats_t, text_id = torch.from_numpy(feats), torch.from_numpy(data["text_id"].astype(np.int64))

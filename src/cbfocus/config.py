@@ -66,7 +66,7 @@ class UNetConfig(_Cfg):
     down_dims: tuple[int, ...] = (64, 128, 256)
     kernel_size: int = 5
     n_groups: int = 8
-    diffusion_step_embed_dim: int = 256
+    diffusion_step_embed_dim: int = Field(256, ge=4, multiple_of=2)   # sines and cosines: even
     cond_predict_scale: bool = True  # FiLM with scale and bias
     # the global condition's rank in the FiLM layers: None maps it straight into every block's FiLM
     # (Diffusion Policy); r first projects it linearly to r entries that every block shares, a

@@ -1,6 +1,6 @@
 """The expert-correction recorder on one real episode: the policy's chunks through the library's
 loop, then the scripted expert from the live state; the episode converts through the data set's
-focus path, and no training chunk starts before the hand-over."""
+focus path, and no training sequence's current frame lies before the hand-over."""
 
 import json
 
@@ -11,7 +11,7 @@ from cbfocus.config import ReturnToStartConfig
 from cbfocus.planner.decompose import RuleBasedDecomposer
 from cbfocus.policy.policy import FocusPolicy
 from cbfocus.runner import EpisodeRunner, LocalStages
-from cbfocus.sim.convert import CORRECTION_HISTORY_STEPS, convert_demos, default_builder, recorded_states
+from cbfocus.sim.convert import convert_demos, default_builder, recorded_states
 from cbfocus.sim.corrections import CORRECTION_SEED_BASE, StateRecorder, TrajectoryWriter, correction_episode
 from cbfocus.sim.episodes import make_env
 from cbfocus.sim.registry import TRAINING
@@ -36,7 +36,7 @@ class _Drift:
         self.base.predict(features, states, text, options)   # the policy really runs on the focused graph
         n = self.base.info().n_action_steps
         arm = np.asarray(states[-1][:7], np.float32) + np.linspace(0.0, 0.05, 7, dtype=np.float32)
-        return np.repeat(np.r_[arm, 0.04][None], n, 0).astype(np.float32)
+        return np.repeat(np.r_[arm, 1.0][None], n, 0).astype(np.float32)   # the gripper action 1: open
 
 
 def test_a_correction_episode_records_converts_and_trains_from_the_handover(tmp_path):
@@ -78,18 +78,15 @@ def test_a_correction_episode_records_converts_and_trains_from_the_handover(tmp_
     assert stats["converted"] == 1, stats
     store = EpisodeStore(tmp_path / "s.zarr")
     ep = store.episodes[0]
-    kept_from = h - CORRECTION_HISTORY_STEPS
-    assert kept_from > 0                            # the frames before the history span are dropped
-    assert ep["first_target"] == h - kept_from and ep["handover_step"] == h
+    assert ep["first_target"] == h and ep["seed"] == seed
     data = store.load()
-    assert len(data["action"]) == len(actions) - kept_from
-    np.testing.assert_array_equal(data["action"], actions[kept_from:])
-    assert not data["target"][:h - kept_from].any() and data["target"][h - kept_from:].all()
+    np.testing.assert_array_equal(data["action"], actions)   # restored whole: the policy's frames are history
+    assert not data["target"][:h].any() and data["target"][h:].all()
     cfg = policy.cfg
     seqs = SequenceSampler.for_policy(data, store.episode_ends, cfg)
     current = seqs.indices[:, cfg.n_obs_steps - 1]
-    assert current.min() == h - kept_from           # the first chunk executes the expert's first action
-    assert (seqs.obs_indices.min(axis=1) < h - kept_from).any()   # having seen the policy's frames before
+    assert current.min() == h                      # the first chunk executes the expert's first action
+    assert (seqs.obs_indices.min(axis=1) < h).any()   # having seen the policy's frames before it
     # a demonstration's store has no target field: every chunk of it trains, as before
     plain = {k: v for k, v in data.items() if k != "target"}
     assert SequenceSampler.for_policy(plain, store.episode_ends, cfg).indices[:, cfg.n_obs_steps - 1].min() == 0

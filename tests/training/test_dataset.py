@@ -103,3 +103,25 @@ def test_strided_frames_serve_the_policy_cadence(tmp_path):
         SequenceSampler(unseen, s.episode_ends, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps, (-8, 0))
     with pytest.raises(ValueError, match="first frame"):
         s.add_episode([Frame(None, np.zeros(3, np.float32), "x", state=np.zeros(2, np.float32))], EpisodeInfo("x"))
+
+
+def test_an_expert_corrections_history_frames_are_seen_not_imitated(tmp_path):
+    """A correction episode's ``first_target`` (the hand-over): ``load`` and ``load_episodes`` (in
+    any order, beside demonstrations) mark the frames before it, and the sampler starts no
+    sequence whose current frame lies there, while histories reach back into them."""
+    s = EpisodeStore(tmp_path / "d", "a", max_nodes=4, points_per_node=8, state_dim=2, action_dim=3)
+    s.add_episode([frame(t) for t in range(6)], EpisodeInfo("reach"))                          # a demonstration
+    s.add_episode([frame(100 + t) for t in range(9)], EpisodeInfo("reach", extra={"first_target": 4}))
+    s.add_episode([frame(200 + t) for t in range(5)], EpisodeInfo("reach"))
+    d = s.load()
+    assert d["target"].tolist() == [True] * 6 + [False] * 4 + [True] * 5 + [True] * 5
+    sub, ends = s.load_episodes([1, 2])
+    assert sub["target"].tolist() == [False] * 4 + [True] * 10 and ends.tolist() == [9, 14]
+    assert "target" not in s.load_episodes([0, 2])[0]          # no correction among them: as before
+    sp = SequenceSampler(d, s.episode_ends, horizon=4, n_obs_steps=2, n_action_steps=2)
+    current = d["state"][sp.indices[:, 1], 0]
+    assert set(current[(current >= 100) & (current < 200)].tolist()) == {104, 105, 106, 107}
+    assert {0, 200} <= set(current.tolist())                    # the demonstrations' first frames still train
+    assert (d["state"][sp.obs_indices[:, 0], 0] == 103).any()   # the hand-over's history is the policy's frame
+    everything = SequenceSampler({k: v for k, v in d.items() if k != "target"}, s.episode_ends, 4, 2, 2)
+    assert len(everything) == len(sp) + 4

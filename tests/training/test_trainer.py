@@ -209,15 +209,18 @@ def test_relative_actions_train_as_they_serve(tmp_path, minilm):
 
 
 def test_a_resumed_run_keeps_its_targets_and_draws(tmp_path, minilm):
-    """A training state goes on only with the action space, timesteps and skill balance it was
-    trained with: another would resume weights that learned other targets or draws."""
+    """A training state goes on only with the action space, FiLM conditioning, timesteps and skill
+    balance it was trained with: another would resume weights that learned other targets or draws
+    (or do not fit the network)."""
     cfg = task_config()
     store = make_dataset(str(tmp_path / "data"), 3, True, cfg)
     tc = TrainConfig(num_steps=2, batch_size=4, warmup_steps=1, log_every=1)
     Trainer(store, cfg, tc, tmp_path / "run", minilm, progress=False).train()
     for other_cfg, other_tc, what in ((task_config(action_space="relative"), tc, "action_space"),
                                       (cfg, tc.model_copy(update={"min_timestep": 50}), "min_timestep"),
-                                      (cfg, tc.model_copy(update={"balance_skills": True}), "balance_skills")):
+                                      (cfg, tc.model_copy(update={"balance_skills": True}), "balance_skills"),
+                                      (cfg.model_copy(update={"unet": cfg.unet.model_copy(update={"cond_rank": 8})}),
+                                       tc, "cond_rank")):
         with pytest.raises(ValueError, match=what):
             Trainer(store, other_cfg, other_tc, tmp_path / "run", minilm, progress=False)
     Trainer(store, cfg, tc, tmp_path / "run", minilm, progress=False)          # the same recipe goes on

@@ -106,6 +106,7 @@ def longer_history(state_dict: dict[str, torch.Tensor], frm: PolicyConfig, to: P
     out = dict(state_dict)
     if frm.unet.cond_rank:   # the blocks read the shared low-rank factor: it alone reads the condition
         w = state_dict["unet.cond_down.weight"]
+        assert w.shape == (frm.unet.cond_rank, frm.global_cond_dim), w.shape
         out["unet.cond_down.weight"] = torch.cat([w.new_zeros(w.shape[0], new_cols), w], dim=1)
         return out
     step_dim = frm.unet.diffusion_step_embed_dim

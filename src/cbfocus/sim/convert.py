@@ -130,22 +130,6 @@ def recorded_states(h5_path: str | Path, episode_id: int) -> tuple[np.ndarray, l
     return actions, states
 
 
-# the control steps of an expert correction's own driving kept before its hand-over, as the
-# history of the first chunks the expert's actions fill: two frames of the policy's spacing (8)
-CORRECTION_HISTORY_STEPS = 16
-
-
-def correction_window(episode: dict, frame_stride: int) -> tuple[int, int]:
-    """``(first step kept, first target frame)`` of a recorded episode: ``(0, 0)`` for a
-    demonstration; for an expert correction (its ``handover_step`` h), the steps from
-    ``CORRECTION_HISTORY_STEPS`` before h (on the frame stride) and h's frame within them."""
-    h = episode.get("handover_step")
-    if h is None:
-        return 0, 0
-    t0 = max(0, int(h) - CORRECTION_HISTORY_STEPS) // frame_stride * frame_stride
-    return t0, int(h) - t0
-
-
 def restore_episode(env, h5_path: str | Path, episode: dict, skill: str, builder: GraphBuilder,
                     frame_stride: int = 1, timings: dict | None = None) -> list:
     """One recorded demonstration as store frames, by restoring its recorded states, not by
@@ -155,8 +139,9 @@ def restore_episode(env, h5_path: str | Path, episode: dict, skill: str, builder
     action and robot state only. Restoring is exact where a physics replay may diverge.
     Hidden objects are carried by a :class:`NodeMemory` updated at the observed frames.
     ``timings``: seconds spent restoring + rendering and in the focus path are added to its
-    ``"restore"`` and ``"focus"`` entries. An expert correction keeps its steps from
-    :func:`correction_window` on."""
+    ``"restore"`` and ``"focus"`` entries. An expert correction is restored whole, the policy's
+    driving before the hand-over included: those frames are the history (and the node memory)
+    serving had when the expert took over."""
     import time
 
     from cbfocus.training.dataset import Frame
@@ -173,10 +158,7 @@ def restore_episode(env, h5_path: str | Path, episode: dict, skill: str, builder
     dof = (states[0]["articulations"][robot].shape[-1] - 13) // 2   # root pose (13), then qpos, qvel
     clock = timings if timings is not None else {}
     frames = []
-    first, _ = correction_window(episode, frame_stride)
     for t, a in enumerate(actions):
-        if t < first:
-            continue
         if t % frame_stride:
             qpos = np.asarray(states[t]["articulations"][robot][13:13 + dof], np.float32)
             frames.append(Frame(None, a, text, state=qpos))
@@ -278,8 +260,8 @@ def convert_demos(demo_dir: str | Path, store_path: str | Path, skill: str, poin
             seen = [f.graph for f in frames if f.graph is not None]
             stats["carried_nodes"] += sum(1 for g in seen for n in g.nodes if n.role != Role.GRIPPER and n.mask_area == 0)
             extra = {"source": Path(h5).name, "episode_id": int(ep["episode_id"]), "frame_stride": frame_stride}
-            if "handover_step" in ep:   # an expert correction: its first frames are history only
-                extra.update(first_target=correction_window(ep, frame_stride)[1], handover_step=int(ep["handover_step"]))
+            if "handover_step" in ep:   # an expert correction: the frames before the hand-over are history only
+                extra["first_target"] = int(ep["handover_step"])
             store.add_episode(frames, EpisodeInfo(skill, int(ep["episode_seed"]), extra))
             store.set_frame_stride(frame_stride)
             stats["converted"] += 1

@@ -12,16 +12,21 @@ serves, :class:`~cbfocus.runner.EpisodeRunner` in this process) for a random num
 chunks; then the scripted expert, which plans from the live poses, finishes the skill. An
 episode is kept only when the expert's finish makes the skill's predicate hold, and skipped when
 the policy's part alone made it hold (nothing to correct) or the planner judged it done.
+Every seed tried is noted with its outcome, so that a resumed run tries new ones.
 
 Each episode is written as a ManiSkill trajectory, the layout ``RecordEpisode`` writes (the
 actions, and the env state before every action and after the last), in
 ``<out>/<skill>/<env>.<skill>.w<k>.corrections-<run>.h5/.json``, its json entry adding ``handover_step``.
 Nothing is rendered while it is recorded beyond the chunks the policy asks for. The data set's
-conversion (:func:`~cbfocus.sim.convert.restore_episode`) restores it like a demonstration, keeps
-the frames from one history span before the hand-over, and records where the expert's actions
-start, so that no training sequence's current frame lies before it: the part of a chunk that
-serving executes holds the expert's actions only, and the frames the policy saw before the
-hand-over are the first chunks' history, as serving would have them.
+conversion (:func:`~cbfocus.sim.convert.restore_episode`) restores it whole, like a
+demonstration, and records where the expert's actions start (``first_target``), so that no
+training sequence's current frame lies before it: the part of a chunk that serving executes
+holds the expert's actions only, and the frames the policy saw before the hand-over are the
+first chunks' history (and node memory), as serving had them.
+
+The expert starts every skill with an open hand. A hand-over while the policy's fingers are
+closed would teach it to let go of a grasp and take it again, so such seeds are skipped
+(``holding``), as are those the policy's part alone finished (``policy done``).
 
 Only the atomic skills' plain training scenes, never a composition scene; seeds from
 ``CORRECTION_SEED_BASE`` up, apart from the demonstrations' (0 up) and the evaluation splits'
@@ -120,7 +125,17 @@ class TrajectoryWriter:
         self.h5 = Path(out) / f"{env_id}.{skill}.w{k}.corrections-{run}.h5"
         self.doc = {"env_info": {"env_id": env_id, "env_kwargs": {"obs_mode": "state", "control_mode": "pd_joint_pos"}},
                     "source_type": "corrections", "source_desc": "cbfocus policy, then the scripted expert (mplib)",
-                    "episodes": []}
+                    "episodes": [], "tried": []}
+
+    def _save(self) -> None:
+        tmp = self.h5.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(self.doc, indent=1))
+        tmp.replace(self.h5.with_suffix(".json"))
+
+    def note(self, seed: int, outcome: str) -> None:
+        """A seed tried, kept or not, with its outcome (a resumed run skips it)."""
+        self.doc["tried"].append([int(seed), outcome])
+        self._save()
 
     def add(self, seed: int, actions: list[np.ndarray], states: list[dict], handover: int, success: bool,
             extra: dict) -> None:
@@ -134,15 +149,15 @@ class TrajectoryWriter:
         self.doc["episodes"].append({"episode_id": eid, "episode_seed": int(seed), "control_mode": "pd_joint_pos",
                                      "elapsed_steps": len(actions), "reset_kwargs": {"options": None, "seed": int(seed)},
                                      "success": bool(success), "fail": False, "handover_step": int(handover), **extra})
-        tmp = self.h5.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(self.doc, indent=1))
-        tmp.replace(self.h5.with_suffix(".json"))
+        self._save()
 
 
 def correction_episode(env: StateRecorder, runner, skill: str, seed: int, chunks: int) -> dict:
     """One episode: the policy's ``chunks`` chunks from the reset of ``seed``, then the expert.
-    Returns ``{"outcome": "kept" | "policy done" | "expert failed" | "error: ...", "handover": step}``."""
+    Returns ``{"outcome": "kept" | "policy done" | "holding" | "expert failed" | "error: ...",
+    "handover": step}``."""
     from cbfocus.runner.stages import PredictOptions
+    from cbfocus.sim.convert import gripper_state
     from cbfocus.sim.episodes import observation
     from cbfocus.sim.experts import solve
 
@@ -163,6 +178,8 @@ def correction_episode(env: StateRecorder, runner, skill: str, seed: int, chunks
         obs = env.observe()
     if bool(u.sub_skill_success()[skill][0]):
         return {"outcome": "policy done", "handover": step}
+    if gripper_state(env)[0].closing:   # the expert would open the hand first: no correction to learn
+        return {"outcome": "holding", "handover": step}
     ok = solve(env, [skill], reset=False)[skill]
     return {"outcome": "kept" if ok else "expert failed", "handover": step}
 
@@ -197,16 +214,25 @@ def _worker(skill: str, out: str, checkpoint: str, seeds: list[int], need: int, 
                 writer.add(seed, env.actions, env.states, res["handover"], True,
                            {"policy": policy.checkpoint_id, "handover_chunks": chunks})
                 made += 1
+            writer.note(seed, res["outcome"])
             q.put((k, seed, res["outcome"]))
     finally:
         env.close()
 
 
-def recorded(out: Path, skill: str) -> dict[int, str]:
-    """Seed -> outcome of every correction episode of ``skill`` recorded in ``out`` (kept ones)."""
+def recorded(out: Path, skill: str) -> set[int]:
+    """The seeds of the kept correction episodes of ``skill`` in ``out``."""
     from cbfocus.sim.demos import recorded_seeds
 
-    return dict.fromkeys(recorded_seeds(out, skill), "kept")
+    return recorded_seeds(out, skill)
+
+
+def tried(out: Path, skill: str) -> dict[int, str]:
+    """Seed -> outcome of every seed of ``skill`` tried in ``out``, kept or not."""
+    seen: dict[int, str] = {}
+    for f in sorted(Path(out).glob(f"*.{skill}.w*.json")):
+        seen.update({int(seed): outcome for seed, outcome in json.loads(f.read_text()).get("tried", [])})
+    return seen
 
 
 def generate(skill: str, out: str | Path, n: int, checkpoint: str | Path, workers: int = 1,
@@ -224,8 +250,7 @@ def generate(skill: str, out: str | Path, n: int, checkpoint: str | Path, worker
     counts: dict[str, int] = {}
     if missing:
         run = time.strftime("%Y%m%d-%H%M%S")
-        tried_before = {int(e["episode_seed"]) for f in out.glob(f"*.{skill}.w*.json")
-                        for e in json.loads(f.read_text()).get("episodes", [])}
+        tried_before = set(tried(out, skill)) | done
         candidates = [s for s in range(first_seed, first_seed + n * max_tries + len(tried_before))
                       if s not in tried_before]
         workers = max(1, min(workers, missing))

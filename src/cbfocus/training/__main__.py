@@ -41,8 +41,10 @@ def main(argv=None) -> int:
                          "(default: the --init-from policy's, else the preset's)")
     ap.add_argument("--cond-rank", type=int,
                     help="the U-Net's FiLM layers read the global condition through one shared linear map to "
-                         "this many entries (default: the preset's, the full condition)")
-    ap.add_argument("--step-embed-dim", type=int, help="the diffusion step embedding's width (default: the preset's)")
+                         "this many entries (default: the --init-from policy's, else the preset's: the full "
+                         "condition)")
+    ap.add_argument("--step-embed-dim", type=int, help="the diffusion step embedding's width, even (default: the "
+                                                      "--init-from policy's, else the preset's)")
     ap.add_argument("--fresh", action="store_true", help="discard an existing training state in --out")
     ap.add_argument("--init-from", help="a policy checkpoint to start the weights from (fine-tuning); "
                                         "the optimizer, schedule and normalizer start anew")
@@ -56,15 +58,18 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     store = EpisodeStore(args.store)
     overrides = {} if args.n_obs_steps is None else {"n_obs_steps": args.n_obs_steps}
-    if args.action_space is not None:
-        overrides["action_space"] = args.action_space
-    elif args.init_from:   # a fine-tune keeps the targets of the policy it starts from unless told otherwise
+    init_cfg = None
+    if args.init_from:   # a fine-tune keeps the targets and FiLM of the policy it starts from unless told otherwise
         from cbfocus.policy.checkpoint import load_checkpoint
 
         try:
-            overrides["action_space"] = load_checkpoint(args.init_from).config.action_space
+            init_cfg = load_checkpoint(args.init_from).config
         except (CheckpointError, OSError) as exc:
             ap.error(str(exc))
+    if args.action_space is not None:
+        overrides["action_space"] = args.action_space
+    elif init_cfg is not None:
+        overrides["action_space"] = init_cfg.action_space
     try:
         cfg = preset(args.preset, state_dim=store.state_dim, action_dim=store.action_dim,
                      points_per_node=store.points_per_node, **overrides)
@@ -72,6 +77,9 @@ def main(argv=None) -> int:
         ap.error(str(exc))
     unet = {k: v for k, v in (("cond_rank", args.cond_rank), ("diffusion_step_embed_dim", args.step_embed_dim))
             if v is not None}
+    if init_cfg is not None:
+        unet = {"cond_rank": init_cfg.unet.cond_rank,
+                "diffusion_step_embed_dim": init_cfg.unet.diffusion_step_embed_dim, **unet}
     if unet:
         try:
             cfg = cfg.model_copy(update={"unet": type(cfg.unet).model_validate({**cfg.unet.model_dump(), **unet})})

@@ -252,7 +252,8 @@ class SequenceSampler:
     only sequences whose current frame and history are all observed are kept; with a ``target``
     field, only those whose current frame is a target: an expert correction's frames before the
     hand-over are seen as history, and none of the policy's actions is in the part of a chunk that
-    serving executes (the one step of the past a chunk begins with may hold the last of them)."""
+    serving executes (the ``n_obs_steps - 1`` steps of the past a chunk begins with may hold the
+    last of them)."""
 
     def __init__(self, data: dict[str, np.ndarray], episode_ends: np.ndarray, horizon: int,
                  n_obs_steps: int, n_action_steps: int, history_offsets: Sequence[int] | None = None,

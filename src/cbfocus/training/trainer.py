@@ -34,7 +34,7 @@ from diffusers.training_utils import EMAModel
 from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
-from cbfocus.config import PolicyConfig, TrainConfig
+from cbfocus.config import PolicyConfig, TrainConfig, UNetConfig
 from cbfocus.graph.tensors import NUM_RELATIONS, edges_from_bits
 from cbfocus.models.policy_net import Denoiser, FocusPolicyNet, check_history_growth, longer_history
 from cbfocus.models.text import TextEncoder
@@ -234,8 +234,8 @@ class Trainer:
             chunks = SequenceSampler.for_policy(data, ends, cfg)
             self.normalizer = PolicyNormalizer(RangeNormalizer.fit(data["state"]),
                                                RangeNormalizer.fit(chunks.chunks(np.arange(len(chunks)))))
-        else:   # the actions a chunk can hold (not an expert correction's history frames)
-            self.normalizer = PolicyNormalizer.fit(data["state"], data["action"][data.get("target", slice(None))])
+        else:
+            self.normalizer = PolicyNormalizer.fit(data["state"], data["action"])
         if self.frozen:   # the encoder reads normalized states: keep the scaling it was trained with
             self.normalizer = PolicyNormalizer(init.normalizer.state, self.normalizer.action)
         data["state"] = self.normalizer.state.normalize(data["state"])
@@ -336,18 +336,22 @@ class Trainer:
 
     def _recipe(self) -> dict:
         """What a resumed run must share with the state it goes on from, beside the encoder setting:
-        the targets (the action space) and how batches and timesteps are drawn."""
-        return {"action_space": self.cfg.action_space, "min_timestep": self.tcfg.min_timestep,
+        the targets (the action space), the U-Net's FiLM conditioning and how batches and
+        timesteps are drawn."""
+        return {"action_space": self.cfg.action_space, "cond_rank": self.cfg.unet.cond_rank,
+                "step_embed_dim": self.cfg.unet.diffusion_step_embed_dim, "min_timestep": self.tcfg.min_timestep,
                 "balance_skills": self.tcfg.balance_skills}
 
     def _check_saved_state(self) -> None:
-        """Refuse to go on from a state made with another graph encoder setting, action space or
-        draw of batches and timesteps, before any work (a state saved before these were recorded
+        """Refuse to go on from a state made with another graph encoder setting, action space, FiLM
+        conditioning or draw of batches and timesteps, before any work (a state saved before these were recorded
         ran with the defaults)."""
         doc = self._saved_doc()
         if doc is None:
             return
+        unet = UNetConfig.model_fields
         defaults = {"action_space": PolicyConfig.model_fields["action_space"].default,
+                    "cond_rank": unet["cond_rank"].default, "step_embed_dim": unet["diffusion_step_embed_dim"].default,
                     **{k: TrainConfig.model_fields[k].default for k in ("min_timestep", "balance_skills")}}
         differ = {k: (doc.get(k, defaults[k]), v) for k, v in self._recipe().items() if doc.get(k, defaults[k]) != v}
         if differ:
