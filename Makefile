@@ -20,7 +20,7 @@ RUN ?= runs/cbf-cpu
 CKPT ?= checkpoints/cbf-cpu-13skills
 # DDIM steps the released checkpoint is served with (bench/denoiser_choice.py's choice)
 DENOISE_STEPS ?= 1
-# the `cpu` recipe's length: the shipped policy's 22,000 steps (about 2 h on two cores with bf16)
+# the `cpu` recipe's length: the shipped policy's 22,000 steps (100-121 min on two cores with bf16)
 STEPS ?= 22000
 # STOP_AT=N stops (and saves) at step N of the STEPS schedule; the same command without it resumes
 SEEDS ?= 50
