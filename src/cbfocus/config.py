@@ -124,6 +124,10 @@ class PolicyConfig(_Cfg):
     # joint positions of the newest observed frame (the first action_dim - 1 dimensions; the
     # gripper, the last, stays absolute); serving adds the current joints back
     action_space: Literal["absolute", "relative"] = "absolute"
+    # with action_space "relative": the atomic skills whose chunks stay absolute joint positions
+    # (a per-skill action space, told apart by the sub-goal text each skill was trained with; each
+    # space has its own action normalizer)
+    absolute_skills: list[str] = Field(default_factory=list)
     pointnet: PointNetConfig = Field(default_factory=PointNetConfig)
     node: NodeConfig = Field(default_factory=NodeConfig)
     gat: GATConfig = Field(default_factory=GATConfig)
@@ -143,6 +147,12 @@ class PolicyConfig(_Cfg):
         if self.action_space == "relative" and not 1 <= self.action_dim - 1 <= self.state_dim:
             raise ValueError(f"relative actions offset the first action_dim - 1 = {self.action_dim - 1} targets from "
                              f"as many joints of the robot state ({self.state_dim})")
+        if self.absolute_skills and self.action_space != "relative":
+            raise ValueError("absolute_skills keeps some skills' chunks absolute in a relative action space: "
+                             "it needs action_space 'relative'")
+        if len(set(self.absolute_skills)) != len(self.absolute_skills) or not all(
+                isinstance(k, str) and k.strip() for k in self.absolute_skills):
+            raise ValueError(f"absolute_skills must be distinct skill names, got {self.absolute_skills}")
         if self.action_smoothing % 2 == 0:
             raise ValueError(f"action_smoothing must be odd, got {self.action_smoothing}")
         if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:

@@ -259,6 +259,9 @@ def test_card_command_carries_the_timesteps_and_the_skill_balance():
     relative = preset("cpu", action_space="relative")
     assert training_command({"store": "data/skills.zarr", "train": train}, relative, "runs/x") \
         .endswith("--min-timestep 90 --balance-skills --action-space relative")
+    hybrid = preset("cpu", action_space="relative", absolute_skills=["pull_cube_with_tool", "push_past_obstacle"])
+    assert training_command({"store": "data/skills.zarr", "train": plain}, hybrid, "runs/cbf-cpu") \
+        .endswith("--action-space relative --absolute-skills pull_cube_with_tool,push_past_obstacle")
     cheap = preset("cpu")
     cheap = cheap.model_copy(update={"unet": cheap.unet.model_copy(update={"cond_rank": 256,
                                                                           "diffusion_step_embed_dim": 64})})

@@ -1,4 +1,5 @@
 import csv
+import json
 
 import numpy as np
 import pytest
@@ -8,7 +9,7 @@ from cbfocus.config import TrainConfig
 from cbfocus.graph.scene_graph import ROLES, Edge, Node, SceneGraph
 from cbfocus.graph.tensors import edges_from_bits
 from cbfocus.models.policy_net import longer_history
-from cbfocus.policy.checkpoint import load_checkpoint
+from cbfocus.policy.checkpoint import CheckpointError, load_checkpoint
 from cbfocus.policy.policy import FocusPolicy
 from cbfocus.relations.vocab import RELATIONS
 from cbfocus.training.synthetic import make_dataset, task_config
@@ -208,6 +209,50 @@ def test_relative_actions_train_as_they_serve(tmp_path, minilm):
     np.testing.assert_allclose(moved.actions[:, :J], absolute[0][:, :J] + 0.1, atol=1e-5)
 
 
+def test_a_per_skill_action_space_trains_as_it_serves(tmp_path, minilm):
+    """``absolute_skills``: those skills' chunks stay absolute joint targets, with a normalizer of
+    their own, and the others' are offsets from the newest frame's joints; served by the sub-goal
+    text, each chunk comes back as the demonstrated absolute one."""
+    cfg = task_config(action_space="relative", absolute_skills=["reach_red"])
+    store = make_dataset(str(tmp_path / "data"), 6, True, cfg, skill_per_target=True)
+    tr = Trainer(store, cfg, TrainConfig(num_steps=2, batch_size=8, warmup_steps=1, log_every=1), tmp_path / "run",
+                 minilm, progress=False)
+    tr.train()
+    raw, texts = store.load(), store.texts
+    policy = FocusPolicy.from_checkpoint(tmp_path / "run" / "checkpoint")
+    assert policy.absolute_texts == {store.skill_texts()["reach_red"]} and len(store.skill_texts()) == 2
+    rows = np.arange(len(tr.sampler))
+    kept = tr.sampler.absolute_rows(rows)
+    assert kept.any() and not kept.all()
+    demo = raw["action"][tr.sampler.indices[rows]]
+    chunks = tr.sampler.chunks(rows)
+    J = cfg.action_dim - 1
+    newest = raw["state"][tr.sampler.obs_indices[rows, -1]]
+    np.testing.assert_array_equal(chunks[kept], demo[kept])
+    np.testing.assert_allclose(chunks[~kept][..., :J], (demo[..., :J] - newest[:, None, :J])[~kept], atol=1e-6)
+    # each space's normalizer is fitted on its own chunks, and travels in the checkpoint
+    np.testing.assert_allclose(policy.normalizer.absolute.lo, chunks[kept].reshape(-1, cfg.action_dim).min(0))
+    np.testing.assert_allclose(policy.normalizer.action.hi, chunks[~kept].reshape(-1, cfg.action_dim).max(0))
+    target = tr.normalizer.normalize_chunks(chunks, kept)     # what the loss fits
+    assert not np.allclose(target[kept], tr.normalizer.action.normalize(chunks[kept]))
+    for r in list(np.flatnonzero(kept)[::7]) + list(np.flatnonzero(~kept)[::7]):
+        policy.sample = lambda cache, sched, gen=None, y=target[r]: torch.from_numpy(y[None])
+        obs = tr.sampler.obs_indices[r]
+        text = texts[int(raw["text_id"][tr.sampler.indices[r, 0]])]
+        chunk = policy.predict_from_features(np.zeros((len(obs), cfg.gat.out_dim), np.float32), raw["state"][obs], text)
+        np.testing.assert_allclose(chunk.actions, demo[r], atol=1e-5)
+    with pytest.raises(ValueError, match="reach_green"):    # a skill the store has no text of
+        Trainer(store, task_config(action_space="relative", absolute_skills=["reach_green"]),
+                TrainConfig(num_steps=1, batch_size=4), tmp_path / "bad", minilm, progress=False)
+    with pytest.raises(ValueError, match="relative"):       # an absolute space has nothing to keep absolute
+        task_config(absolute_skills=["reach_red"])
+    doc = json.loads((tmp_path / "run" / "checkpoint" / "config.json").read_text())
+    doc["policy"]["absolute_skills"] = []
+    (tmp_path / "run" / "checkpoint" / "config.json").write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match="absolute"):  # a normalizer the config does not name
+        load_checkpoint(tmp_path / "run" / "checkpoint")
+
+
 def test_a_resumed_run_keeps_its_targets_and_draws(tmp_path, minilm):
     """A training state goes on only with the action space, FiLM conditioning, timesteps and skill
     balance it was trained with: another would resume weights that learned other targets or draws
@@ -217,6 +262,8 @@ def test_a_resumed_run_keeps_its_targets_and_draws(tmp_path, minilm):
     tc = TrainConfig(num_steps=2, batch_size=4, warmup_steps=1, log_every=1)
     Trainer(store, cfg, tc, tmp_path / "run", minilm, progress=False).train()
     for other_cfg, other_tc, what in ((task_config(action_space="relative"), tc, "action_space"),
+                                      (task_config(action_space="relative", absolute_skills=["reach"]), tc,
+                                       "absolute_skills"),
                                       (cfg, tc.model_copy(update={"min_timestep": 50}), "min_timestep"),
                                       (cfg, tc.model_copy(update={"balance_skills": True}), "balance_skills"),
                                       (cfg.model_copy(update={"unet": cfg.unet.model_copy(update={"cond_rank": 8})}),

@@ -7,7 +7,8 @@
      "checkpoint_id": "<sha256 prefix of the weights file>", "meta": {...}}
 
 ``model.safetensors`` holds the network weights under ``net.*`` and the normalizer under
-``normalizer.state.{lo,hi}`` / ``normalizer.action.{lo,hi}``.
+``normalizer.state.{lo,hi}`` / ``normalizer.action.{lo,hi}`` (and ``normalizer.absolute.{lo,hi}``
+for a policy with a per-skill action space: ``PolicyConfig.absolute_skills``).
 """
 
 from __future__ import annotations
@@ -130,6 +131,9 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
         normalizer = PolicyNormalizer.from_tensors(arrays)
     except KeyError as exc:
         raise CheckpointError(f"{w_file}: missing normalizer tensor {exc.args[0]}") from None
+    if bool(config.absolute_skills) != (normalizer.absolute is not None):
+        raise CheckpointError(f"{w_file}: the absolute chunks' normalizer must be there exactly when the config "
+                              f"names absolute_skills ({config.absolute_skills})")
     state = {k[4:]: torch.from_numpy(v).float() if np.issubdtype(v.dtype, np.floating) else torch.from_numpy(v)
              for k, v in arrays.items() if k.startswith("net.")}
     cid = doc.get("checkpoint_id") or _digest(w_file)

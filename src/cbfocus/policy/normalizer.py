@@ -52,14 +52,30 @@ class RangeNormalizer:
 class PolicyNormalizer:
     state: RangeNormalizer
     action: RangeNormalizer
+    # a per-skill action space: the normalizer of the chunks that stay absolute (None: one space)
+    absolute: RangeNormalizer | None = None
 
     @classmethod
     def fit(cls, states: np.ndarray, actions: np.ndarray) -> "PolicyNormalizer":
         return cls(RangeNormalizer.fit(states), RangeNormalizer.fit(actions))
 
+    def normalize_chunks(self, chunks: np.ndarray, absolute: np.ndarray | None = None) -> np.ndarray:
+        """(B, H, A) chunks normalized, those with ``absolute[b]`` by the absolute space's normalizer."""
+        out = self.action.normalize(chunks)
+        if self.absolute is not None and absolute is not None and np.any(absolute):
+            sel = np.asarray(absolute, bool)
+            out[sel] = self.absolute.normalize(np.asarray(chunks)[sel])
+        return out
+
+    def unnormalize_chunk(self, x: np.ndarray, absolute: bool = False) -> np.ndarray:
+        return (self.absolute if absolute and self.absolute is not None else self.action).unnormalize(x)
+
     def tensors(self) -> dict[str, np.ndarray]:
-        return {**self.state.tensors("normalizer.state"), **self.action.tensors("normalizer.action")}
+        extra = self.absolute.tensors("normalizer.absolute") if self.absolute is not None else {}
+        return {**self.state.tensors("normalizer.state"), **self.action.tensors("normalizer.action"), **extra}
 
     @classmethod
     def from_tensors(cls, t: dict[str, np.ndarray]) -> "PolicyNormalizer":
-        return cls(RangeNormalizer.from_tensors(t, "normalizer.state"), RangeNormalizer.from_tensors(t, "normalizer.action"))
+        absolute = RangeNormalizer.from_tensors(t, "normalizer.absolute") if "normalizer.absolute.lo" in t else None
+        return cls(RangeNormalizer.from_tensors(t, "normalizer.state"), RangeNormalizer.from_tensors(t, "normalizer.action"),
+                   absolute)

@@ -84,6 +84,13 @@ class FocusPolicy:
         self._text_encoder = text_encoder
         self.checkpoint_id = checkpoint_id
         self.skill_texts = dict(skill_texts or {})
+        # a per-skill action space: the sub-goal texts whose chunks are absolute joint positions
+        missing = [k for k in cfg.absolute_skills if k not in self.skill_texts]
+        if missing:
+            raise CheckpointError(f"absolute_skills {missing} have no skill text: their chunks cannot be told apart")
+        if cfg.absolute_skills and normalizer.absolute is None:
+            raise CheckpointError("a per-skill action space needs the absolute chunks' normalizer")
+        self.absolute_texts = {self.skill_texts[k] for k in cfg.absolute_skills}
         self.schedulers = SchedulerCache(cfg.diffusion)
         self._te_lock = threading.Lock()
         self.feature_cache = feature_cache
@@ -216,8 +223,9 @@ class FocusPolicy:
         gen = torch.Generator().manual_seed(int(seed)) if seed is not None else None
         x = self.sample(cache, sched, gen)
         t3 = time.perf_counter()
-        actions = self.normalizer.action.unnormalize(x[0].numpy())
-        if cfg.action_space == "relative":   # offsets from the newest frame's joints: add them back
+        absolute = cfg.action_space == "absolute" or text in self.absolute_texts
+        actions = self.normalizer.unnormalize_chunk(x[0].numpy(), absolute)
+        if not absolute:   # offsets from the newest frame's joints: add them back
             J = cfg.action_dim - 1
             actions[:, :J] += states[-1, :J]
         actions = smooth_joint_targets(actions, cfg.action_smoothing)

@@ -39,6 +39,10 @@ def main(argv=None) -> int:
     ap.add_argument("--action-space", choices=["absolute", "relative"],
                     help="the chunk's arm targets as joint positions or as offsets from the current joints "
                          "(default: the --init-from policy's, else the preset's)")
+    ap.add_argument("--absolute-skills", type=lambda v: [k.strip() for k in v.split(",") if k.strip()],
+                    help="with --action-space relative: these atomic skills (comma-separated names) keep absolute "
+                         "joint targets, each space with its own normalizer (default: the --init-from policy's, "
+                         "else none)")
     ap.add_argument("--cond-rank", type=int,
                     help="the U-Net's FiLM layers read the global condition through one shared linear map to "
                          "this many entries (default: the --init-from policy's, else the preset's: the full "
@@ -70,10 +74,14 @@ def main(argv=None) -> int:
         overrides["action_space"] = args.action_space
     elif init_cfg is not None:
         overrides["action_space"] = init_cfg.action_space
+    if args.absolute_skills is not None:
+        overrides["absolute_skills"] = args.absolute_skills
+    elif init_cfg is not None and overrides.get("action_space") == "relative":
+        overrides["absolute_skills"] = list(init_cfg.absolute_skills)
     try:
         cfg = preset(args.preset, state_dim=store.state_dim, action_dim=store.action_dim,
                      points_per_node=store.points_per_node, **overrides)
-    except ValueError as exc:   # a history the chunk cannot hold
+    except ValueError as exc:   # a history the chunk cannot hold, absolute skills in an absolute space
         ap.error(str(exc))
     unet = {k: v for k, v in (("cond_rank", args.cond_rank), ("diffusion_step_embed_dim", args.step_embed_dim))
             if v is not None}

@@ -233,13 +233,33 @@ def sequence_indices(episode_ends: np.ndarray, horizon: int, pad_before: int, pa
     return np.asarray(out, np.int64).reshape(-1, horizon)
 
 
-def with_joint_ref(data: dict[str, np.ndarray], cfg) -> dict[str, np.ndarray]:
+def absolute_texts(cfg, skill_texts: dict[str, str]) -> set[str]:
+    """The sub-goal texts whose chunks stay absolute in a per-skill action space
+    (``cfg.absolute_skills``), from ``{atomic skill: its text}``; a named skill without a text
+    is an error (its chunks could not be told apart)."""
+    names = list(getattr(cfg, "absolute_skills", None) or [])
+    missing = [k for k in names if k not in skill_texts]
+    if missing:
+        raise ValueError(f"absolute_skills {missing} have no text of their own in the demonstrations "
+                         f"(known: {sorted(skill_texts)})")
+    return {skill_texts[k] for k in names}
+
+
+def with_joint_ref(data: dict[str, np.ndarray], cfg, texts: Sequence[str] = (),
+                   skill_texts: dict[str, str] | None = None) -> dict[str, np.ndarray]:
     """``data`` with ``joint_ref``, the raw joint positions relative actions are offset from (the
     first ``action_dim - 1`` robot-state entries), for a policy with relative actions; call it
-    before the states are normalized."""
+    before the states are normalized. With ``cfg.absolute_skills``, also ``absolute``: per frame,
+    whether its text (``texts[text_id]``) is one of those skills' (``skill_texts``), whose chunks
+    stay absolute."""
     if getattr(cfg, "action_space", "absolute") != "relative":
         return data
-    return {**data, "joint_ref": np.asarray(data["state"][:, :cfg.action_dim - 1], np.float32).copy()}
+    out = {**data, "joint_ref": np.asarray(data["state"][:, :cfg.action_dim - 1], np.float32).copy()}
+    if getattr(cfg, "absolute_skills", None):
+        keep = absolute_texts(cfg, skill_texts or {})
+        by_id = np.array([t in keep for t in texts], bool)
+        out["absolute"] = by_id[np.asarray(data["text_id"], np.int64)]
+    return out
 
 
 class SequenceSampler:
@@ -301,8 +321,20 @@ class SequenceSampler:
         J = self.relative_joints
         if J:
             action = action.copy()
-            action[..., :J] -= self.data["joint_ref"][self.obs_indices[rows, -1]][:, None, :J]
+            offset = self.data["joint_ref"][self.obs_indices[rows, -1]][:, None, :J]
+            if "absolute" in self.data:   # a per-skill action space: these skills' chunks stay as they are
+                offset = offset * ~self.absolute_rows(rows)[:, None, None]
+            action[..., :J] -= offset
         return action
+
+    def absolute_rows(self, rows: np.ndarray) -> np.ndarray:
+        """(B,) whether each sequence's chunk is absolute: all of them in an absolute action space,
+        none in a relative one, those of ``data["absolute"]``'s skills in a per-skill one."""
+        if not self.relative_joints:
+            return np.ones(len(rows), bool)
+        if "absolute" not in self.data:
+            return np.zeros(len(rows), bool)
+        return np.asarray(self.data["absolute"], bool)[self.indices[rows, 0]]
 
     def __len__(self) -> int:
         return len(self.indices)

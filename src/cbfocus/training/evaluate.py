@@ -34,7 +34,8 @@ def chunk_error(policy: FocusPolicy, store: EpisodeStore, episodes: Sequence[int
                 steps: int | None = None, stride: int = 4, batch_size: int = 128, seed: int = 0) -> ChunkError:
     cfg = policy.cfg
     data, ends = store.load_episodes(episodes)
-    seqs = SequenceSampler.for_policy(with_joint_ref(data, cfg), ends, cfg)   # raw states: relative chunks as trained
+    # raw states: relative chunks as trained (and a per-skill action space's absolute ones)
+    seqs = SequenceSampler.for_policy(with_joint_ref(data, cfg, store.texts, policy.skill_texts), ends, cfg)
     rows = np.arange(0, len(seqs), max(1, int(stride)))
     sched = policy.schedulers.get(sampler or cfg.diffusion.sampler, int(steps or cfg.diffusion.num_inference_steps))
     text_table = policy.text_parts(store.texts)
@@ -50,7 +51,7 @@ def chunk_error(policy: FocusPolicy, store: EpisodeStore, episodes: Sequence[int
                                              flat(b["edges"]), flat(state_n)).reshape(B, To, -1)
         cache = policy.backend.cond_cache(feats, state_n, text_table[b["text_id"]])  # text part per sequence
         pred = policy.sample(cache, sched, gen).numpy()
-        target = policy.normalizer.action.normalize(b["action"])
+        target = policy.normalizer.normalize_chunks(b["action"], seqs.absolute_rows(rows[i:i + batch_size]))
         err = (pred - target) ** 2
         sq_exec.append(err[:, start:start + n_exec].mean(axis=(1, 2)))
         sq_all.append(err.mean(axis=(1, 2)))

@@ -100,6 +100,8 @@ def training_command(meta: dict, cfg, run: Path | str) -> str:
         extra.append(f"--n-obs-steps {cfg.n_obs_steps}")
     if cfg.action_space != preset(cfg.preset).action_space:
         extra.append(f"--action-space {cfg.action_space}")
+    if cfg.absolute_skills:
+        extra.append(f"--absolute-skills {','.join(cfg.absolute_skills)}")
     base_unet = preset(cfg.preset).unet
     if cfg.unet.cond_rank != base_unet.cond_rank:
         extra.append(f"--cond-rank {cfg.unet.cond_rank}")

@@ -83,7 +83,10 @@ class ReachScene:
         return float(np.linalg.norm(goal - self.gripper))
 
 
-def make_dataset(path: str, n_episodes: int, focus: bool, cfg: PolicyConfig, seed: int = 0) -> EpisodeStore:
+def make_dataset(path: str, n_episodes: int, focus: bool, cfg: PolicyConfig, seed: int = 0,
+                 skill_per_target: bool = False) -> EpisodeStore:
+    """``n_episodes`` expert reaches, all of the skill ``reach``, or with ``skill_per_target`` of one
+    skill per target colour (``reach_red``, ``reach_blue``: each skill with its one text)."""
     store = EpisodeStore(path, "a", max_nodes=cfg.gat.max_nodes, points_per_node=cfg.points_per_node,
                          state_dim=cfg.state_dim, action_dim=cfg.action_dim)
     rng = np.random.default_rng(seed)
@@ -101,7 +104,8 @@ def make_dataset(path: str, n_episodes: int, focus: bool, cfg: PolicyConfig, see
         # a few frames of holding still at the goal
         for _ in range(3):
             frames.append(Frame(scene.graph(focus, cfg.points_per_node, rng, order), scene.expert_action(), scene.text))
-        store.add_episode(frames, EpisodeInfo(skill="reach", seed=ep, extra={"focus": focus}))
+        skill = f"reach_{scene.target}" if skill_per_target else "reach"
+        store.add_episode(frames, EpisodeInfo(skill=skill, seed=ep, extra={"focus": focus}))
     return store
 
 

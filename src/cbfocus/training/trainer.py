@@ -41,7 +41,7 @@ from cbfocus.models.text import TextEncoder
 from cbfocus.policy.checkpoint import save_checkpoint
 from cbfocus.policy.diffusion import training_scheduler
 from cbfocus.policy.normalizer import PolicyNormalizer, RangeNormalizer
-from cbfocus.training.dataset import EpisodeStore, SequenceSampler, with_joint_ref
+from cbfocus.training.dataset import EpisodeStore, SequenceSampler, absolute_texts, with_joint_ref
 
 STATE_FILE, STATE_JSON = "train_state.safetensors", "train_state.json"
 
@@ -229,15 +229,24 @@ class Trainer:
         else:
             data, ends = store.load_episodes(episodes)
         self.relative = cfg.action_space == "relative"
+        # per text id: whether its chunks stay absolute (a per-skill action space)
+        absolute = absolute_texts(cfg, store.skill_texts(episodes))
+        self.absolute_ids = np.array([t in absolute for t in store.texts], bool)
         if self.relative:   # chunks offset from the newest frame's raw joints: fitted on every sequence's
-            data = with_joint_ref(data, cfg)
+            data = with_joint_ref(data, cfg, store.texts, store.skill_texts(episodes))
             chunks = SequenceSampler.for_policy(data, ends, cfg)
-            self.normalizer = PolicyNormalizer(RangeNormalizer.fit(data["state"]),
-                                               RangeNormalizer.fit(chunks.chunks(np.arange(len(chunks)))))
+            every = np.arange(len(chunks))
+            drawn, kept = chunks.chunks(every), chunks.absolute_rows(every)
+            if cfg.absolute_skills and (kept.all() or not kept.any()):
+                raise ValueError(f"absolute_skills {cfg.absolute_skills}: the store must hold both absolute and "
+                                 "relative skills' sequences")
+            self.normalizer = PolicyNormalizer(RangeNormalizer.fit(data["state"]), RangeNormalizer.fit(drawn[~kept]),
+                                               RangeNormalizer.fit(drawn[kept]) if cfg.absolute_skills else None)
+            del drawn
         else:
             self.normalizer = PolicyNormalizer.fit(data["state"], data["action"])
         if self.frozen:   # the encoder reads normalized states: keep the scaling it was trained with
-            self.normalizer = PolicyNormalizer(init.normalizer.state, self.normalizer.action)
+            self.normalizer = PolicyNormalizer(init.normalizer.state, self.normalizer.action, self.normalizer.absolute)
         data["state"] = self.normalizer.state.normalize(data["state"])
         if not self.relative:   # relative chunks are normalized as they are drawn (each its own offset)
             data["action"] = self.normalizer.action.normalize(data["action"])
@@ -289,9 +298,10 @@ class Trainer:
         # shape no weight (the PointNet pools over any number of points), so a run may fine-tune
         # on a store with another count and serves that count; and a longer history at the same
         # spacing, which starts from the shorter one's weights (:func:`longer_history`); and the
-        # action space, which shapes no weight either (the run learns the new targets).
+        # action space (and its absolute skills), which shapes no weight either (the run learns the new targets).
         free = {"diffusion": {"sampler", "num_inference_steps"}, "action_smoothing": True,
-                "points_per_node": True, "n_obs_steps": True, "action_space": True}
+                "points_per_node": True, "n_obs_steps": True, "action_space": True,
+                "absolute_skills": True}
         mine, theirs = self.cfg.model_dump(exclude=free), ck.config.model_dump(exclude=free)
         if self.cfg.n_obs_steps != ck.config.n_obs_steps:
             try:
@@ -338,7 +348,8 @@ class Trainer:
         """What a resumed run must share with the state it goes on from, beside the encoder setting:
         the targets (the action space), the U-Net's FiLM conditioning and how batches and
         timesteps are drawn."""
-        return {"action_space": self.cfg.action_space, "cond_rank": self.cfg.unet.cond_rank,
+        return {"action_space": self.cfg.action_space, "absolute_skills": list(self.cfg.absolute_skills),
+                "cond_rank": self.cfg.unet.cond_rank,
                 "step_embed_dim": self.cfg.unet.diffusion_step_embed_dim, "min_timestep": self.tcfg.min_timestep,
                 "balance_skills": self.tcfg.balance_skills}
 
@@ -350,7 +361,7 @@ class Trainer:
         if doc is None:
             return
         unet = UNetConfig.model_fields
-        defaults = {"action_space": PolicyConfig.model_fields["action_space"].default,
+        defaults = {"action_space": PolicyConfig.model_fields["action_space"].default, "absolute_skills": [],
                     "cond_rank": unet["cond_rank"].default, "step_embed_dim": unet["diffusion_step_embed_dim"].default,
                     **{k: TrainConfig.model_fields[k].default for k in ("min_timestep", "balance_skills")}}
         differ = {k: (doc.get(k, defaults[k]), v) for k, v in self._recipe().items() if doc.get(k, defaults[k]) != v}
@@ -451,7 +462,7 @@ class Trainer:
                 picks, noise, t = self.draw(rng, gen)
                 nb = self.sampler.batch(picks[rows])
                 if self.relative:
-                    nb["action"] = self.normalizer.action.normalize(nb["action"])
+                    nb["action"] = self.normalizer.normalize_chunks(nb["action"], self.absolute_ids[nb["text_id"]])
                 batch = self._tensor_batch(nb)
                 text = self.text_table[torch.from_numpy(nb["text_id"]).long().to(self.device)]
                 with torch.autocast(self.device.type, dtype=self.amp or torch.float32, enabled=self.amp is not None):
