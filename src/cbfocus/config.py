@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 
 class _Cfg(BaseModel):
@@ -127,7 +127,7 @@ class PolicyConfig(_Cfg):
     # with action_space "relative": the atomic skills whose chunks stay absolute joint positions
     # (a per-skill action space, told apart by the sub-goal text each skill was trained with; each
     # space has its own action normalizer)
-    absolute_skills: list[str] = Field(default_factory=list)
+    absolute_skills: tuple[str, ...] = ()
     pointnet: PointNetConfig = Field(default_factory=PointNetConfig)
     node: NodeConfig = Field(default_factory=NodeConfig)
     gat: GATConfig = Field(default_factory=GATConfig)
@@ -141,6 +141,11 @@ class PolicyConfig(_Cfg):
         if isinstance(data, dict) and data.get("obs_stride") is None:
             data = {**data, "obs_stride": data.get("n_action_steps", 8)}
         return data
+
+    @field_validator("absolute_skills")
+    @classmethod
+    def _sorted_skills(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        return tuple(sorted(v))   # a set of skills: one order, so two runs of the same set compare equal
 
     @model_validator(mode="after")
     def _check(self) -> "PolicyConfig":

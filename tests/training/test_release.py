@@ -241,7 +241,7 @@ def test_card_command_carries_every_setting_that_differs_from_the_defaults(tmp_p
                                                               "path": "checkpoints/x", "frozen_encoder": True}})
     card = (release(run, tmp_path / "ship") / "MODEL_CARD.md").read_text()
     assert (f"--steps 1500 --batch-size 64 --lr 3e-05 --warmup-steps 100 --init-from checkpoints/x "
-            f"--freeze-encoder --n-obs-steps {cfg.n_obs_steps}\n") in card
+            f"--freeze-encoder --n-obs-steps {cfg.n_obs_steps} --action-space absolute\n") in card
     assert "--seed" not in card and "make train" not in card
     shipped = {"store": "data/skills.zarr", "train": {**train, "lr": 1e-4, "warmup_steps": 500}}
     assert training_command(shipped, preset("cpu"), "runs/cbf-cpu").startswith("make train STEPS=1500   # = python")
@@ -262,6 +262,10 @@ def test_card_command_carries_the_timesteps_and_the_skill_balance():
     hybrid = preset("cpu", action_space="relative", absolute_skills=["pull_cube_with_tool", "push_past_obstacle"])
     assert training_command({"store": "data/skills.zarr", "train": plain}, hybrid, "runs/cbf-cpu") \
         .endswith("--action-space relative --absolute-skills pull_cube_with_tool,push_past_obstacle")
+    tuned = {"store": "data/skills.zarr", "train": plain, "init_from": {"path": "ckpt"}}   # says what it does not inherit
+    assert training_command(tuned, preset("cpu", action_space="relative"), "runs/x") \
+        .endswith("--init-from ckpt --action-space relative --absolute-skills ''")
+    assert training_command(tuned, preset("cpu"), "runs/x").endswith("--init-from ckpt --action-space absolute")
     cheap = preset("cpu")
     cheap = cheap.model_copy(update={"unet": cheap.unet.model_copy(update={"cond_rank": 256,
                                                                           "diffusion_step_embed_dim": 64})})

@@ -246,6 +246,11 @@ def test_a_per_skill_action_space_trains_as_it_serves(tmp_path, minilm):
                 TrainConfig(num_steps=1, batch_size=4), tmp_path / "bad", minilm, progress=False)
     with pytest.raises(ValueError, match="relative"):       # an absolute space has nothing to keep absolute
         task_config(absolute_skills=["reach_red"])
+    assert task_config(action_space="relative", absolute_skills=["reach_red", "reach_blue"]).absolute_skills \
+        == ("reach_blue", "reach_red")                      # a set: one order
+    shared = make_dataset(str(tmp_path / "data"), 3, True, cfg, seed=1)   # the skill "reach", the others' texts
+    with pytest.raises(ValueError, match=r"skills \['reach'\] carry the text"):
+        Trainer(shared, cfg, TrainConfig(num_steps=1, batch_size=4), tmp_path / "shared", minilm, progress=False)
     doc = json.loads((tmp_path / "run" / "checkpoint" / "config.json").read_text())
     doc["policy"]["absolute_skills"] = []
     (tmp_path / "run" / "checkpoint" / "config.json").write_text(json.dumps(doc))

@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     ap.add_argument("--absolute-skills", type=lambda v: [k.strip() for k in v.split(",") if k.strip()],
                     help="with --action-space relative: these atomic skills (comma-separated names) keep absolute "
                          "joint targets, each space with its own normalizer (default: the --init-from policy's, "
-                         "else none)")
+                         "else none; '' for none)")
     ap.add_argument("--cond-rank", type=int,
                     help="the U-Net's FiLM layers read the global condition through one shared linear map to "
                          "this many entries (default: the --init-from policy's, else the preset's: the full "

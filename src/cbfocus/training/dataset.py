@@ -123,6 +123,10 @@ class EpisodeStore:
         """``{atomic skill: the text its demonstrations carry}`` over ``episodes`` (default: all),
         for the skills whose episodes all carry one text (what a policy trained on them is
         conditioned on for that skill)."""
+        return {k: next(iter(v)) for k, v in self.texts_by_skill(episodes).items() if len(v) == 1}
+
+    def texts_by_skill(self, episodes: Sequence[int] | None = None) -> dict[str, set[str]]:
+        """``{atomic skill: every text its demonstrations carry}`` over ``episodes`` (default: all)."""
         chosen = range(self.n_episodes) if episodes is None else [int(e) for e in episodes]
         if not len(chosen):
             return {}
@@ -132,7 +136,7 @@ class EpisodeStore:
         seen: dict[str, set[str]] = {}
         for e, tid in zip(chosen, ids):
             seen.setdefault(eps[e]["skill"], set()).add(texts[int(tid)])
-        return {k: next(iter(v)) for k, v in seen.items() if len(v) == 1}
+        return seen
 
     @property
     def n_episodes(self) -> int:
@@ -233,16 +237,23 @@ def sequence_indices(episode_ends: np.ndarray, horizon: int, pad_before: int, pa
     return np.asarray(out, np.int64).reshape(-1, horizon)
 
 
-def absolute_texts(cfg, skill_texts: dict[str, str]) -> set[str]:
+def absolute_texts(cfg, skill_texts: dict[str, str], texts_by_skill: dict[str, set[str]] | None = None) -> set[str]:
     """The sub-goal texts whose chunks stay absolute in a per-skill action space
-    (``cfg.absolute_skills``), from ``{atomic skill: its text}``; a named skill without a text
-    is an error (its chunks could not be told apart)."""
+    (``cfg.absolute_skills``), from ``{atomic skill: its text}``. A named skill without a text of
+    its own is an error (its chunks could not be told apart), and so, given every skill's texts
+    (``texts_by_skill``), is another skill that carries one of those texts (its chunks would be
+    trained as absolute unasked)."""
     names = list(getattr(cfg, "absolute_skills", None) or [])
     missing = [k for k in names if k not in skill_texts]
     if missing:
         raise ValueError(f"absolute_skills {missing} have no text of their own in the demonstrations "
                          f"(known: {sorted(skill_texts)})")
-    return {skill_texts[k] for k in names}
+    keep = {skill_texts[k] for k in names}
+    shared = sorted(k for k, v in (texts_by_skill or {}).items() if k not in names and v & keep)
+    if shared:
+        raise ValueError(f"skills {shared} carry the text of one of absolute_skills {names}: their chunks could "
+                         "not be told apart")
+    return keep
 
 
 def with_joint_ref(data: dict[str, np.ndarray], cfg, texts: Sequence[str] = (),

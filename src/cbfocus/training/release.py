@@ -98,10 +98,11 @@ def training_command(meta: dict, cfg, run: Path | str) -> str:
             extra.append("--freeze-encoder")
     if cfg.n_obs_steps != preset(cfg.preset).n_obs_steps:
         extra.append(f"--n-obs-steps {cfg.n_obs_steps}")
-    if cfg.action_space != preset(cfg.preset).action_space:
+    # a fine-tune would otherwise inherit its start's action space and absolute skills
+    if cfg.action_space != preset(cfg.preset).action_space or src:
         extra.append(f"--action-space {cfg.action_space}")
-    if cfg.absolute_skills:
-        extra.append(f"--absolute-skills {','.join(cfg.absolute_skills)}")
+    if cfg.absolute_skills or (src and cfg.action_space == "relative"):
+        extra.append(f"--absolute-skills {','.join(cfg.absolute_skills) or repr('')}")
     base_unet = preset(cfg.preset).unet
     if cfg.unet.cond_rank != base_unet.cond_rank:
         extra.append(f"--cond-rank {cfg.unet.cond_rank}")

@@ -230,7 +230,7 @@ class Trainer:
             data, ends = store.load_episodes(episodes)
         self.relative = cfg.action_space == "relative"
         # per text id: whether its chunks stay absolute (a per-skill action space)
-        absolute = absolute_texts(cfg, store.skill_texts(episodes))
+        absolute = absolute_texts(cfg, store.skill_texts(episodes), store.texts_by_skill(episodes))
         self.absolute_ids = np.array([t in absolute for t in store.texts], bool)
         if self.relative:   # chunks offset from the newest frame's raw joints: fitted on every sequence's
             data = with_joint_ref(data, cfg, store.texts, store.skill_texts(episodes))
