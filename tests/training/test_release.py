@@ -243,6 +243,7 @@ def test_card_command_carries_every_setting_that_differs_from_the_defaults(tmp_p
     assert (f"--steps 1500 --batch-size 64 --lr 3e-05 --warmup-steps 100 --init-from checkpoints/x "
             f"--freeze-encoder --n-obs-steps {cfg.n_obs_steps} --action-space absolute\n") in card
     assert "--seed" not in card and "make train" not in card
+    assert "- actions: 7 absolute arm joint targets and the gripper\n" in card
     shipped = {"store": "data/skills.zarr", "train": {**train, "lr": 1e-4, "warmup_steps": 500}}
     assert training_command(shipped, preset("cpu"), "runs/cbf-cpu").startswith("make train STEPS=1500   # = python")
     fp32 = {**shipped, "train": {**shipped["train"], "precision": "fp32", "checkpoint_every": 2000}}

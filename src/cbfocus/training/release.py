@@ -59,6 +59,18 @@ def _text_input(meta: dict) -> str:
             "reach the policy as its focus, not as words)")
 
 
+def _action_space(cfg) -> str:
+    """The card's line on what a chunk's arm targets are (``PolicyConfig.action_space``)."""
+    J = cfg.action_dim - 1
+    if cfg.action_space == "absolute":
+        return f"{J} absolute arm joint targets and the gripper"
+    line = f"{J} arm joint targets as offsets from the newest frame's joints (serving adds them back), the gripper absolute"
+    if cfg.absolute_skills:
+        line += (f"; absolute joint targets for {', '.join(cfg.absolute_skills)} (a per-skill action space, "
+                 "each with its own normalizer)")
+    return line
+
+
 SERVING_LINE = "- history: "
 
 
@@ -127,7 +139,8 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
               f"warm-up {train.get('warmup_steps')}, seed {train.get('seed')}, {meta.get('processes', 1)} process(es), "
               f"precision {meta.get('precision', 'float32')}",
               _serving_line(cfg),
-              f"- text input: {_text_input(meta)}"]
+              f"- text input: {_text_input(meta)}",
+              f"- actions: {_action_space(cfg)}"]
     if meta.get("init_from"):
         src = meta["init_from"]
         if src.get("frozen_encoder"):
