@@ -24,9 +24,12 @@ training sequence's current frame lies before it: the part of a chunk that servi
 holds the expert's actions only, and the frames the policy saw before the hand-over are the
 first chunks' history (and node memory), as serving had them.
 
-The expert starts every skill with an open hand. A hand-over while the policy's fingers are
-closed would teach it to let go of a grasp and take it again, so such seeds are skipped
-(``holding``), as are those the policy's part alone finished (``policy done``).
+The expert takes over from the state the policy leaves (:func:`~cbfocus.sim.experts.takeover`):
+with the hand open it runs as in a demonstration; a pick-and-place skill's object already in the
+hand is carried and placed from the policy's own grasp (letting go of a good grasp to take it
+again would teach the wrong thing); fingers closed on nothing open first. A tool skill's hand-over
+with the hand closed has no expert and is skipped (``holding``), as are the seeds the policy's
+part alone finished (``policy done``).
 
 Only the atomic skills' plain training scenes, never a composition scene; seeds from
 ``CORRECTION_SEED_BASE`` up, apart from the demonstrations' (0 up) and the evaluation splits'
@@ -157,9 +160,8 @@ def correction_episode(env: StateRecorder, runner, skill: str, seed: int, chunks
     Returns ``{"outcome": "kept" | "policy done" | "holding" | "expert failed" | "error: ...",
     "handover": step}``."""
     from cbfocus.runner.stages import PredictOptions
-    from cbfocus.sim.convert import gripper_state
     from cbfocus.sim.episodes import observation
-    from cbfocus.sim.experts import solve
+    from cbfocus.sim.experts import finish, takeover
 
     obs, _ = env.reset(seed=seed)
     u = env.unwrapped
@@ -178,9 +180,10 @@ def correction_episode(env: StateRecorder, runner, skill: str, seed: int, chunks
         obs = env.observe()
     if bool(u.sub_skill_success()[skill][0]):
         return {"outcome": "policy done", "handover": step}
-    if gripper_state(env)[0].closing:   # the expert would open the hand first: no correction to learn
+    expert = takeover(env, skill)
+    if expert is None:   # a tool in the hand, held where the expert cannot plan from
         return {"outcome": "holding", "handover": step}
-    ok = solve(env, [skill], reset=False)[skill]
+    ok = finish(env, skill, expert)
     return {"outcome": "kept" if ok else "expert failed", "handover": step}
 
 

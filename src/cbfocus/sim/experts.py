@@ -91,28 +91,38 @@ def pick_and_place(env, planner, actor, place_xy, place_z: float, grasp: sapien.
     return True
 
 
-def take_out_of_bin(env, planner) -> bool:
+def _take_out_of_bin_spec(env, with_grasp: bool = True):
     u = env.unwrapped
     b = u.bin.pose.sp.p
-    return pick_and_place(env, planner, u.red, (b[0] - 0.16, b[1]), CUBE_HALF + 0.005)
+    return u.red, (b[0] - 0.16, b[1]), CUBE_HALF + 0.005, None
 
 
-def put_into_bin(env, planner) -> bool:
+def _put_into_bin_spec(env, with_grasp: bool = True):
     u = env.unwrapped
     b = u.bin.pose.sp.p
-    return pick_and_place(env, planner, u.blue, (b[0], b[1]), b[2] + 2 * BIN_WALL + CUBE_HALF + 0.005)
+    return u.blue, (b[0], b[1]), b[2] + 2 * BIN_WALL + CUBE_HALF + 0.005, None
 
 
-def _sort(skill: str):
+def _sort_spec(skill: str):
     obj, ell = SORT[skill]
 
-    def place(env, planner) -> bool:
+    def spec(env, with_grasp: bool = True):
         u = env.unwrapped
         actor, target = u.objects[obj], u.objects[ell].pose.sp.p
-        g = banana_grasp_pose(env, actor) if obj == "banana" else None
-        return pick_and_place(env, planner, actor, target[:2], REST_Z[obj] + 0.008, grasp=g)
+        g = banana_grasp_pose(env, actor) if obj == "banana" and with_grasp else None
+        return actor, target[:2], REST_Z[obj] + 0.008, g
 
-    return place
+    return spec
+
+
+def _pick_and_place_expert(spec):
+    """The expert of a pick-and-place skill whose ``spec(env)`` gives (actor, place xy, place z of
+    its centre, grasp pose or None for the top-down one; ``with_grasp=False``: None, for an object
+    already in the hand)."""
+    def run(env, planner) -> bool:
+        return pick_and_place(env, planner, *spec(env))
+
+    return run
 
 
 def slide(planner, start: sapien.Pose, end: sapien.Pose, pieces: int = 4) -> bool:
@@ -165,14 +175,24 @@ def push_stack_to_center(env, planner) -> bool:
         return move(planner, at(back, PUSH_Z)) and move(planner, at(back, 0.12))
 
 
-def lift_cube_to_center(env, planner) -> bool:
-    return pick_and_place(env, planner, env.unwrapped.objects["red cube"], CENTER, CUBE_HALF + 0.005)
+def _lift_cube_to_center_spec(env, with_grasp: bool = True):
+    return env.unwrapped.objects["red cube"], CENTER, CUBE_HALF + 0.005, None
 
 
-def stack_cube(env, planner) -> bool:
+def _stack_cube_spec(env, with_grasp: bool = True):
     u = env.unwrapped
     red = u.objects["red cube"].pose.sp.p
-    return pick_and_place(env, planner, u.objects["purple cube"], red[:2], red[2] + 2 * CUBE_HALF + 0.005)
+    return u.objects["purple cube"], red[:2], red[2] + 2 * CUBE_HALF + 0.005, None
+
+
+# pick-and-place skill -> its spec: what is carried where (the experts' plain runs and take-overs)
+PICK_AND_PLACE = {"take_out_of_bin": _take_out_of_bin_spec, "put_into_bin": _put_into_bin_spec,
+                  **{s: _sort_spec(s) for s in SORT}, "lift_cube_to_center": _lift_cube_to_center_spec,
+                  "stack_cube": _stack_cube_spec}
+take_out_of_bin = _pick_and_place_expert(_take_out_of_bin_spec)
+put_into_bin = _pick_and_place_expert(_put_into_bin_spec)
+lift_cube_to_center = _pick_and_place_expert(_lift_cube_to_center_spec)
+stack_cube = _pick_and_place_expert(_stack_cube_spec)
 
 
 TOOL_CARRY_Z = 0.09    # tcp height while a tool is carried over the cubes
@@ -274,11 +294,68 @@ push_past_obstacle = _push("push_past_obstacle", DIAGONAL, 0.17)
 
 
 SKILL_EXPERTS = {"take_out_of_bin": take_out_of_bin, "put_into_bin": put_into_bin,
-                 **{s: _sort(s) for s in SORT}, "push_stack_to_center": push_stack_to_center,
+                 **{s: _pick_and_place_expert(_sort_spec(s)) for s in SORT}, "push_stack_to_center": push_stack_to_center,
                  "lift_cube_to_center": lift_cube_to_center, "stack_cube": stack_cube,
                  "pull_cube_with_tool": pull_cube_with_tool, "push_cube_with_stick": push_cube_with_stick,
                  "pull_around_obstacle_left": pull_around_obstacle_left,
                  "pull_around_obstacle_right": pull_around_obstacle_right, "push_past_obstacle": push_past_obstacle}
+
+
+def place_held(env, planner, actor, place_xy, place_z: float) -> bool:
+    """Carry ``actor``, already in the hand, and set it down with its centre at ``place_xy`` and
+    ``place_z``: the grasp as the hand holds it (its offset from the actor's centre and the wrist's
+    turn kept), up to a carry height clear of where it starts and where it goes, over, down, open."""
+    u = env.unwrapped
+    tcp = u.agent.tcp.pose.sp
+    off = np.asarray(tcp.p) - np.asarray(actor.pose.sp.p)
+    carry = max(float(actor.pose.sp.p[2]), float(place_z)) + LIFT + off[2]
+    over = [place_xy[0] + off[0], place_xy[1] + off[1]]
+    planner.close_gripper()   # a new planner commands an open hand until told otherwise
+    for pose in (sapien.Pose([tcp.p[0], tcp.p[1], max(carry, tcp.p[2])], tcp.q), sapien.Pose([*over, carry], tcp.q),
+                 sapien.Pose([*over, place_z + off[2]], tcp.q)):
+        if not move(planner, pose):
+            return False
+    planner.open_gripper()
+    planner.move_to_pose_with_screw(sapien.Pose([*over, carry], tcp.q))
+    return True
+
+
+def takeover(env, skill: str):
+    """The expert that finishes ``skill`` from the state the env is in, for an expert correction:
+    the plain expert when the hand is open, or when closed fingers are how it begins anyway (the
+    stack push); for a pick-and-place skill whose object is in the hand, :func:`place_held` from
+    that grasp; with the hand closed on nothing, open it, rise 5 cm and run the plain expert.
+    None where no expert starts from here (a tool skill with the hand closed: the tool may be held
+    anywhere along its handle)."""
+    from cbfocus.sim.convert import gripper_state   # the data set's reading of the fingers
+
+    plain = SKILL_EXPERTS[skill]
+    if not gripper_state(env)[0].closing or skill == "push_stack_to_center":
+        return plain
+    if skill not in PICK_AND_PLACE:
+        return None
+    actor, place_xy, place_z, _ = PICK_AND_PLACE[skill](env, with_grasp=False)
+    if bool(np.asarray(env.unwrapped.agent.is_grasping(actor).cpu())[0]):
+        return lambda env_, planner: place_held(env_, planner, actor, place_xy, place_z)
+
+    def reopen(env_, planner) -> bool:
+        planner.open_gripper()
+        tcp = env_.unwrapped.agent.tcp.pose.sp
+        return move(planner, sapien.Pose(np.asarray(tcp.p) + [0, 0, 0.05], tcp.q)) and plain(env_, planner)
+
+    return reopen
+
+
+def finish(env, skill: str, expert) -> bool:
+    """Run ``expert`` (from :func:`takeover`) from the env's state, let the scene settle, and say
+    whether ``skill``'s predicate holds."""
+    planner = planner_for(env)
+    try:
+        expert(env, planner)
+        settle(env, planner)
+    finally:
+        planner.close()
+    return bool(env.unwrapped.sub_skill_success()[skill][0])
 
 
 def settle(env, planner, steps: int = 10) -> None:
