@@ -189,10 +189,6 @@ def _stack_cube_spec(env, with_grasp: bool = True):
 PICK_AND_PLACE = {"take_out_of_bin": _take_out_of_bin_spec, "put_into_bin": _put_into_bin_spec,
                   **{s: _sort_spec(s) for s in SORT}, "lift_cube_to_center": _lift_cube_to_center_spec,
                   "stack_cube": _stack_cube_spec}
-take_out_of_bin = _pick_and_place_expert(_take_out_of_bin_spec)
-put_into_bin = _pick_and_place_expert(_put_into_bin_spec)
-lift_cube_to_center = _pick_and_place_expert(_lift_cube_to_center_spec)
-stack_cube = _pick_and_place_expert(_stack_cube_spec)
 
 
 TOOL_CARRY_Z = 0.09    # tcp height while a tool is carried over the cubes
@@ -293,9 +289,8 @@ pull_around_obstacle_right = _pull("pull_around_obstacle_right", DIAGONAL, 0.17)
 push_past_obstacle = _push("push_past_obstacle", DIAGONAL, 0.17)
 
 
-SKILL_EXPERTS = {"take_out_of_bin": take_out_of_bin, "put_into_bin": put_into_bin,
-                 **{s: _pick_and_place_expert(_sort_spec(s)) for s in SORT}, "push_stack_to_center": push_stack_to_center,
-                 "lift_cube_to_center": lift_cube_to_center, "stack_cube": stack_cube,
+SKILL_EXPERTS = {**{s: _pick_and_place_expert(spec) for s, spec in PICK_AND_PLACE.items()},
+                 "push_stack_to_center": push_stack_to_center,
                  "pull_cube_with_tool": pull_cube_with_tool, "push_cube_with_stick": push_cube_with_stick,
                  "pull_around_obstacle_left": pull_around_obstacle_left,
                  "pull_around_obstacle_right": pull_around_obstacle_right, "push_past_obstacle": push_past_obstacle}

@@ -257,17 +257,19 @@ def absolute_texts(cfg, skill_texts: dict[str, str], texts_by_skill: dict[str, s
 
 
 def with_joint_ref(data: dict[str, np.ndarray], cfg, texts: Sequence[str] = (),
-                   skill_texts: dict[str, str] | None = None) -> dict[str, np.ndarray]:
+                   skill_texts: dict[str, str] | None = None,
+                   texts_by_skill: dict[str, set[str]] | None = None) -> dict[str, np.ndarray]:
     """``data`` with ``joint_ref``, the raw joint positions relative actions are offset from (the
     first ``action_dim - 1`` robot-state entries), for a policy with relative actions; call it
     before the states are normalized. With ``cfg.absolute_skills``, also ``absolute``: per frame,
     whether its text (``texts[text_id]``) is one of those skills' (``skill_texts``), whose chunks
-    stay absolute."""
+    stay absolute (``texts_by_skill``, every skill's texts, also refuses another skill that carries
+    one of them: :func:`absolute_texts`)."""
     if getattr(cfg, "action_space", "absolute") != "relative":
         return data
     out = {**data, "joint_ref": np.asarray(data["state"][:, :cfg.action_dim - 1], np.float32).copy()}
     if getattr(cfg, "absolute_skills", None):
-        keep = absolute_texts(cfg, skill_texts or {})
+        keep = absolute_texts(cfg, skill_texts or {}, texts_by_skill)
         by_id = np.array([t in keep for t in texts], bool)
         out["absolute"] = by_id[np.asarray(data["text_id"], np.int64)]
     return out

@@ -41,7 +41,7 @@ from cbfocus.models.text import TextEncoder
 from cbfocus.policy.checkpoint import save_checkpoint
 from cbfocus.policy.diffusion import training_scheduler
 from cbfocus.policy.normalizer import PolicyNormalizer, RangeNormalizer
-from cbfocus.training.dataset import EpisodeStore, SequenceSampler, absolute_texts, with_joint_ref
+from cbfocus.training.dataset import EpisodeStore, SequenceSampler, with_joint_ref
 
 STATE_FILE, STATE_JSON = "train_state.safetensors", "train_state.json"
 
@@ -229,11 +229,9 @@ class Trainer:
         else:
             data, ends = store.load_episodes(episodes)
         self.relative = cfg.action_space == "relative"
-        # per text id: whether its chunks stay absolute (a per-skill action space)
-        absolute = absolute_texts(cfg, store.skill_texts(episodes), store.texts_by_skill(episodes))
-        self.absolute_ids = np.array([t in absolute for t in store.texts], bool)
+        skill_texts = store.skill_texts(episodes)
         if self.relative:   # chunks offset from the newest frame's raw joints: fitted on every sequence's
-            data = with_joint_ref(data, cfg, store.texts, store.skill_texts(episodes))
+            data = with_joint_ref(data, cfg, store.texts, skill_texts, store.texts_by_skill(episodes))
             chunks = SequenceSampler.for_policy(data, ends, cfg)
             every = np.arange(len(chunks))
             drawn, kept = chunks.chunks(every), chunks.absolute_rows(every)
@@ -280,7 +278,7 @@ class Trainer:
         seq_text = np.asarray(data["text_id"])[self.sampler.indices[:, 0]]
         self.groups = [np.flatnonzero(seq_text == k) for k in np.unique(seq_text)]
         self.step = 0
-        self.meta = {"texts": self.texts, "skill_texts": store.skill_texts(episodes), "store": str(store.path),
+        self.meta = {"texts": self.texts, "skill_texts": skill_texts, "store": str(store.path),
                      "episodes": store.n_episodes if episodes is None else [int(e) for e in episodes],
                      "train": json.loads(tcfg.model_dump_json()), "processes": self.dist.world,
                      "precision": str(self.amp).replace("torch.", "") if self.amp else "float32"}
@@ -462,7 +460,7 @@ class Trainer:
                 picks, noise, t = self.draw(rng, gen)
                 nb = self.sampler.batch(picks[rows])
                 if self.relative:
-                    nb["action"] = self.normalizer.normalize_chunks(nb["action"], self.absolute_ids[nb["text_id"]])
+                    nb["action"] = self.normalizer.normalize_chunks(nb["action"], self.sampler.absolute_rows(picks[rows]))
                 batch = self._tensor_batch(nb)
                 text = self.text_table[torch.from_numpy(nb["text_id"]).long().to(self.device)]
                 with torch.autocast(self.device.type, dtype=self.amp or torch.float32, enabled=self.amp is not None):
