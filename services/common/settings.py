@@ -11,6 +11,8 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 SERVICES = ("planner", "perception", "relations", "graph", "policy")
 # the checkpoint this repository ships (trained by its own pipeline; see its MODEL_CARD.md)
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "cbf-cpu-13skills"
+# the learned segmenter this repository ships (python -m cbfocus.training.segmenter; its MODEL_CARD.md)
+SHIPPED_SEGMENTER = Path(__file__).resolve().parents[2] / "checkpoints" / "segmenter"
 FRESH = "fresh"
 
 
@@ -42,7 +44,9 @@ class StackSettings(BaseSettings):
     request_timeout_s: float = 10.0        # planner -> service calls
     retries: int = 2                       # bounded retries of idempotent internal calls
 
-    segmenter: Literal["oracle", "color", "onnx"] = "oracle"
+    segmenter: Literal["oracle", "color", "onnx", "learned"] = "oracle"
+    # the learned segmenter's checkpoint folder; unset: the shipped one (SHIPPED_SEGMENTER)
+    segmenter_checkpoint: str | None = None
     sam_encoder: str | None = None
     sam_decoder: str | None = None
     points_per_node: int = 100

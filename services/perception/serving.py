@@ -6,7 +6,7 @@ from cbfocus.graph.builder import FocusError, GraphBuilder, Perception, perceive
 from cbfocus.perception.segment import SegmentationError, make_segmenter
 from cbfocus.relations.geometric import GeometricRelations
 from services.common.protocol import ServiceError
-from services.common.settings import StackSettings
+from services.common.settings import SHIPPED_SEGMENTER, StackSettings
 from services.perception.protocol import (
     NodeOut, SegmentRequest, SegmentResponse, tcp_of, to_camera_frames, to_focus_objects,
 )
@@ -16,6 +16,8 @@ def make_builder(s: StackSettings) -> GraphBuilder:
     kw = {}
     if s.segmenter == "onnx":
         kw = {"encoder_path": s.sam_encoder or "", "decoder_path": s.sam_decoder or ""}
+    elif s.segmenter == "learned":
+        kw = {"checkpoint": s.segmenter_checkpoint or str(SHIPPED_SEGMENTER)}
     return GraphBuilder(make_segmenter(s.segmenter, **kw), GeometricRelations(), points_per_node=s.points_per_node)
 
 

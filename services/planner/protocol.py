@@ -72,6 +72,7 @@ class FocusNode(_M):
     centroid: list[float] | None     # world frame, metres; None when the node has no points
     points: int
     mask_area: int
+    from_memory: bool = False        # no camera showed it in this frame: node memory carried its points
 
 
 class FocusEdge(_M):

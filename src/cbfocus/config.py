@@ -216,6 +216,51 @@ class TrainConfig(_Cfg):
     balance_skills: bool = False
 
 
+class SegmenterConfig(_Cfg):
+    """The text-prompted segmenter (:mod:`cbfocus.models.segmenter`): one RGB-D camera image and one
+    object's name, as its text embedding, give that object's mask (Grounded-SAM's interface).
+
+    The image is resized to ``image_size``; depth (metres) is divided by ``max_depth`` and clipped
+    to [0, 1]. The encoder halves the resolution at every level (``channels``); the decoder's
+    features feed a per-pixel MLP of ``head_hidden`` units whose weights the text gives, so one
+    image pass serves every name asked for."""
+
+    image_size: int = Field(128, ge=16, multiple_of=16)
+    channels: tuple[int, ...] = (16, 32, 48, 64)
+    groups: int = 8
+    text_encoder: Literal["minilm", "open_clip"] = "minilm"   # the policy's own (TextConfig.encoder)
+    text_dim: int = 384
+    text_hidden: int = 128
+    head_hidden: int = Field(16, ge=1)
+    max_depth: float = Field(2.0, gt=0)
+    threshold: float = Field(0.5, gt=0, lt=1)   # mask probability
+
+    @model_validator(mode="after")
+    def _check(self) -> "SegmenterConfig":
+        if len(self.channels) < 2:
+            raise ValueError("channels needs at least two levels")
+        if any(c % self.groups for c in self.channels):
+            raise ValueError(f"channels {self.channels} must be multiples of groups={self.groups}")
+        if self.image_size % 2 ** len(self.channels):
+            raise ValueError(f"image_size {self.image_size} must be divisible by 2**{len(self.channels)}")
+        return self
+
+
+class SegmenterTrainConfig(_Cfg):
+    """Optimisation of the segmenter (``python -m cbfocus.training.segmenter``)."""
+
+    steps: int = Field(3000, ge=1)
+    batch_size: int = Field(16, ge=1)      # frames a step
+    prompts: int = Field(4, ge=1)          # names asked a frame: the objects it shows, then absent ones
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    seed: int = 0
+    val_fraction: float = Field(0.1, ge=0, lt=1)
+    log_every: int = 50
+    checkpoint_every: int = 500
+
+
 def preset(name: str, **overrides) -> PolicyConfig:
     """A named preset, with top-level field overrides."""
     if name == "paper":

@@ -235,7 +235,7 @@ class GraphBuilder:
 def perceive_scene(builder: GraphBuilder, frames: list[CameraFrame], names: list[str] | None = None, *,
                    tcp_pose: np.ndarray | None = None, gripper_width: float = 0.08) -> Perception:
     """The nodes (and masks) of every object of the observation (``names``, or those the segmenter finds in
-    the frames: :meth:`OracleSegmenter.discover`), each with the colour it is seen in; the
+    the frames: the segmenter's ``discover``), each with the colour it is seen in; the
     gripper first. Objects no camera sees are left out."""
     if names is None:
         discover = getattr(builder.segmenter, "discover", None)
@@ -244,7 +244,7 @@ def perceive_scene(builder: GraphBuilder, frames: list[CameraFrame], names: list
                              "pass the object names")
         names = []
         for f in frames:
-            names += [n for n in discover(f.extras) if n not in names and n != GRIPPER]
+            names += [n for n in discover(f.rgb, f.depth, f.extras) if n not in names and n != GRIPPER]
     p = builder.perceive(frames, [FocusObject(n) for n in names], tcp_pose=tcp_pose, gripper_width=gripper_width,
                          missing="omit")
     for node in p.nodes:

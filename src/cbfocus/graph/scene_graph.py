@@ -152,8 +152,11 @@ class SceneGraph:
 
     def summary(self) -> dict[str, list[dict]]:
         """What to draw of the graph: each node's name, role, centroid (None without points),
-        point count and mask area, and the edges as (src, relation, dst)."""
+        point count, mask area and whether node memory carried it (an object no camera showed in
+        this frame: its points are from the frame it was last seen in), and the edges as (src,
+        relation, dst)."""
         return {"nodes": [{"name": n.name, "role": n.role.value, "points": len(n.points), "mask_area": int(n.mask_area),
+                           "from_memory": n.role != Role.GRIPPER and int(n.mask_area) == 0,
                            "centroid": [round(float(x), 4) for x in n.points.mean(0)] if len(n.points) else None}
                           for n in self.nodes],
                 "edges": [{"src": e.src, "relation": e.relation.value, "dst": e.dst} for e in self.edges]}

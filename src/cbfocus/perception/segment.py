@@ -6,6 +6,8 @@
   components, on real RGB with no model.
 * :class:`OnnxSamSegmenter` runs a SAM-style image encoder + prompt decoder exported to
   ONNX, prompted with one box per object.
+* :class:`~cbfocus.perception.learned.LearnedSegmenter` runs the project's own text-prompted
+  segmenter, trained on rendered frames (ONNX), for a closed vocabulary of object names.
 
 An object that is known but not visible gets an all-false mask. A name a segmenter cannot
 resolve at all raises :class:`SegmentationError`.
@@ -94,7 +96,7 @@ class OracleSegmenter:
         return out
 
 
-    def discover(self, extras: dict[str, Any] | None, background: tuple[str, ...] = BACKGROUND,
+    def discover(self, rgb, depth, extras: dict[str, Any] | None, background: tuple[str, ...] = BACKGROUND,
                  min_pixels: int = 4) -> list[str]:
         """The names of the objects this camera sees (at least ``min_pixels`` pixels), in id
         order, without the background (``fnmatch`` patterns over normalized names: the table,
@@ -287,8 +289,14 @@ class OnnxSamSegmenter:
         return out
 
 
+def _learned(**kwargs: Any) -> Segmenter:
+    from cbfocus.perception.learned import LearnedSegmenter
+
+    return LearnedSegmenter(**kwargs)
+
+
 def make_segmenter(kind: str, **kwargs: Any) -> Segmenter:
-    kinds = {"oracle": OracleSegmenter, "color": ColorSegmenter, "onnx": OnnxSamSegmenter}
+    kinds = {"oracle": OracleSegmenter, "color": ColorSegmenter, "onnx": OnnxSamSegmenter, "learned": _learned}
     if kind not in kinds:
         raise SegmentationError(f"unknown segmenter {kind!r}; choose one of {sorted(kinds)}")
     return kinds[kind](**kwargs)

@@ -6,6 +6,7 @@
     python -m cbfocus.sim dataset [--out data] [-n 100] [--workers 2] [--frame-stride 4]   all 13 skills -> data/skills.zarr
     python -m cbfocus.sim demos --skill put_into_bin -n 100 --workers 2 --out demos/
     python -m cbfocus.sim corrections --skill stack_cube -n 30 --checkpoint CKPT --out data/corrections
+    python -m cbfocus.sim segframes [--demos data/demos] [--out data/segframes.zarr] [--per-skill 40] [--frames 5]
     python -m cbfocus.sim convert demos/ --skill put_into_bin --out data/put_into_bin.zarr [--workers 2] [--frame-stride 4]
     python -m cbfocus.sim lengths [--demos data/demos] [--out bench/results/expert_lengths.json]
     python -m cbfocus.sim replay demos/CBF-PutIntoBin-v1.put_into_bin.w0.<run>.h5 [--episode 0] [--out x.mp4]
@@ -159,6 +160,8 @@ def main(argv=None) -> int:
     sub.add_parser("demos", help="generate expert demonstrations (see its --help)", add_help=False)
     sub.add_parser("corrections", help="the policy drives, the expert takes over: correction episodes (see its --help)",
                    add_help=False)
+    sub.add_parser("segframes", help="labelled camera frames for the learned segmenter (see its --help)",
+                   add_help=False)
     c = sub.add_parser("convert", help="demonstrations -> scene-graph episode store (zarr)")
     c.add_argument("demo_dir")
     c.add_argument("--skill", required=True, choices=sorted(TRAINING))
@@ -182,11 +185,13 @@ def main(argv=None) -> int:
     p.add_argument("--episode", type=int, default=0)
     p.add_argument("--out")
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] in (["demos"], ["corrections"]):
+    if argv[:1] in (["demos"], ["corrections"], ["segframes"]):
         if argv[0] == "demos":
             from cbfocus.sim.demos import main as verb_main
-        else:
+        elif argv[0] == "corrections":
             from cbfocus.sim.corrections import main as verb_main
+        else:
+            from cbfocus.sim.segframes import main as verb_main
 
         if not {"-h", "--help"} & set(argv):
             if rc := _sim_setup():

@@ -1,0 +1,120 @@
+"""The learned text-prompted segmenter as a perception backend (``CBF_SEGMENTER=learned``).
+
+A checkpoint folder from ``python -m cbfocus.training.segmenter --release``: ``config.json`` (the
+architecture and the closed vocabulary), ``model.safetensors`` (weights, and the vocabulary's text
+embeddings) and ``segmenter.onnx``. Served with ONNX Runtime (``backend="onnx"``, the default) or
+with torch from the same weights (``"torch"``, what the parity test compares it with).
+
+Each camera frame is encoded once; every name asked costs one pass of the small mask head. A
+name outside the vocabulary raises :class:`~cbfocus.perception.segment.SegmentationError` (the
+services answer 422), never an empty mask; a known object the frame does not show gets an empty
+mask, so that node memory carries it. The simulator's ids, when the frame has them, are not read.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from cbfocus.config import SegmenterConfig
+from cbfocus.perception.segment import SegmentationError, normalize_name
+
+CHECKPOINT_TYPE = "text_segmenter"
+
+
+class LearnedSegmenter:
+    name = "learned"
+
+    def __init__(self, checkpoint: str | Path, backend: str = "onnx", min_pixels: int = 4,
+                 intra_op_threads: int = 1) -> None:
+        path = Path(checkpoint)
+        try:
+            meta = json.loads((path / "config.json").read_text())
+        except (OSError, ValueError) as exc:
+            raise SegmentationError(f"no learned segmenter checkpoint at {str(path)!r}: {exc}") from None
+        if meta.get("type") != CHECKPOINT_TYPE:
+            raise SegmentationError(f"{str(path)!r} is not a {CHECKPOINT_TYPE} checkpoint")
+        self.path, self.meta = path, meta
+        self.cfg = SegmenterConfig.model_validate(meta["config"])
+        self.vocabulary = [normalize_name(n) for n in meta["vocabulary"]]
+        self.index = {n: i for i, n in enumerate(self.vocabulary)}
+        self.min_pixels = min_pixels
+        from safetensors.numpy import load_file
+
+        weights = load_file(str(path / "model.safetensors"))
+        self.embeddings = np.asarray(weights.pop("vocabulary"), np.float32)
+        if self.embeddings.shape != (len(self.vocabulary), self.cfg.text_dim):
+            raise SegmentationError(f"{str(path)!r}: the vocabulary's embeddings do not match its config")
+        if backend == "onnx":
+            import onnxruntime as ort
+
+            so = ort.SessionOptions()
+            so.intra_op_num_threads, so.inter_op_num_threads = intra_op_threads, 1
+            self.session = ort.InferenceSession(str(path / "segmenter.onnx"), so, providers=["CPUExecutionProvider"])
+            self._run = lambda img, txt: self.session.run(None, {"image": img, "texts": txt})[0]
+        elif backend == "torch":
+            import torch
+
+            from cbfocus.models.segmenter import OneImageSegmenter, TextSegmenterNet
+
+            net = TextSegmenterNet(self.cfg)
+            net.load_state_dict({k[4:]: torch.from_numpy(v) for k, v in weights.items() if k.startswith("net.")})
+            mod = OneImageSegmenter(net.eval())
+
+            def run(img, txt):
+                with torch.no_grad():
+                    return mod(torch.from_numpy(img), torch.from_numpy(txt)).numpy()
+            self._run = run
+        else:
+            raise SegmentationError(f"unknown learned segmenter backend {backend!r}; choose onnx or torch")
+        self.backend = backend
+
+    def _indices(self, names: list[str]) -> list[int]:
+        out = []
+        for name in names:
+            i = self.index.get(normalize_name(name))
+            if i is None:
+                raise SegmentationError(f"unknown object name {name!r}: the learned segmenter knows only "
+                                        f"{self.vocabulary}")
+            out.append(i)
+        return out
+
+    def probabilities(self, rgb: np.ndarray, depth: np.ndarray | None, names: list[str]) -> np.ndarray:
+        """(K, S, S) mask probabilities of ``names`` at the network's resolution."""
+        from cbfocus.models.segmenter import image_tensor
+
+        idx = self._indices(names)
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 3 or rgb.shape[2] < 3:
+            raise SegmentationError(f"rgb must be (H, W, 3), got {rgb.shape}")
+        if not idx:
+            return np.zeros((0, self.cfg.image_size, self.cfg.image_size), np.float32)
+        img = image_tensor(rgb, depth, self.cfg)[None]
+        logits = np.asarray(self._run(img, self.embeddings[idx]), np.float32)
+        return 0.5 * (1.0 + np.tanh(0.5 * logits))   # the logistic function, without overflow
+
+    def segment(self, rgb, depth, names, extras=None) -> dict[str, np.ndarray]:
+        if rgb is None:
+            raise SegmentationError("the learned segmenter needs an RGB image")
+        prob = self.probabilities(rgb, depth, list(names))
+        H, W = np.asarray(rgb).shape[:2]
+        out = {}
+        for name, p in zip(names, prob):
+            m = p > self.cfg.threshold
+            if m.shape != (H, W):
+                m = cv2.resize(m.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
+            out[name] = m if int(m.sum()) >= self.min_pixels else np.zeros((H, W), bool)
+        return out
+
+    def discover(self, rgb, depth, extras: dict[str, Any] | None = None, min_pixels: int | None = None) -> list[str]:
+        """The vocabulary's objects this camera shows (a mask of at least ``min_pixels``), in
+        vocabulary order. The vocabulary holds no background names."""
+        if rgb is None:
+            raise SegmentationError("the learned segmenter needs an RGB image")
+        masks = self.segment(rgb, depth, self.vocabulary)
+        least = self.min_pixels if min_pixels is None else min_pixels
+        return [n for n in self.vocabulary if int(masks[n].sum()) >= least]

@@ -1,0 +1,77 @@
+"""The perception service with the learned segmenter (CBF_SEGMENTER=learned), as its own uvicorn
+process in a real stack: a frame of a real ManiSkill scene gets the masks of known names, an
+unknown name a clear 422, and the simulator's ids in the frame are not what it reads."""
+
+import os
+
+import httpx
+import numpy as np
+import pytest
+
+from cbfocus import wire
+from services.common.settings import StackSettings
+from services.launch import Stack
+from tests.stack import PORT_VARS, free_ports
+
+MP = {"Content-Type": "application/msgpack", "Accept": "application/msgpack"}
+
+
+@pytest.fixture(scope="module")
+def perception(segmenter_checkpoint, tmp_path_factory):
+    saved = dict(os.environ)
+    log = open(tmp_path_factory.mktemp("stack") / "stack.log", "w")
+    os.environ.update(dict(zip(PORT_VARS, map(str, free_ports(len(PORT_VARS))))))
+    os.environ.update({"CBF_CHECKPOINT": "fresh", "CBF_POLICY_PRESET": "tiny", "CBF_TORCH_THREADS": "1",
+                       "CBF_SEGMENTER": "learned", "CBF_SEGMENTER_CHECKPOINT": str(segmenter_checkpoint),
+                       "HF_HUB_OFFLINE": "1"})
+    st = Stack(StackSettings(), log=log)
+    try:
+        st.start()
+        with httpx.Client(base_url=st.s.url("perception"), timeout=60) as c:
+            yield c
+    finally:
+        st.stop()
+        log.close()
+        os.environ.clear()
+        os.environ.update(saved)
+
+
+@pytest.fixture(scope="module")
+def frame(segmenter_frames):
+    """A real observation of the put_into_bin training scene, as the sim client sends it."""
+    from clients.sim import observation
+    from cbfocus.sim.episodes import make_env
+
+    env = make_env("CBF-PutIntoBin-v1")
+    try:
+        obs, _ = env.reset(seed=0)
+        return observation(env, obs)
+    finally:
+        env.close()
+
+
+def segment(perception, o, names, **kw):
+    body = {"frames": o["frames"], "objects": [{"name": n} for n in names], "gripper": o["gripper"], **kw}
+    return perception.post("/segment", content=wire.packb(body), headers=MP)
+
+
+def test_known_names_get_masks_unknown_names_a_422(perception, frame):
+    assert perception.get("/readyz").json().get("segmenter") == "learned"
+    r = segment(perception, frame, ["bin", "yellow tool"], keep_hidden=True)
+    assert r.status_code == 200, r.text
+    nodes = {n["name"]: n for n in wire.unpackb(r.content)["nodes"]}
+    assert set(nodes) == {"gripper", "bin", "yellow tool"}
+    assert nodes["bin"]["mask_area"] > 50 and len(nodes["bin"]["points"]) > 0
+    r = segment(perception, frame, ["bin", "purple elephant"])
+    assert r.status_code == 422, r.text
+    assert "purple elephant" in r.json()["error"] and r.json()["field"] == "objects"
+
+
+def test_the_simulator_ids_are_not_read(perception, frame):
+    a = wire.unpackb(segment(perception, frame, ["bin"], keep_hidden=True).content)
+    blind = {**frame, "frames": [{**f, "segmentation": np.zeros_like(f["segmentation"]), "id_to_name": {0: "nothing"}}
+                                 for f in frame["frames"]]}
+    b = wire.unpackb(segment(perception, blind, ["bin"], keep_hidden=True).content)
+    pick = lambda r: next(n for n in r["nodes"] if n["name"] == "bin")   # noqa: E731
+    assert pick(a)["mask_area"] == pick(b)["mask_area"] > 0
+    assert np.allclose(pick(a)["points"], pick(b)["points"])
