@@ -28,8 +28,11 @@ DEMO_SEEDS ?= 3
 DEMO_SCENE ?= CBF-CubeOutAndIn-v1
 # one process serves every stage (embedded planner), the sim client's episodes run beside it
 STACK_ENV = CBF_CHECKPOINT=$(CKPT) CBF_PLANNER_MODE=embedded CBF_TORCH_THREADS=1
+# the shipped policy's action space: offsets from the current joints, but absolute joint targets for the
+# four skills that lost with offsets (docs/experiments.md, "A per-skill action space")
+ABSOLUTE_SKILLS ?= pull_around_obstacle_left,pull_around_obstacle_right,pull_cube_with_tool,push_past_obstacle
 TRAIN_CMD = $(PY) -m cbfocus.training --store $(DATA)/skills.zarr --out $(RUN) --preset cpu --steps $(STEPS) --batch-size 64 \
-  $(if $(STOP_AT),--stop-at $(STOP_AT))
+  --action-space relative --absolute-skills $(ABSOLUTE_SKILLS) $(if $(STOP_AT),--stop-at $(STOP_AT))
 
 ## install + main job: the shipped checkpoint behind the whole stack; composition episodes of one family
 ## driven over HTTP by the simulated robot client; sub-goal outcomes as they happen, an mp4 per episode,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 from cbfocus.graph.builder import FocusError, GraphBuilder, Perception, perceive_scene
 from cbfocus.perception.segment import SegmentationError, make_segmenter
 from cbfocus.relations.geometric import GeometricRelations
@@ -12,7 +14,13 @@ from services.perception.protocol import (
 )
 
 
+log = logging.getLogger("cbfocus.services")
+
+
 def make_builder(s: StackSettings) -> GraphBuilder:
+    if s.segmenter == "oracle":
+        log.warning("CBF_SEGMENTER=oracle: object masks come from the simulator's segmentation ids, which no real "
+                    "camera has; a robot needs CBF_SEGMENTER=learned (or color, onnx)")
     kw = {}
     if s.segmenter == "onnx":
         kw = {"encoder_path": s.sam_encoder or "", "decoder_path": s.sam_decoder or ""}

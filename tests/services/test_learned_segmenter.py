@@ -1,6 +1,6 @@
 """The perception service with the learned segmenter (CBF_SEGMENTER=learned), as its own uvicorn
 process in a real stack: a frame of a real ManiSkill scene gets the masks of known names, an
-unknown name a clear 422, and the simulator's ids in the frame are not what it reads."""
+unknown name a clear 422, and the simulator's ids in the frame are not what an object's mask comes from."""
 
 import os
 

@@ -8,7 +8,10 @@ with torch from the same weights (``"torch"``, what the parity test compares it 
 Each camera frame is encoded once; every name asked costs one pass of the small mask head. A
 name outside the vocabulary raises :class:`~cbfocus.perception.segment.SegmentationError` (the
 services answer 422), never an empty mask; a known object the frame does not show gets an empty
-mask, so that node memory carries it. The simulator's ids, when the frame has them, are not read.
+mask, so that node memory carries it. The simulator's ids, when the frame has them, are not read for
+any object. The gripper node is not the segmenter's: :class:`~cbfocus.graph.builder.GraphBuilder`
+takes the hand links' pixels (the robot's own links, which a real robot gets by rendering its model
+at its joint state; in simulation their ids), else points on a model of the hand at the TCP pose.
 """
 
 from __future__ import annotations
