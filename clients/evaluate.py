@@ -18,8 +18,8 @@ each with its own client and scene. Per episode one JSON line in ``<out>/episode
 of the run), with the served checkpoint's id, sampling, text conditioning and whether the arm
 returned to its start pose between sub-goals (the planner's ``/metadata``); an interrupted run
 resumes, losing at most the episode being written and skipping the episodes already there of the
-same checkpoint, sampling, conditioning, return, step limit, budget rule and sub-skill budgets
-whose noise was seeded as now.
+same checkpoint, sampling, conditioning, return, step limit, budget rule, sub-skill budgets and
+segmenter whose noise was seeded as now.
 Every chunk's diffusion noise is seeded from the episode's seed, so an episode replays exactly on
 the same machine. An episode the stack could not serve (it was down, refused the client, or a
 worker died) is not recorded, and the command exits 1 after the others. Then ``<out>/results.md``
@@ -150,14 +150,14 @@ def _init_worker(url: str, token: str | None, threads: int, verbose: bool = Fals
 
 
 def _episode(job: tuple[str, int, str | None, int | None, str | None, str | None, str | None, int | None, bool,
-                        str]) -> dict:
+                        str, str]) -> dict:
     """Run one episode in a worker; its record goes back to the parent, the one writer of the run's records."""
     import httpx
 
     from clients.client import FocusClientError
     from clients.sim import run_episode
 
-    env_id, seed, video, max_steps, checkpoint_id, sampling, conditioning, execute, returns, on_budget = job
+    env_id, seed, video, max_steps, checkpoint_id, sampling, conditioning, execute, returns, on_budget, segmenter = job
     t0 = time.perf_counter()
 
     def say(text: str) -> None:
@@ -173,6 +173,7 @@ def _episode(job: tuple[str, int, str | None, int | None, str | None, str | None
     rec["wall_s"] = round(time.perf_counter() - t0, 2)
     rec["checkpoint_id"], rec["sampling"], rec["max_steps"] = checkpoint_id, sampling, max_steps
     rec["conditioning"], rec["sample_seed"], rec["return_to_start"] = conditioning, seed, returns
+    rec["segmenter"] = segmenter
     if _CLIENT.get("verbose"):
         say(f"score {rec['score']:.2f} ({rec.get('ended', rec.get('error'))}), sub-skills {rec['sub_skills']}, "
             f"{rec.get('steps', 0)} steps in {rec['wall_s']:.0f} s")
@@ -192,10 +193,12 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
         max_steps: int | None = None, verbose: bool = False,
         checkpoint_id: str | None = None, sampling: str | None = None,
         conditioning: str | None = None, execute: int | None = None,
-        return_to_start: bool = False, on_budget: str = "next") -> tuple[list[dict], int, list[dict]]:
+        return_to_start: bool = False, on_budget: str = "next",
+        segmenter: str = "oracle") -> tuple[list[dict], int, list[dict]]:
     """Every (scene, seed) episode not yet under ``out`` for this checkpoint, sampling (the
     executed actions a chunk included), text conditioning, return between sub-goals, step limit,
-    budget rule and sub-skill budgets; returns the records of these scenes and seeds, how many ran now, and the unserved ones."""
+    budget rule, sub-skill budgets and segmenter (a record without one used the oracle); returns the
+    records of these scenes and seeds, how many ran now, and the unserved ones."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
 
@@ -210,11 +213,11 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
             if old and (old.get("checkpoint_id"), old.get("sampling"), old.get("conditioning"), old.get("max_steps"),
                         old.get("sample_seed"), old.get("return_to_start", False), old.get("on_budget", "end")) \
                     == (checkpoint_id, sampling, conditioning, max_steps, seed, return_to_start, on_budget) \
-                    and old.get("budgets") == current_budgets(old):
+                    and old.get("budgets") == current_budgets(old) and old.get("segmenter", "oracle") == segmenter:
                 records.append(old)
             else:
                 jobs.append((env_id, seed, str(out / "videos") if i < videos else None, max_steps,
-                             checkpoint_id, sampling, conditioning, execute, return_to_start, on_budget))
+                             checkpoint_id, sampling, conditioning, execute, return_to_start, on_budget, segmenter))
     bar = tqdm(total=len(jobs) + len(records), initial=len(records), desc="episodes", disable=not progress,
                dynamic_ncols=True)
     scores: list[float] = [r["score"] for r in records]
@@ -251,9 +254,12 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
 def summarize(records: list[dict], scenes: list[tuple[str, str, str]], checkpoint_sha: str | None,
               seeds: list[int], wall_s: float | None = None, ran: int | None = None,
               sampling: str | None = None, conditioning: str | None = None,
-              return_to_start: bool | None = None, on_budget: str = "next") -> dict:
+              return_to_start: bool | None = None, on_budget: str = "next", segmenter: str | None = None) -> dict:
     """Per scene and per family; ``ran`` episodes took ``wall_s`` (the episodes per hour). The
-    summary names the split its seeds lie in and the scoring (the budget rule)."""
+    summary names the split its seeds lie in, the scoring (the budget rule) and the segmenter
+    (None: the one the records name, the oracle for records that name none)."""
+    if segmenter is None:
+        segmenter = ", ".join(sorted({r.get("segmenter", "oracle") for r in records})) or "oracle"
     by_scene: dict[str, list[dict]] = {}
     for r in records:
         by_scene.setdefault(r["env_id"], []).append(r)
@@ -285,6 +291,7 @@ def summarize(records: list[dict], scenes: list[tuple[str, str, str]], checkpoin
                            "seed_range": [min(seeds), max(seeds)] if seeds else [],
                            "on_budget": on_budget, "scoring": BUDGET_RULES[on_budget],
                            "checkpoint_sha256": checkpoint_sha, "sampling": sampling, "conditioning": conditioning,
+                           "segmenter": segmenter,
                            **({} if return_to_start is None else {"return_to_start": return_to_start})},
            "scenes": rows, "seed_range": [min(seeds), max(seeds)] if seeds else [], "split": split_of(seeds)}
     if wall_s and ran:
@@ -301,6 +308,7 @@ def markdown(summary: dict) -> str:
              + (f", sampling {sg['sampling']}" if sg.get("sampling") else "")
              + (f", conditioned on the {sg['conditioning']}" if sg.get("conditioning") else "")
              + (", the arm back to its start pose between sub-goals" if sg.get("return_to_start") else "")
+             + f", object masks by the {sg.get('segmenter', 'oracle')} segmenter"
              + ". Score: the fraction of the episode's sub-skills "
              "completed under the step limits (the env's predicates), mean over seeds; "
              + BUDGET_RULES.get(sg.get("on_budget", "end"), "") + ".", ""]
@@ -431,6 +439,7 @@ def main(argv=None) -> int:
         if args.execute:
             sampling += f", {args.execute} actions executed a chunk"
         conditioning = meta.get("conditioning", "sub-goal text")
+        segmenter = meta.get("segmenter", "oracle")
         returns = bool(meta.get("return_to_start", False))   # a planner setting, not the checkpoint's
     except (FocusClientError, OSError, httpx.HTTPError) as exc:
         print(f"error: the planner at {args.url} does not answer /metadata: {exc}", file=sys.stderr)
@@ -447,9 +456,10 @@ def main(argv=None) -> int:
     records, ran, unserved = run(args.url, chosen, seeds, args.out, args.workers, args.video, args.token, args.threads,
                                  max_steps=args.max_steps, verbose=args.verbose, progress=not args.verbose,
                                  checkpoint_id=served, sampling=sampling, conditioning=conditioning,
-                                 execute=args.execute, return_to_start=returns, on_budget=args.on_budget)
+                                 execute=args.execute, return_to_start=returns, on_budget=args.on_budget,
+                                 segmenter=segmenter)
     summary = summarize(records, chosen, sha or served, seeds, time.perf_counter() - t0, ran, sampling, conditioning,
-                        returns, args.on_budget)
+                        returns, args.on_budget, segmenter)
     summary["unserved"] = len(unserved)
     write(summary, args.out)
     print(markdown(summary))

@@ -64,6 +64,7 @@ class PlannerMetadata(_M):
     # on it (its own objects reach the policy as the focus); other sub-goals on their own text
     skill_texts: dict[str, str] = Field(default_factory=dict)
     conditioning: str = "sub-goal text"   # "skill text" when skill_texts is not empty
+    segmenter: str = "oracle"        # where the object masks come from (CBF_SEGMENTER): oracle ids or a model
 
 
 class FocusNode(_M):

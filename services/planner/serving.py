@@ -157,7 +157,7 @@ class PlannerServing:
                                sampling=info.sampling,
                                return_to_start=self.settings.return_to_start,
                                skill_texts=dict(info.skill_texts),
-                               conditioning=info.conditioning)
+                               conditioning=info.conditioning, segmenter=self.settings.segmenter)
 
     async def close(self) -> None:
         self.down.close()

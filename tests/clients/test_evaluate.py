@@ -80,6 +80,10 @@ def test_summary_scores_by_family():
     row = next(r for r in s["scenes"] if r["env_id"] == "CBF-CubeOutAndIn-v1")
     assert row["sub_skills"] == {"take_out_of_bin": 1.0, "put_into_bin": 0.5}
     assert "| cube_out_in | 0.50 | 0.75 | 0.78 |" in markdown(s) and "sampling ddim 1 step(s)" in markdown(s)
+    # the records name no segmenter: they were the oracle's; a row names the one its records name
+    assert sg["segmenter"] == "oracle" and "by the oracle segmenter" in markdown(s)
+    learned = summarize([{**r, "segmenter": "learned"} for r in recs], scenes, "abc", [1, 2])
+    assert learned["scene_graph"]["segmenter"] == "learned"
 
 
 def test_evaluation_over_http(stack, tmp_path, capsys):
