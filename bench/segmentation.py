@@ -76,29 +76,31 @@ def main(argv=None) -> int:
     false_masks = absent = 0
     ms: list[float] = []
     n_frames = 0
-    for env_id in args.scenes:
-        for seed in range(args.first_seed, args.first_seed + args.seeds):
-            names, frames = scene_frames(env_id, seed, args.every, env_kwargs)
-            others = [n for n in learned.vocabulary if n not in names]
-            for f in frames:
-                n_frames += 1
-                truth = oracle.segment(f.rgb, f.depth, names, f.extras)
-                t = time.perf_counter()
-                mine = learned.segment(f.rgb, f.depth, names)
-                ms.append((time.perf_counter() - t) * 1e3)
-                for name in names:
-                    if truth[name].sum() < 10:
-                        continue
-                    scores["learned"].setdefault(name, []).append(iou(mine[name], truth[name]))
-                    per_scene.setdefault(env_id, []).append(scores["learned"][name][-1])
-                    try:
-                        theirs = color.segment(f.rgb, f.depth, [name])[name]
-                    except SegmentationError:   # a name without a colour word: no mask
-                        theirs = np.zeros_like(truth[name])
-                    scores["color"].setdefault(name, []).append(iou(theirs, truth[name]))
-                for m in learned.segment(f.rgb, f.depth, others).values():
-                    absent += 1
-                    false_masks += int(m.sum() >= 10)
+    from tqdm.auto import tqdm
+
+    episodes = [(e, s) for e in args.scenes for s in range(args.first_seed, args.first_seed + args.seeds)]
+    for env_id, seed in tqdm(episodes, desc="expert episodes", dynamic_ncols=True):
+        names, frames = scene_frames(env_id, seed, args.every, env_kwargs)
+        others = [n for n in learned.vocabulary if n not in names]
+        for f in frames:
+            n_frames += 1
+            truth = oracle.segment(f.rgb, f.depth, names, f.extras)
+            t = time.perf_counter()
+            mine = learned.segment(f.rgb, f.depth, names)
+            ms.append((time.perf_counter() - t) * 1e3)
+            for name in names:
+                if truth[name].sum() < 10:
+                    continue
+                scores["learned"].setdefault(name, []).append(iou(mine[name], truth[name]))
+                per_scene.setdefault(env_id, []).append(scores["learned"][name][-1])
+                try:
+                    theirs = color.segment(f.rgb, f.depth, [name])[name]
+                except SegmentationError:   # a name without a colour word: no mask
+                    theirs = np.zeros_like(truth[name])
+                scores["color"].setdefault(name, []).append(iou(theirs, truth[name]))
+            for m in learned.segment(f.rgb, f.depth, others).values():
+                absent += 1
+                false_masks += int(m.sum() >= 10)
     med = {k: {n: statistics.median(v) for n, v in sorted(d.items())} for k, d in scores.items()}
     overall = {k: statistics.median([x for v in d.values() for x in v]) for k, d in scores.items()}
     seeds = [args.first_seed, args.first_seed + args.seeds - 1]

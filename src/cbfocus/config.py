@@ -251,7 +251,9 @@ class SegmenterTrainConfig(_Cfg):
 
     steps: int = Field(3000, ge=1)
     batch_size: int = Field(16, ge=1)      # frames a step
-    prompts: int = Field(4, ge=1)          # names asked a frame: the objects it shows, then absent ones
+    # names asked a frame: the objects it shows, then absent ones; None: every name of the vocabulary
+    # (each absent one a "no mask" target: a mask head costs little, the image pass is shared)
+    prompts: int | None = Field(None, ge=1)
     lr: float = 2e-3
     weight_decay: float = 1e-4
     warmup_steps: int = 100

@@ -70,6 +70,17 @@ def test_batches_ask_shown_objects_first_then_absent_names(segmenter_frames, tmp
     assert torch.equal(tr.batch(5)[1], prompts)                 # a batch is a function of the step
 
 
+def test_by_default_every_name_is_asked(segmenter_frames, tmp_path):
+    tr = SegmenterTrainer(FrameStore(segmenter_frames), tmp_path, SegmenterConfig(channels=(8, 16)),
+                          SegmenterTrainConfig(batch_size=2), progress=False)
+    _, prompts, targets = tr.batch(0)
+    V = len(tr.vocabulary)
+    assert prompts.shape == (2, V) and all(sorted(p.tolist()) == list(range(V)) for p in prompts)
+    shown = targets.flatten(2).any(-1)
+    names = [{tr.vocabulary[int(i)] for i in p[s]} for p, s in zip(prompts, shown)]
+    assert all(n and n <= {"bin", "blue cube"} for n in names)   # the frame's objects have masks, no other name
+
+
 def test_held_out_split_is_by_demonstration(segmenter_frames):
     store = FrameStore(segmenter_frames)
     train, val = split_frames(store, 0.5, 0)

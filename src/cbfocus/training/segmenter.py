@@ -3,9 +3,10 @@
     python -m cbfocus.training.segmenter --frames data/segframes.zarr --out runs/segmenter --steps 3000
     python -m cbfocus.training.segmenter --release runs/segmenter --out checkpoints/segmenter
 
-Each step draws ``batch_size`` frames and asks each for ``prompts`` names: the objects it shows
-first (their masks the targets), then names it does not show (empty targets: "not in this frame"
-is an answer the segmenter must give, so that node memory takes over). Loss: binary cross-entropy
+Each step draws ``batch_size`` frames and asks each for ``prompts`` names (by default every name
+of the vocabulary): the objects it shows first (their masks the targets), then names it does not
+show (empty targets: "not in this frame" is an answer the segmenter must give, so that node memory
+takes over, and "the red tool" must not answer with the red cube). Loss: binary cross-entropy
 over the pixels plus the soft Dice loss of each shown object (objects are small: a cube is about
 150 pixels of 16,384). Augmentation: brightness and contrast, and horizontal flips (no hue
 shifts: colour words are part of the names). The frames of one demonstration in ten are held out
@@ -126,7 +127,8 @@ class SegmenterTrainer:
     # ---- batches -------------------------------------------------------------------------
     def prompts(self, labels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """``prompts`` vocabulary indices for one frame: shown objects first, then absent names."""
-        P, V = self.tcfg.prompts, len(self.vocabulary)
+        V = len(self.vocabulary)
+        P = self.tcfg.prompts or V
         shown = [int(v) - 1 for v in np.unique(labels) if v]
         rng.shuffle(shown)
         absent = [v for v in rng.permutation(V).tolist() if v not in shown]
@@ -289,7 +291,8 @@ def model_card(meta: dict, out: Path) -> str:
         f"- Input: {cfg['image_size']}x{cfg['image_size']} RGB + depth (metres / {cfg['max_depth']}); the name's "
         f"{cfg['text_dim']}-d embedding by the `{cfg['text_encoder']}` text encoder (the policy's).",
         f"- Vocabulary (closed; any other name is refused): {', '.join(meta['vocabulary'])}.",
-        f"- Trained {meta['step']:,} steps of {meta['train']['batch_size']} frames x {meta['train']['prompts']} names "
+        f"- Trained {meta['step']:,} steps of {meta['train']['batch_size']} frames x "
+        f"{meta['train']['prompts'] or 'all'} names "
         "on frames of the atomic skills' training scenes with every scene variation on (0-6 distractors, table and "
         "floor colour, lighting, camera jitter), labelled by the simulator's ids (`python -m cbfocus.sim segframes`). "
         "Never a composition scene, never an evaluation seed.",
@@ -316,6 +319,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=SegmenterTrainConfig().steps)
     ap.add_argument("--stop-at", type=int, help="stop (and save) at this step of the --steps schedule")
     ap.add_argument("--batch-size", type=int, default=SegmenterTrainConfig().batch_size)
+    ap.add_argument("--prompts", type=int, default=None, help="names asked a frame (default: the whole vocabulary)")
     ap.add_argument("--channels", default=None, help="encoder widths, e.g. 16,32,48,64")
     ap.add_argument("--fresh", action="store_true", help="discard a training state in --out")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
@@ -327,7 +331,7 @@ def main(argv=None) -> int:
         print(json.dumps(release(args.release, args.out, store)))
         return 0
     cfg = SegmenterConfig(**({"channels": tuple(int(c) for c in args.channels.split(","))} if args.channels else {}))
-    tcfg = SegmenterTrainConfig(steps=args.steps, batch_size=args.batch_size)
+    tcfg = SegmenterTrainConfig(steps=args.steps, batch_size=args.batch_size, prompts=args.prompts)
     if args.fresh:
         (Path(args.out) / STATE_FILE).unlink(missing_ok=True)
     tr = SegmenterTrainer(store, args.out, cfg, tcfg)
