@@ -254,6 +254,8 @@ class SegmenterTrainConfig(_Cfg):
     # names asked a frame: the objects it shows, then absent ones; None: every name of the vocabulary
     # (each absent one a "no mask" target: a mask head costs little, the image pass is shared)
     prompts: int | None = Field(None, ge=1)
+    # the chance a frame gets the objects of 1-3 other frames pasted in (copy-paste augmentation)
+    copy_paste: float = Field(0.7, ge=0, le=1)
     lr: float = 2e-3
     weight_decay: float = 1e-4
     warmup_steps: int = 100

@@ -100,3 +100,21 @@ def test_iou_counts_false_masks():
     net.training = False
     r = mask_iou(net, torch.zeros(2, 3), np.zeros((1, 4, 8, 8), np.float32), labels, np.array([0]), ["a", "b"], 0.5)
     assert r["median_iou_per_object"] == {"a": 0.5} and r["false_mask_rate"] == 1.0
+
+
+def test_copy_paste_puts_other_frames_objects_in_front(segmenter_frames, tmp_path):
+    tr = SegmenterTrainer(FrameStore(segmenter_frames), tmp_path, SegmenterConfig(channels=(8, 16)),
+                          SegmenterTrainConfig(batch_size=2), progress=False)
+    images = np.zeros((2, 4, 8, 8), np.float32)
+    images[:, 3] = 0.5
+    labels = np.zeros((2, 8, 8), np.uint8)
+    labels[1, :2, :2] = 3                  # the donor's object, nearer than the frame there
+    images[1, :, :2, :2] = 0.2
+    labels[1, 6:, 6:] = 4                  # and one behind what the frame shows there
+    images[1, :, 6:, 6:] = 0.9
+    tr.images, tr.labels = images, labels
+    img, lab = images[0].copy(), labels[0].copy()
+    tr.paste(img, lab, np.array([1]))
+    assert (lab[:2, :2] == 3).all() and np.allclose(img[:, :2, :2], 0.2)
+    assert (lab[6:, 6:] == 0).all() and np.allclose(img[3, 6:, 6:], 0.5)   # occluded: not pasted
+    assert (lab[2:6] == 0).all()

@@ -8,8 +8,9 @@ of the vocabulary): the objects it shows first (their masks the targets), then n
 show (empty targets: "not in this frame" is an answer the segmenter must give, so that node memory
 takes over, and "the red tool" must not answer with the red cube). Loss: binary cross-entropy
 over the pixels plus the soft Dice loss of each shown object (objects are small: a cube is about
-150 pixels of 16,384). Augmentation: brightness and contrast, and horizontal flips (no hue
-shifts: colour words are part of the names). The frames of one demonstration in ten are held out
+70 pixels of 16,384). Augmentation: copy-paste of other frames' objects (the company a
+composition scene gives them), brightness and contrast, and horizontal flips (no hue shifts:
+colour words are part of the names). The frames of one demonstration in ten are held out
 (by demonstration, not by frame) and scored every ``log_every`` steps: pixel IoU per object.
 
 A run's folder holds ``train_state.safetensors`` (weights, optimizer, step: resumable, no pickle),
@@ -141,6 +142,9 @@ class SegmenterTrainer:
         rows = rng.choice(self.train_rows, size=self.tcfg.batch_size, replace=len(self.train_rows) < self.tcfg.batch_size)
         images = self.images[rows].copy()
         labels = self.labels[rows].copy()
+        for i in range(len(rows)):
+            if rng.random() < self.tcfg.copy_paste:
+                self.paste(images[i], labels[i], rng.choice(self.train_rows, size=rng.integers(1, 4)))
         gain = rng.uniform(0.75, 1.25, (len(rows), 1, 1, 1)).astype(np.float32)
         shift = rng.uniform(-0.08, 0.08, (len(rows), 1, 1, 1)).astype(np.float32)
         images[:, :3] = np.clip(images[:, :3] * gain + shift, 0.0, 1.0)
@@ -151,8 +155,25 @@ class SegmenterTrainer:
         targets = labels[:, None] == (prompts[..., None, None] + 1)
         return torch.from_numpy(np.ascontiguousarray(images)), torch.from_numpy(prompts), torch.from_numpy(targets)
 
+    def paste(self, image: np.ndarray, labels: np.ndarray, donors: np.ndarray) -> None:
+        """Copy-paste augmentation (Ghiasi et al., 2021), in place: the labelled objects of each donor
+        frame are pasted where they lie in it, in front of what the frame has there (the camera is
+        the same up to its jitter), with their labels. An atomic scene shows one skill's objects;
+        pasted ones give the frames the company a composition scene has (the red tool beside the
+        yellow one, two obstacles, three ellipses), so that a name must pick its own object."""
+        for d in donors:
+            lab = self.labels[d]
+            depth = self.images[d, 3]
+            here = (lab > 0) & ((depth < image[3]) | (image[3] == 0))
+            image[:, here] = self.images[d][:, here]
+            labels[here] = lab[here]
+
     @staticmethod
     def loss(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        """Pixel BCE plus the mean soft Dice loss of the shown objects; a shown object's Dice counts
+        every false pixel of its mask, so with company in the frame (copy-paste) the red tool's
+        mask pays for lighting the yellow one. (A Dice term on the absent names as well taught
+        empty masks: two runs of it stayed at zero IoU for their first 100-150 steps.)"""
         t = targets.float()
         bce = F.binary_cross_entropy_with_logits(logits, t)
         p = torch.sigmoid(logits).flatten(2)
@@ -222,7 +243,7 @@ class SegmenterTrainer:
         with open(log, "a", newline="") as fh:
             w = csv.writer(fh)
             if new_log:
-                w.writerow(["step", "loss", "lr", "val_median_iou", "seconds"])
+                w.writerow(["step", "loss", "lr", "val_median_iou", "val_false_mask_rate", "seconds"])
             bar = tqdm(total=end, initial=self.step, desc="segmenter", disable=not self.progress, dynamic_ncols=True)
             while self.step < end:
                 images, prompts, targets = self.batch(self.step)
@@ -237,9 +258,10 @@ class SegmenterTrainer:
                 bar.set_postfix(loss=f"{float(loss):.4f}")
                 last = self.step == end
                 if self.step % self.tcfg.log_every == 0 or last:
-                    iou = self.evaluate()["median_iou"] if len(self.val_rows) else None
+                    ev = self.evaluate() if len(self.val_rows) else {"median_iou": None, "false_mask_rate": None}
+                    iou, false = ev["median_iou"], ev["false_mask_rate"]
                     w.writerow([self.step, f"{float(loss):.5f}", f"{self.lr(self.step - 1):.6f}",
-                                "" if iou is None else f"{iou:.4f}",
+                                "" if iou is None else f"{iou:.4f}", "" if false is None else f"{false:.4f}",
                                 f"{time.perf_counter() - t0:.1f}"])
                     fh.flush()
                 if self.step % self.tcfg.checkpoint_every == 0 or last:
