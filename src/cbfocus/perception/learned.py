@@ -5,8 +5,9 @@ architecture and the closed vocabulary), ``model.safetensors`` (weights, and the
 embeddings) and ``segmenter.onnx``. Served with ONNX Runtime (``backend="onnx"``, the default) or
 with torch from the same weights (``"torch"``, what the parity test compares it with).
 
-Each camera frame is encoded once; every name asked costs one pass of the small mask head. A
-name outside the vocabulary raises :class:`~cbfocus.perception.segment.SegmentationError` (the
+Each camera frame is encoded once; every name of the vocabulary costs one pass of the small mask
+head, and each pixel goes to the most probable name (above the threshold). A name outside the
+vocabulary raises :class:`~cbfocus.perception.segment.SegmentationError` (the
 services answer 422), never an empty mask; a known object the frame does not show gets an empty
 mask, so that node memory carries it. The simulator's ids, when the frame has them, are not read for
 any object. The gripper node is not the segmenter's: :class:`~cbfocus.graph.builder.GraphBuilder`
@@ -101,13 +102,20 @@ class LearnedSegmenter:
         return 0.5 * (1.0 + np.tanh(0.5 * logits))   # the logistic function, without overflow
 
     def segment(self, rgb, depth, names, extras=None) -> dict[str, np.ndarray]:
+        """The masks of ``names``. Every name of the vocabulary is scored (one image pass, a mask
+        head each) and each pixel goes to the name most probable there, when above the threshold:
+        a closed vocabulary's semantic segmentation, so that the red tool's pixels are not also
+        the yellow tool's, asked for or not."""
         if rgb is None:
             raise SegmentationError("the learned segmenter needs an RGB image")
-        prob = self.probabilities(rgb, depth, list(names))
+        wanted = self._indices(list(names))
+        prob = self.probabilities(rgb, depth, self.vocabulary)
+        best = prob.argmax(axis=0)
+        on = prob.max(axis=0) > self.cfg.threshold
         H, W = np.asarray(rgb).shape[:2]
         out = {}
-        for name, p in zip(names, prob):
-            m = p > self.cfg.threshold
+        for name, i in zip(names, wanted):
+            m = on & (best == i)
             if m.shape != (H, W):
                 m = cv2.resize(m.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
             out[name] = m if int(m.sum()) >= self.min_pixels else np.zeros((H, W), bool)
@@ -118,6 +126,6 @@ class LearnedSegmenter:
         vocabulary order. The vocabulary holds no background names."""
         if rgb is None:
             raise SegmentationError("the learned segmenter needs an RGB image")
-        masks = self.segment(rgb, depth, self.vocabulary)
+        masks = self.segment(rgb, depth, self.vocabulary)   # one pixel, one name
         least = self.min_pixels if min_pixels is None else min_pixels
         return [n for n in self.vocabulary if int(masks[n].sum()) >= least]
