@@ -76,3 +76,38 @@ def test_composition_episode_with_the_shipped_checkpoint(tmp_path, monkeypatch):
     assert meta["return_to_start"] is True and len(rec["planner"]) == 2
     assert rec["planner"][1]["start_step"] > rec["planner"][0]["end_step"]
 
+
+
+def test_composition_episode_with_the_learned_segmenter(tmp_path, monkeypatch):
+    """The same scene through the stack with CBF_SEGMENTER=learned (the shipped segmenter): the plan is
+    made from the objects it finds, every focused node from its masks (or node memory), and the
+    episode is scored by the env's predicates."""
+    from services.common.settings import SHIPPED_SEGMENTER
+
+    for k, v in zip(PORT_VARS, map(str, free_ports(len(PORT_VARS)))):
+        monkeypatch.setenv(k, v)
+    monkeypatch.delenv("CBF_CHECKPOINT", raising=False)
+    monkeypatch.delenv("CBF_POINTS_PER_NODE", raising=False)
+    monkeypatch.delenv("CBF_SEGMENTER_CHECKPOINT", raising=False)   # the default: the shipped segmenter
+    monkeypatch.setenv("CBF_SEGMENTER", "learned")
+    monkeypatch.setenv("CBF_PLANNER_MODE", "embedded")
+    monkeypatch.setenv("CBF_TORCH_THREADS", "1")
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    assert (SHIPPED_SEGMENTER / "segmenter.onnx").is_file()
+    st = Stack(StackSettings(), log=open(tmp_path / "stack.log", "w"))
+    events = []
+    try:
+        st.start_redis()
+        st.start_service("planner")
+        with FocusClient(st.s.url("planner"), timeout=120) as c:
+            meta = c.metadata()
+            rec = run_episode(c, "CBF-CubeOutAndIn-v1", EVAL_SEED_BASE, sample_seed=EVAL_SEED_BASE,
+                              on_event=events.append)
+    finally:
+        st.stop()
+    assert meta["segmenter"] == "learned" and meta["mode"] == "embedded"
+    # the learned segmenter found the scene's cubes and bin, and the plan is the scene's own
+    assert rec["plan"] == rec["expected_plan"], rec["plan"]
+    subs = rec["sub_skills"]
+    assert rec["score"] == pytest.approx(sum(subs.values()) / len(subs))
+    assert len(rec["planner"]) == 2 and rec["steps"] > 0
