@@ -1,6 +1,7 @@
 """A real stack for the service tests: redis-server and every service as uvicorn processes
 on free loopback ports (services.launch.Stack, as `make up` runs it)."""
 
+import contextlib
 import os
 import socket
 
@@ -24,13 +25,13 @@ def free_ports(n):
     return ports
 
 
-@pytest.fixture(scope="module")
-def stack(tmp_path_factory):
+@contextlib.contextmanager
+def running_stack(log_dir, env: dict[str, str]):
+    """Every service on free loopback ports with ``env`` set (restored afterwards), as `make up` starts them."""
     saved = dict(os.environ)
-    log = open(tmp_path_factory.mktemp("stack") / "stack.log", "w")
+    log = open(log_dir / "stack.log", "w")
     os.environ.update(dict(zip(PORT_VARS, map(str, free_ports(len(PORT_VARS))))))
-    os.environ.update({"CBF_MAX_BODY_MB": "4", "CBF_CHECKPOINT": "fresh", "CBF_POLICY_PRESET": "tiny",
-                       "CBF_POINTS_PER_NODE": "32", "CBF_TORCH_THREADS": "1", "HF_HUB_OFFLINE": "1"})
+    os.environ.update(env)
     st = Stack(StackSettings(), log=log)
     try:
         st.start()
@@ -40,6 +41,14 @@ def stack(tmp_path_factory):
         log.close()
         os.environ.clear()
         os.environ.update(saved)
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    with running_stack(tmp_path_factory.mktemp("stack"), {
+            "CBF_MAX_BODY_MB": "4", "CBF_CHECKPOINT": "fresh", "CBF_POLICY_PRESET": "tiny",
+            "CBF_POINTS_PER_NODE": "32", "CBF_TORCH_THREADS": "1", "HF_HUB_OFFLINE": "1"}) as st:
+        yield st
 
 
 @pytest.fixture(scope="module")

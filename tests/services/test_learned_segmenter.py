@@ -2,38 +2,24 @@
 process in a real stack: a frame of a real ManiSkill scene gets the masks of known names, an
 unknown name a clear 422, and the simulator's ids in the frame are not what an object's mask comes from."""
 
-import os
-
 import httpx
 import numpy as np
 import pytest
 
 from cbfocus import wire
-from services.common.settings import StackSettings
-from services.launch import Stack
-from tests.stack import PORT_VARS, free_ports
+from tests.stack import running_stack
 
 MP = {"Content-Type": "application/msgpack", "Accept": "application/msgpack"}
 
 
 @pytest.fixture(scope="module")
 def perception(segmenter_checkpoint, tmp_path_factory):
-    saved = dict(os.environ)
-    log = open(tmp_path_factory.mktemp("stack") / "stack.log", "w")
-    os.environ.update(dict(zip(PORT_VARS, map(str, free_ports(len(PORT_VARS))))))
-    os.environ.update({"CBF_CHECKPOINT": "fresh", "CBF_POLICY_PRESET": "tiny", "CBF_TORCH_THREADS": "1",
-                       "CBF_SEGMENTER": "learned", "CBF_SEGMENTER_CHECKPOINT": str(segmenter_checkpoint),
-                       "HF_HUB_OFFLINE": "1"})
-    st = Stack(StackSettings(), log=log)
-    try:
-        st.start()
+    with running_stack(tmp_path_factory.mktemp("stack"), {
+            "CBF_CHECKPOINT": "fresh", "CBF_POLICY_PRESET": "tiny", "CBF_TORCH_THREADS": "1",
+            "CBF_SEGMENTER": "learned", "CBF_SEGMENTER_CHECKPOINT": str(segmenter_checkpoint),
+            "HF_HUB_OFFLINE": "1"}) as st:
         with httpx.Client(base_url=st.s.url("perception"), timeout=60) as c:
             yield c
-    finally:
-        st.stop()
-        log.close()
-        os.environ.clear()
-        os.environ.update(saved)
 
 
 @pytest.fixture(scope="module")
