@@ -106,6 +106,25 @@ def test_hidden_object_carried_by_the_episode_memory():
         serve(RecordingStages(hidden_at={0}), [0])
 
 
+def test_a_lost_object_fails_its_sub_goal_and_the_next_one_starts():
+    """An object seen once and then out of view for longer than node memory carries it fails the
+    sub-goal that needs it, as a spent budget does; the episode goes on with the next sub-goal."""
+    from cbfocus.graph.builder import NodeMemory
+
+    plan = Plan(instruction="test", sub_goals=[make_sub_goal("put_into_bin", obj="red cube", bin="bin"),
+                                               make_sub_goal("put_into_bin", obj="blue cube", bin="bin")])
+    age = NodeMemory().max_age
+    stages = RecordingStages(hidden_at=range(1, age + 5))
+    runner, st = EpisodeRunner(stages, decomposer=None), new_episode("test", plan)
+    outs = [runner.act(st, t, Observation([], np.array([t], np.float32))) for t in range(age + 3)]
+    lost = next(t for t, o in enumerate(outs) if o.sub_goal_done)
+    assert lost == age + 1                                 # carried for max_age frames, then given up
+    assert [r.success for r in st.results] == [False] and st.results[0].reason.startswith("focus lost")
+    assert "red cube" in st.results[0].reason and not outs[lost].episode_done
+    assert outs[lost].sub_goal_index == 1 and len(outs[lost].actions) == CFG.n_action_steps
+    assert stages.texts[-1] == plan.sub_goals[1].text      # the policy now serves the next sub-goal
+
+
 def test_memory_starts_from_the_planning_scene():
     """An object behind the arm when its sub-goal starts keeps the points the planning scene saw."""
     from cbfocus.graph.scene_graph import SceneGraph

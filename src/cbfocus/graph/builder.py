@@ -26,6 +26,11 @@ class FocusError(ValueError):
     """The focused graph cannot be built (e.g. an object is not visible in any camera)."""
 
 
+class FocusLost(FocusError):
+    """An object seen earlier in the episode has been out of every camera's view for longer than
+    the node memory carries it: the sub-goal that needs it cannot go on (its episode can)."""
+
+
 @dataclass
 class CameraFrame:
     depth: np.ndarray
@@ -67,8 +72,9 @@ class NodeMemory:
     An object that no camera sees in a frame (under the hand, behind a wall) keeps the points
     it had when last seen; while the gripper held it in that last graph (grasping, with the TCP
     over its footprint), the points follow the hand's motion rigidly (TCP pose then -> now). Such a node has ``mask_area == 0``.
-    After ``max_age`` frames unseen the memory gives up and the builder raises
-    :class:`FocusError` as it does without memory. One memory per episode (or session).
+    After ``max_age`` frames unseen the memory gives up and raises :class:`FocusLost`; an object
+    it never saw raises :class:`FocusError` as the builder does without memory. One memory per
+    episode (or session).
     """
 
     def __init__(self, max_age: int = 60) -> None:
@@ -106,14 +112,17 @@ class NodeMemory:
 
     def fill(self, nodes: list[Node], tcp_pose: np.ndarray | None) -> list[Node]:
         """``nodes`` with every empty node (no points: no camera saw it) recalled; raises
-        :class:`FocusError` for one the memory cannot recall."""
+        :class:`FocusLost` for one seen before but unseen for ``max_age`` frames, and
+        :class:`FocusError` for one never seen."""
         out = []
         for n in nodes:
             if len(n.points) == 0 and n.role != Role.GRIPPER:
                 pts = self.recall(n.name, tcp_pose)
                 if pts is None:
-                    raise FocusError(not_visible(n.name) + " and not seen in the last "
-                                     f"{self.max_age} frames of the episode")
+                    if n.name in self._last:
+                        raise FocusLost(not_visible(n.name) + " and not seen in the last "
+                                        f"{self.max_age} frames of the episode")
+                    raise FocusError(not_visible(n.name) + " and not seen before in the episode")
                 n = Node(n.name, n.role, pts, mask_area=0)
             out.append(n)
         return out

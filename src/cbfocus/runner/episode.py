@@ -20,7 +20,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from cbfocus.config import ReturnToStartConfig
-from cbfocus.graph.builder import FocusError, FocusObject, NodeMemory, SegmentationError
+from cbfocus.graph.builder import FocusError, FocusLost, FocusObject, NodeMemory, SegmentationError
 from cbfocus.graph.scene_graph import FrameMeta, SceneGraph
 from cbfocus.planner.completion import CompletionContext
 from cbfocus.planner.decompose import Decomposer
@@ -195,7 +195,16 @@ class EpisodeRunner:
                 return self._returning(st, step, back, memory, t0, timings)
         while not st.done:
             sg = st.sub_goal
-            graph = self.observe(st, step, obs, [FocusObject(o.name, o.role) for o in sg.objects], memory, timings)
+            try:
+                graph = self.observe(st, step, obs, [FocusObject(o.name, o.role) for o in sg.objects], memory, timings)
+            except FocusLost as exc:   # the sub-goal fails as on a spent budget; the next one gets its turn
+                started = st.start_graph is not None
+                completion = self._finish(st, step, False, f"focus lost: {exc}")
+                sub_goal_done = True
+                back = self._go_back(st, step, state, info) if started else None
+                if back is not None:
+                    return self._returning(st, step, back, memory, t0, timings, completion)
+                continue
             if st.start_graph is None:
                 st.start_graph, st.start_step, st.history = graph.to_dict(), step, []
                 if sg.precondition is not None and not self._precondition_holds(st, step, obs, graph, memory, timings):
@@ -209,15 +218,9 @@ class EpisodeRunner:
             if verdict.done:
                 completion = self._finish(st, step, verdict.success, f"{verdict.detector}: {verdict.reason}")
                 sub_goal_done = True
-                returns = self.return_to_start.enabled if st.return_to_start is None else st.return_to_start
-                if not st.done and returns:
-                    st.returning_since, st.gripper_target = step, None
-                    if st.gripper_targets:   # the last target the robot was given: step - chunk_step actions ran
-                        k = min(max(step - st.chunk_step, 1), len(st.gripper_targets)) - 1
-                        st.gripper_target = st.gripper_targets[k]
-                    back = self._return_chunk(st, step, state, info)
-                    if back is not None:
-                        return self._returning(st, step, back, memory, t0, timings, completion)
+                back = self._go_back(st, step, state, info)
+                if back is not None:
+                    return self._returning(st, step, back, memory, t0, timings, completion)
                 continue
             break
         st.memory = memory.to_dict()
@@ -242,6 +245,18 @@ class EpisodeRunner:
         timings["total"] = round((time.perf_counter() - t0) * 1e3, 3)
         return ActOutcome(np.asarray(actions, np.float32), st.index, sg.text, sub_goal_done, False, completion, graph,
                           enc.key, [int(h["step"]) for h in window], enc.cached, timings, text)
+
+    def _go_back(self, st: EpisodeState, step: int, state: np.ndarray, info: PolicyInfo) -> np.ndarray | None:
+        """After a sub-goal ended at ``step``: the first chunk back to the start pose when the episode
+        returns between sub-goals and one is left (None: the next sub-goal starts here)."""
+        returns = self.return_to_start.enabled if st.return_to_start is None else st.return_to_start
+        if st.done or not returns:
+            return None
+        st.returning_since, st.gripper_target = step, None
+        if st.gripper_targets:   # the last target the robot was given: step - chunk_step actions ran
+            k = min(max(step - st.chunk_step, 1), len(st.gripper_targets)) - 1
+            st.gripper_target = st.gripper_targets[k]
+        return self._return_chunk(st, step, state, info)
 
     @staticmethod
     def _returning(st: EpisodeState, step: int, chunk: np.ndarray, memory: NodeMemory, t0: float,
