@@ -3,11 +3,13 @@
 For each composition scene (the held-out bricks scene included) and seed, the scripted expert
 solves the episode; its actions are replayed with the camera on and every ``--every``-th step is
 rendered. Each frame asks the segmenters for every object name the scene binds, and each mask is
-scored against the simulator's ids (the oracle) where the object shows at least 10 pixels; the
-vocabulary's names the scene does not hold are asked too, and a mask of 10 pixels or more for one
-counts as a false mask. The reference in the same run is the colour segmenter (HSV thresholds, no
-model) on the same frames and names. ``--clutter``: 4-6 distractors with every variation on,
-instead of the scenes' default variation.
+scored against the simulator's ids (the oracle) where the object shows at least 10 pixels. The
+learned segmenter is prompted as the stack prompts it, with the scene's names (``scene``, the
+objects the episode's plan names); the ``unprompted`` column lets the whole vocabulary compete.
+The vocabulary's names the scene does not hold are asked too, one at a time beside the scene's
+names, and a mask of 10 pixels or more for one counts as a false mask. The reference in the same
+run is the colour segmenter (HSV thresholds, no model) on the same frames and names.
+``--clutter``: 4-6 distractors with every variation on, instead of the scenes' default variation.
 
 Writes ``bench/results/segmentation[-clutter].{md,json}``. Last line:
 ``median_iou: <learned> color_median_iou: <reference> ratio: <learned / reference>``.
@@ -71,7 +73,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     learned, color, oracle = LearnedSegmenter(args.checkpoint), ColorSegmenter(), OracleSegmenter()
     env_kwargs = {"variation": CLUTTER} if args.clutter else {}
-    scores: dict[str, dict[str, list[float]]] = {"learned": {}, "color": {}}
+    scores: dict[str, dict[str, list[float]]] = {"learned": {}, "unprompted": {}, "color": {}}
     per_scene: dict[str, list[float]] = {}
     false_masks = absent = 0
     ms: list[float] = []
@@ -86,28 +88,32 @@ def main(argv=None) -> int:
             n_frames += 1
             truth = oracle.segment(f.rgb, f.depth, names, f.extras)
             t = time.perf_counter()
-            mine = learned.segment(f.rgb, f.depth, names)
+            mine = learned.segment(f.rgb, f.depth, names, scene=names)
             ms.append((time.perf_counter() - t) * 1e3)
+            whole = learned.segment(f.rgb, f.depth, names)
             for name in names:
                 if truth[name].sum() < 10:
                     continue
                 scores["learned"].setdefault(name, []).append(iou(mine[name], truth[name]))
                 per_scene.setdefault(env_id, []).append(scores["learned"][name][-1])
+                scores["unprompted"].setdefault(name, []).append(iou(whole[name], truth[name]))
                 try:
                     theirs = color.segment(f.rgb, f.depth, [name])[name]
                 except SegmentationError:   # a name without a colour word: no mask
                     theirs = np.zeros_like(truth[name])
                 scores["color"].setdefault(name, []).append(iou(theirs, truth[name]))
-            for m in learned.segment(f.rgb, f.depth, others).values():
+            for other in others:
                 absent += 1
-                false_masks += int(m.sum() >= 10)
+                false_masks += int(learned.segment(f.rgb, f.depth, [other], scene=names)[other].sum() >= 10)
     med = {k: {n: statistics.median(v) for n, v in sorted(d.items())} for k, d in scores.items()}
     overall = {k: statistics.median([x for v in d.values() for x in v]) for k, d in scores.items()}
     seeds = [args.first_seed, args.first_seed + args.seeds - 1]
     result = {"checkpoint": args.checkpoint, "clutter": args.clutter, "seeds": seeds,
               "frames": n_frames, "scored_masks": sum(map(len, scores["learned"].values())),
               "median_iou": overall["learned"], "color_median_iou": overall["color"],
+              "unprompted_median_iou": overall["unprompted"],
               "median_iou_per_object": med["learned"], "color_median_iou_per_object": med["color"],
+              "unprompted_median_iou_per_object": med["unprompted"],
               "median_iou_per_scene": {k: statistics.median(v) for k, v in per_scene.items()},
               "worst_object": min(med["learned"].items(), key=lambda kv: kv[1]),
               "false_mask_rate": false_masks / absent if absent else 0.0,
@@ -120,13 +126,15 @@ def main(argv=None) -> int:
     lines = [f"# Learned segmenter on composition frames ({what})", "",
              f"`{cmd}`: {n_frames} frames of {len(args.scenes)} scenes, validation seeds {seeds[0]}-{seeds[1]}, "
              f"{result['scored_masks']} masks scored against the simulator's ids.", "",
-             "| object | learned (median IoU) | colour thresholds |", "|---|---|---|"]
-    lines += [f"| {n} | {v:.3f} | {med['color'].get(n, float('nan')):.3f} |" for n, v in med["learned"].items()]
+             "| object | learned, prompted with the scene (median IoU) | learned, whole vocabulary | colour thresholds |",
+             "|---|---|---|---|"]
+    lines += [f"| {n} | {v:.3f} | {med['unprompted'][n]:.3f} | {med['color'].get(n, float('nan')):.3f} |"
+              for n, v in med["learned"].items()]
     lines += ["", "- Per scene: " + ", ".join(f"{k} {v:.3f}" for k, v in result["median_iou_per_scene"].items()),
               f"- A mask of 10 pixels or more for a name the scene does not hold: {result['false_mask_rate']:.3f} of "
               f"{absent} asks.",
-              f"- One camera's masks, all of a scene's names: {result['segment_ms_median']:.2f} ms median "
-              "(ONNX Runtime, one thread).", ""]
+              f"- One camera's masks, all of a scene's names, prompted with them: {result['segment_ms_median']:.2f} ms "
+              "median (ONNX Runtime, one thread).", ""]
     (OUT / f"{name}.md").write_text("\n".join(lines))
     print("\n".join(lines))
     ratio = overall["learned"] / overall["color"] if overall["color"] else float("inf")

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from typing import Annotated
+
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
 from cbfocus.graph.builder import CameraFrame, FocusObject
 from cbfocus.graph.scene_graph import Role
@@ -49,6 +51,10 @@ class SegmentRequest(_M):
     objects: list[ObjectIn] | None = Field(None, min_length=1, max_length=16, description=(
         "the focused objects; unset: every object the segmenter finds (a scene description, with colours)"))
     gripper: GripperIn | None = None
+    scene: list[Annotated[str, StringConstraints(min_length=1, max_length=128)]] | None = Field(
+        None, max_length=32, description=(
+            "the other objects the episode names: a prompted segmenter (learned) lets only these and the "
+            "focused objects compete for a pixel (unset: its whole vocabulary)"))
     keep_hidden: bool = Field(False, description="an object no camera sees comes back with no points (else 422)")
     points_per_node: int | None = Field(None, ge=1, le=4096, description="samples per node (default: the setting)")
 

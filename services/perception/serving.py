@@ -39,7 +39,7 @@ def perceive(builder: GraphBuilder, req: SegmentRequest) -> Perception:
         if req.objects is None:
             return perceive_scene(builder, frames, tcp_pose=pose, gripper_width=width)
         return builder.perceive(frames, to_focus_objects(req.objects), tcp_pose=pose, gripper_width=width,
-                                missing="empty" if req.keep_hidden else "raise")
+                                missing="empty" if req.keep_hidden else "raise", scene=req.scene)
     except (SegmentationError, FocusError) as exc:
         raise ServiceError(422, str(exc), "objects") from None
 

@@ -105,10 +105,13 @@ class HttpStages:
     def info(self) -> PolicyInfo:
         return self.meta.get(self.down, self.rid)
 
-    def perceive(self, obs: Observation, objects: list[FocusObject] | None) -> list[Node]:
+    def perceive(self, obs: Observation, objects: list[FocusObject] | None,
+                 scene: list[str] | None = None) -> list[Node]:
         body = {"frames": _frames(obs), "points_per_node": self.info().points_per_node, "keep_hidden": True}
         if objects is not None:
             body["objects"] = [{"name": o.name, "role": o.role.value} for o in objects]
+        if scene is not None:
+            body["scene"] = list(scene)
         if obs.gripper is not None:
             body["gripper"] = {"width": float(obs.gripper.width), "closing": bool(obs.gripper.closing),
                                **({"tcp_pose": obs.tcp_pose} if obs.tcp_pose is not None else

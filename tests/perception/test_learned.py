@@ -26,3 +26,31 @@ def test_a_missing_checkpoint_is_a_clear_error(tmp_path):
     (tmp_path / "config.json").write_text('{"type": "policy"}')
     with pytest.raises(SegmentationError, match="not a text_segmenter"):
         LearnedSegmenter(tmp_path)
+
+
+def test_only_the_scenes_objects_compete_for_a_pixel(segmenter_checkpoint, segmenter_frames, monkeypatch):
+    """Prompted with the scene (the objects the episode's plan names), a pixel goes to the most
+    probable of those; an object the scene does not hold cannot take it, as it can when the
+    whole vocabulary competes. An unknown scene name is refused like an asked one."""
+    import numpy as np
+
+    seg = LearnedSegmenter(segmenter_checkpoint)
+    rgb, depth, _ = FrameStore(segmenter_frames).read([0])
+    V = seg.vocabulary
+    a, b, c = V[0], V[1], V[2]
+    probs = {a: 0.7, b: 0.9, c: 0.6}     # the left half: b most probable, then a
+
+    def designed(rgb_, depth_, names):
+        out = np.zeros((len(names), 128, 128), np.float32)
+        for k, n in enumerate(names):
+            out[k, :, :64] = probs.get(n, 0.0)
+        return out
+
+    monkeypatch.setattr(seg, "probabilities", designed)
+    whole = seg.segment(rgb[0], depth[0], [a])
+    assert not whole[a].any()                                     # b, not in the focus, wins the pixels
+    prompted = seg.segment(rgb[0], depth[0], [a], scene=[a, c])
+    assert prompted[a][:, :64].all() and not prompted[a][:, 64:].any()
+    assert not seg.segment(rgb[0], depth[0], [c], scene=[a])[c].any()   # a is in the scene, and more probable
+    with pytest.raises(SegmentationError, match="knows only"):
+        seg.segment(rgb[0], depth[0], [a], scene=["purple elephant"])

@@ -23,12 +23,13 @@ class RecordingStages:
 
     def __init__(self, cfg=CFG, hidden_at=(), skill_texts=None):
         self.cfg, self.hidden_at, self.seen, self.step = cfg, set(hidden_at), [], 0
-        self.skill_texts, self.texts = skill_texts, []
+        self.skill_texts, self.texts, self.scenes = skill_texts, [], []
 
     def info(self):
         return PolicyInfo.of(self.cfg, "test", self.skill_texts)
 
-    def perceive(self, obs, objects):
+    def perceive(self, obs, objects, scene=None):
+        self.scenes.append(scene)
         nodes = [Node("gripper", Role.GRIPPER, np.zeros((4, 3)))]
         for o in objects:
             hidden = o.name == "red cube" and int(obs.robot_state[0]) in self.hidden_at
@@ -123,6 +124,7 @@ def test_a_lost_object_fails_its_sub_goal_and_the_next_one_starts():
     assert "red cube" in st.results[0].reason and not outs[lost].episode_done
     assert outs[lost].sub_goal_index == 1 and len(outs[lost].actions) == CFG.n_action_steps
     assert stages.texts[-1] == plan.sub_goals[1].text      # the policy now serves the next sub-goal
+    assert stages.scenes[-1] == ["red cube", "bin", "blue cube"]   # perception is told the plan's objects
 
 
 def test_memory_starts_from_the_planning_scene():

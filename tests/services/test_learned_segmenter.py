@@ -61,3 +61,15 @@ def test_the_simulator_ids_are_not_read(perception, frame):
     pick = lambda r: next(n for n in r["nodes"] if n["name"] == "bin")   # noqa: E731
     assert pick(a)["mask_area"] == pick(b)["mask_area"] > 0
     assert np.allclose(pick(a)["points"], pick(b)["points"])
+
+
+def test_the_scene_prompt_travels_and_unknown_scene_names_are_refused(perception, frame):
+    """The planner tells perception the episode's other objects (``scene``); the bin's mask with
+    the scene is the one the library's segmenter gives with it, and an unknown name there is a 422."""
+    r = segment(perception, frame, ["bin"], keep_hidden=True, scene=["red cube", "bin"])
+    assert r.status_code == 200, r.text
+    assert next(n for n in wire.unpackb(r.content)["nodes"] if n["name"] == "bin")["mask_area"] > 50
+    r = segment(perception, frame, ["bin"], scene=["red cube", "purple elephant"])
+    assert r.status_code == 422 and "purple elephant" in r.json()["error"], r.text
+    r = segment(perception, frame, ["bin"], scene=[""])
+    assert r.status_code == 422 and "scene" in r.text, r.text

@@ -184,8 +184,12 @@ class GraphBuilder:
 
     def perceive(self, frames: list[CameraFrame], objects: list[FocusObject], *,
                  tcp_pose: np.ndarray | None = None, gripper_width: float = 0.08,
-                 memory: NodeMemory | None = None, missing: str = "raise") -> Perception:
+                 memory: NodeMemory | None = None, missing: str = "raise",
+                 scene: list[str] | None = None) -> Perception:
         """Segment, lift, fuse and sample: the nodes (gripper first) and the masks.
+
+        ``scene``: the other objects the episode names, which a prompted segmenter lets compete
+        with ``objects`` for pixels (:mod:`cbfocus.perception.segment`).
 
         An object no camera sees is recalled from ``memory`` when it can be; otherwise
         ``missing`` decides: ``"raise"`` (:class:`FocusError`), ``"empty"`` (a node with no
@@ -203,7 +207,7 @@ class GraphBuilder:
         clouds: dict[str, list[np.ndarray]] = {n: [] for n in names}
         areas = dict.fromkeys(names, 0)
         for f in frames:
-            masks = self.segmenter.segment(f.rgb, f.depth, names, f.extras)
+            masks = self.segmenter.segment(f.rgb, f.depth, names, f.extras, scene=scene)
             masks_out.append(dict(masks))
             for n in names:
                 m = np.asarray(masks[n], bool)

@@ -101,21 +101,29 @@ class LearnedSegmenter:
         logits = np.asarray(self._run(img, self.embeddings[idx]), np.float32)
         return 0.5 * (1.0 + np.tanh(0.5 * logits))   # the logistic function, without overflow
 
-    def segment(self, rgb, depth, names, extras=None) -> dict[str, np.ndarray]:
-        """The masks of ``names``. Every name of the vocabulary is scored (one image pass, a mask
-        head each) and each pixel goes to the name most probable there, when above the threshold:
-        a closed vocabulary's semantic segmentation, so that the red tool's pixels are not also
-        the yellow tool's, asked for or not."""
+    def segment(self, rgb, depth, names, extras=None, *, scene=None) -> dict[str, np.ndarray]:
+        """The masks of ``names``. The names that compete are scored (one image pass, a mask head
+        each) and each pixel goes to the one most probable there, when above the threshold: a
+        closed vocabulary's semantic segmentation, so that the red tool's pixels are not also the
+        yellow tool's, asked for or not. Those that compete are ``names`` and ``scene`` (the
+        other objects of the episode's plan), as a detector is prompted with the scene's
+        categories; without ``scene``, the whole vocabulary."""
         if rgb is None:
             raise SegmentationError("the learned segmenter needs an RGB image")
-        wanted = self._indices(list(names))
-        prob = self.probabilities(rgb, depth, self.vocabulary)
-        best = prob.argmax(axis=0)
-        on = prob.max(axis=0) > self.cfg.threshold
+        names = list(names)
+        wanted = self._indices(names)
+        if scene is None:
+            pool = list(self.vocabulary)
+        else:
+            self._indices(list(scene))   # an unknown scene name is refused as an asked one is
+            pool = list(dict.fromkeys([normalize_name(n) for n in names] + [normalize_name(n) for n in scene]))
+        prob = self.probabilities(rgb, depth, pool)
+        best = prob.argmax(axis=0) if len(pool) else None
+        on = prob.max(axis=0) > self.cfg.threshold if len(pool) else None
         H, W = np.asarray(rgb).shape[:2]
         out = {}
         for name, i in zip(names, wanted):
-            m = on & (best == i)
+            m = on & (best == pool.index(self.vocabulary[i]))
             if m.shape != (H, W):
                 m = cv2.resize(m.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
             out[name] = m if int(m.sum()) >= self.min_pixels else np.zeros((H, W), bool)

@@ -1,4 +1,9 @@
-"""Segmenters: ``segment(rgb, depth, names, extras) -> {name: mask}`` for one camera.
+"""Segmenters: ``segment(rgb, depth, names, extras, scene=None) -> {name: mask}`` for one camera.
+
+``scene``: the other objects the episode's plan names, the ones that may compete with ``names``
+for a pixel; the prompt an open-vocabulary detector is given (Grounding DINO's list of
+categories). A segmenter that judges each name on its own (the oracle, colours, box prompts)
+ignores it.
 
 * :class:`OracleSegmenter` reads the simulator's per-pixel segmentation ids with an
   id->name map (``extras["segmentation"]``, ``extras["id_to_name"]``).
@@ -45,7 +50,7 @@ class Segmenter(Protocol):
     name: str
 
     def segment(self, rgb: np.ndarray | None, depth: np.ndarray | None, names: list[str],
-                extras: dict[str, Any] | None = None) -> dict[str, np.ndarray]: ...
+                extras: dict[str, Any] | None = None, *, scene: list[str] | None = None) -> dict[str, np.ndarray]: ...
 
 
 def _image_shape(rgb: np.ndarray | None, depth: np.ndarray | None, extras: dict | None) -> tuple[int, int]:
@@ -67,7 +72,7 @@ class OracleSegmenter:
     def __init__(self, aliases: dict[str, list[str]] | None = None) -> None:
         self.aliases = {normalize_name(k): [normalize_name(v) for v in vs] for k, vs in (aliases or {}).items()}
 
-    def segment(self, rgb, depth, names, extras=None):
+    def segment(self, rgb, depth, names, extras=None, *, scene=None):
         extras = extras or {}
         seg = extras.get("segmentation")
         id_to_name = extras.get("id_to_name")
@@ -172,7 +177,7 @@ class ColorSegmenter:
             m |= (h >= lo) & (h <= hi)
         return m & (s >= self.min_s) & (v >= self.min_v)
 
-    def segment(self, rgb, depth, names, extras=None):
+    def segment(self, rgb, depth, names, extras=None, *, scene=None):
         if rgb is None:
             raise SegmentationError("colour segmentation needs an RGB image")
         rgb = np.asarray(rgb)
@@ -252,7 +257,7 @@ class OnnxSamSegmenter:
         name = self.encoder.get_inputs()[0].name
         return self.encoder.run(None, {name: x.astype(np.float32)})[0]
 
-    def segment(self, rgb, depth, names, extras=None):
+    def segment(self, rgb, depth, names, extras=None, *, scene=None):
         if rgb is None:
             raise SegmentationError("onnx segmentation needs an RGB image")
         rgb = np.asarray(rgb)

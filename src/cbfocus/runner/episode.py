@@ -20,7 +20,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from cbfocus.config import ReturnToStartConfig
-from cbfocus.graph.builder import FocusError, FocusLost, FocusObject, NodeMemory, SegmentationError
+from cbfocus.graph.builder import GRIPPER, FocusError, FocusLost, FocusObject, NodeMemory, SegmentationError
 from cbfocus.graph.scene_graph import FrameMeta, SceneGraph
 from cbfocus.planner.completion import CompletionContext
 from cbfocus.planner.decompose import Decomposer
@@ -150,7 +150,7 @@ class EpisodeRunner:
                 memory: NodeMemory, timings: dict[str, float]) -> SceneGraph:
         """The focused graph of ``objects``; hidden objects carried by the episode's memory."""
         with self._timed("perception", timings):
-            nodes = memory.fill(self.stages.perceive(obs, objects), obs.tcp_pose)
+            nodes = memory.fill(self.stages.perceive(obs, objects, plan_objects(st.plan)), obs.tcp_pose)
         with self._timed("relations", timings):
             edges = self.stages.relate(nodes, obs)
         sg = st.sub_goal
@@ -313,6 +313,18 @@ def new_episode(instruction: str, plan: Plan, episode_id: str | None = None, sce
     start = None if robot_state is None else [float(x) for x in np.asarray(robot_state, np.float32).reshape(-1)]
     return EpisodeState(episode_id=episode_id or uuid.uuid4().hex[:12], instruction=instruction, plan=plan, memory=memory,
                         return_to_start=return_to_start, start_state=start)
+
+
+def plan_objects(plan: Plan) -> list[str]:
+    """Every object the plan's sub-goals focus on or check, in order: the scene a prompted
+    segmenter is told of (the other objects that may compete with the focused ones)."""
+    names: list[str] = []
+    for sg in plan.sub_goals:
+        names += [o.name for o in sg.objects]
+        for pred in (sg.predicate, sg.precondition):
+            if pred is not None:
+                names += sorted(pred.nodes())
+    return [n for n in dict.fromkeys(names) if n != GRIPPER]
 
 
 def history_window(history: list[dict[str, Any]], step: int, info: PolicyInfo) -> list[dict[str, Any]]:

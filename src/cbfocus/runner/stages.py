@@ -118,9 +118,11 @@ class PredictOptions:
 class Stages(Protocol):
     def info(self) -> PolicyInfo: ...
 
-    def perceive(self, obs: Observation, objects: list[FocusObject] | None) -> list[Node]:
+    def perceive(self, obs: Observation, objects: list[FocusObject] | None,
+                 scene: list[str] | None = None) -> list[Node]:
         """Nodes of ``objects`` (gripper first); an object no camera sees comes back with no
-        points. ``objects=None``: every object of the scene, with colours, leaving out unseen ones."""
+        points. ``objects=None``: every object of the scene, with colours, leaving out unseen ones.
+        ``scene``: the other objects the episode's plan names (the segmenter's prompt)."""
 
     def relate(self, nodes: list[Node], obs: Observation) -> list[Edge]: ...
 
@@ -146,12 +148,13 @@ class LocalStages:
     def info(self) -> PolicyInfo:
         return PolicyInfo.of(self.policy.cfg, self.policy.checkpoint_id, self.policy.skill_texts)
 
-    def perceive(self, obs: Observation, objects: list[FocusObject] | None) -> list[Node]:
+    def perceive(self, obs: Observation, objects: list[FocusObject] | None,
+                 scene: list[str] | None = None) -> list[Node]:
         width = obs.gripper.width if obs.gripper is not None else 0.08
         if objects is None:
             return perceive_scene(self.builder, obs.frames, tcp_pose=obs.tcp_pose, gripper_width=width).nodes
         return self.builder.perceive(obs.frames, objects, tcp_pose=obs.tcp_pose, gripper_width=width,
-                                     missing="empty").nodes
+                                     missing="empty", scene=scene).nodes
 
     def relate(self, nodes: list[Node], obs: Observation) -> list[Edge]:
         gripper = obs.gripper if self.builder.include_gripper else None

@@ -120,7 +120,7 @@ class ReachStages:
     def info(self) -> PolicyInfo:
         return PolicyInfo.of(self.policy.cfg, self.policy.checkpoint_id, self.policy.skill_texts)
 
-    def perceive(self, obs: Observation, objects) -> list[Node]:
+    def perceive(self, obs: Observation, objects, scene=None) -> list[Node]:
         return self.scene.graph(self.focus, self.policy.cfg.points_per_node, self.rng, self.order).nodes
 
     def relate(self, nodes, obs) -> list:
