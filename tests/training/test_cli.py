@@ -27,3 +27,29 @@ def test_a_fine_tune_keeps_the_film_of_the_policy_it_starts_from(tmp_path):
     assert tuned.config.unet == low.config.unet
     with pytest.raises(SystemExit):
         main([*base, "--out", str(tmp_path / "odd"), "--step-embed-dim", "15"])
+
+
+def test_a_fine_tune_can_keep_the_normalizer_of_the_policy_it_starts_from(tmp_path):
+    """``--keep-normalizer``: the fine-tune's state and action scaling are its start's, not fitted
+    on a store whose range is wider (here, states scaled up); without it they are refitted."""
+    import numpy as np
+    import pytest
+    import zarr
+
+    make_dataset(str(tmp_path / "data"), 3, True, task_config())
+    base = ["--preset", "tiny", "--steps", "2", "--batch-size", "4"]
+    assert main(["--store", str(tmp_path / "data"), "--out", str(tmp_path / "base"), *base]) == 0
+    start = load_checkpoint(tmp_path / "base" / "checkpoint")
+    root = zarr.open(str(tmp_path / "data"), mode="r+")
+    root["state"][:] = np.asarray(root["state"][:]) * 3.0            # a wider store
+    init = ["--init-from", str(tmp_path / "base" / "checkpoint")]
+    assert main(["--store", str(tmp_path / "data"), "--out", str(tmp_path / "kept"), *base, *init,
+                 "--keep-normalizer"]) == 0
+    assert main(["--store", str(tmp_path / "data"), "--out", str(tmp_path / "refit"), *base, *init]) == 0
+    kept, refit = (load_checkpoint(tmp_path / n / "checkpoint") for n in ("kept", "refit"))
+    np.testing.assert_array_equal(kept.normalizer.state.hi, start.normalizer.state.hi)
+    np.testing.assert_array_equal(kept.normalizer.action.hi, start.normalizer.action.hi)
+    assert not np.allclose(refit.normalizer.state.hi, start.normalizer.state.hi)
+    assert kept.meta["init_from"]["kept_normalizer"] and not refit.meta["init_from"]["kept_normalizer"]
+    with pytest.raises(SystemExit):
+        main(["--store", str(tmp_path / "data"), "--out", str(tmp_path / "alone"), *base, "--keep-normalizer"])

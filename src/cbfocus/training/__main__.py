@@ -55,6 +55,9 @@ def main(argv=None) -> int:
     ap.add_argument("--freeze-encoder", action="store_true",
                     help="with --init-from: keep its graph encoder and state normalizer, train the text "
                          "projection and U-Net on graph features computed once per observed frame")
+    ap.add_argument("--keep-normalizer", action="store_true",
+                    help="with --init-from: keep its state and action normalizer instead of fitting them on "
+                         "this store (for data whose range is wider, e.g. expert corrections)")
     ap.add_argument("--n-obs-steps", type=int, help="frames of observation history (default: the preset's); with "
                                                    "--init-from, at least that policy's")
     ap.add_argument("--stop-at", type=int, help="stop (and save) at this step of the --steps schedule; "
@@ -106,7 +109,8 @@ def main(argv=None) -> int:
         ap.error("--stop-at must be at least 1")
     try:
         trainer = Trainer(store, cfg, tc, args.out, make_text_encoder(cfg.text), fresh=args.fresh,
-                          init_from=args.init_from, freeze_encoder=args.freeze_encoder)
+                          init_from=args.init_from, freeze_encoder=args.freeze_encoder,
+                          keep_normalizer=args.keep_normalizer)
     except (CheckpointError, ValueError) as exc:   # a missing or mismatched --init-from, a store that does not fit
         ap.error(str(exc))
     path = trainer.train(resume=True, stop_at=args.stop_at)

@@ -108,6 +108,8 @@ def training_command(meta: dict, cfg, run: Path | str) -> str:
         extra.append(f"--init-from {src.get('path', src.get('checkpoint_id'))}")
         if src.get("frozen_encoder"):
             extra.append("--freeze-encoder")
+        if src.get("kept_normalizer"):
+            extra.append("--keep-normalizer")
     if cfg.n_obs_steps != preset(cfg.preset).n_obs_steps:
         extra.append(f"--n-obs-steps {cfg.n_obs_steps}")
     # a fine-tune would otherwise inherit its start's action space and absolute skills

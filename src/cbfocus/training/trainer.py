@@ -185,7 +185,8 @@ def with_graph_features(net: FocusPolicyNet, data: dict[str, np.ndarray], device
 class Trainer:
     def __init__(self, store: EpisodeStore, cfg: PolicyConfig, tcfg: TrainConfig, out_dir: str | os.PathLike,
                  text_encoder: TextEncoder, progress: bool = True, episodes: Sequence[int] | None = None,
-                 fresh: bool = False, init_from: str | os.PathLike | None = None, freeze_encoder: bool = False) -> None:
+                 fresh: bool = False, init_from: str | os.PathLike | None = None, freeze_encoder: bool = False,
+                 keep_normalizer: bool = False) -> None:
         """``episodes``: train on these episodes of the store only (default: all), e.g. to hold
         some out for :func:`cbfocus.training.evaluate.chunk_error`. ``fresh``: discard a training
         state in ``out_dir`` (rank 0 deletes it, the others wait). ``init_from``: a policy
@@ -196,9 +197,14 @@ class Trainer:
         (node encoder and GAT) and its state normalizer as they are, compute the graph feature of every
         observed frame once, and train the text projection and the U-Net on those features, the
         ones a policy with this encoder computes at serving time; a step then skips the
-        PointNet and the GAT, forward and backward."""
+        PointNet and the GAT, forward and backward. ``keep_normalizer`` (with ``init_from``): keep
+        that checkpoint's state and action scaling instead of fitting them on this store, so that
+        frames outside the range it was trained on (an expert correction's start, where the
+        policy drove) do not rescale every input and output the network has learned."""
         if freeze_encoder and init_from is None:
             raise ValueError("freeze_encoder needs init_from: the checkpoint whose graph encoder is kept")
+        if keep_normalizer and init_from is None:
+            raise ValueError("keep_normalizer needs init_from: the checkpoint whose normalizer is kept")
         if not tcfg.min_timestep < cfg.diffusion.num_train_timesteps:
             raise ValueError(f"min_timestep {tcfg.min_timestep} must be below num_train_timesteps "
                              f"{cfg.diffusion.num_train_timesteps}")
@@ -243,7 +249,11 @@ class Trainer:
             del drawn
         else:
             self.normalizer = PolicyNormalizer.fit(data["state"], data["action"])
-        if self.frozen:   # the encoder reads normalized states: keep the scaling it was trained with
+        if keep_normalizer:
+            if (init.normalizer.absolute is None) != (self.normalizer.absolute is None):
+                raise ValueError("keep_normalizer: the checkpoint's action spaces differ from this run's")
+            self.normalizer = init.normalizer
+        elif self.frozen:   # the encoder reads normalized states: keep the scaling it was trained with
             self.normalizer = PolicyNormalizer(init.normalizer.state, self.normalizer.action, self.normalizer.absolute)
         data["state"] = self.normalizer.state.normalize(data["state"])
         if not self.relative:   # relative chunks are normalized as they are drawn (each its own offset)
@@ -285,7 +295,7 @@ class Trainer:
         if init is not None:
             self.meta["init_from"] = {"checkpoint_id": init.checkpoint_id, "step": init.meta.get("step"),
                                       "store": init.meta.get("store"), "path": str(init_from),
-                                      "frozen_encoder": self.frozen}
+                                      "frozen_encoder": self.frozen, "kept_normalizer": bool(keep_normalizer)}
 
     def _read_init(self, path: str | os.PathLike):
         """The policy checkpoint to start from, refused when its architecture is not this run's."""
