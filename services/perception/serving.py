@@ -41,7 +41,7 @@ def perceive(builder: GraphBuilder, req: SegmentRequest) -> Perception:
         return builder.perceive(frames, to_focus_objects(req.objects), tcp_pose=pose, gripper_width=width,
                                 missing="empty" if req.keep_hidden else "raise", scene=req.scene)
     except (SegmentationError, FocusError) as exc:
-        raise ServiceError(422, str(exc), "objects") from None
+        raise ServiceError(422, str(exc), getattr(exc, "field", None) or "objects") from None
 
 
 class PerceptionServing:

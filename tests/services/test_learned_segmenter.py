@@ -71,5 +71,6 @@ def test_the_scene_prompt_travels_and_unknown_scene_names_are_refused(perception
     assert next(n for n in wire.unpackb(r.content)["nodes"] if n["name"] == "bin")["mask_area"] > 50
     r = segment(perception, frame, ["bin"], scene=["red cube", "purple elephant"])
     assert r.status_code == 422 and "purple elephant" in r.json()["error"], r.text
+    assert r.json()["field"] == "scene"
     r = segment(perception, frame, ["bin"], scene=[""])
     assert r.status_code == 422 and "scene" in r.text, r.text

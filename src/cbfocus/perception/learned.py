@@ -77,13 +77,13 @@ class LearnedSegmenter:
             raise SegmentationError(f"unknown learned segmenter backend {backend!r}; choose onnx or torch")
         self.backend = backend
 
-    def _indices(self, names: list[str]) -> list[int]:
+    def _indices(self, names: list[str], field: str | None = None) -> list[int]:
         out = []
         for name in names:
             i = self.index.get(normalize_name(name))
             if i is None:
                 raise SegmentationError(f"unknown object name {name!r}: the learned segmenter knows only "
-                                        f"{self.vocabulary}")
+                                        f"{self.vocabulary}", field)
             out.append(i)
         return out
 
@@ -115,7 +115,7 @@ class LearnedSegmenter:
         if scene is None:
             pool = list(self.vocabulary)
         else:
-            self._indices(list(scene))   # an unknown scene name is refused as an asked one is
+            self._indices(list(scene), "scene")   # an unknown scene name is refused as an asked one is
             pool = list(dict.fromkeys([normalize_name(n) for n in names] + [normalize_name(n) for n in scene]))
         prob = self.probabilities(rgb, depth, pool)
         best = prob.argmax(axis=0) if len(pool) else None

@@ -29,7 +29,12 @@ import numpy as np
 
 
 class SegmentationError(ValueError):
-    """A request the segmenter cannot serve (e.g. an unknown object name)."""
+    """A request the segmenter cannot serve (e.g. an unknown object name); ``field``: the part of
+    the request at fault, where it is not the focused objects (``"scene"``)."""
+
+    def __init__(self, message: str, field: str | None = None) -> None:
+        super().__init__(message)
+        self.field = field
 
 
 def id_mask(seg: np.ndarray, ids: list[int]) -> np.ndarray:
