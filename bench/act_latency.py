@@ -7,13 +7,18 @@ Rows, all from this one run:
   move a little, so the focused graph and its digest change and the GAT runs), vs the same frame
   again (its GAT feature is a cache hit: a figure no real loop sees, shown beside it); the
   feature-cache hit rate of each row is reported from the planner's ``feature_cached``;
-* 1, 4 and 16 concurrent episodes (threads, one client each).
+* 1, 4 and 16 concurrent episodes (threads, one client each);
+* ``--real``: frames of a real ManiSkill episode (the first validation seed of CubeOutAndIn, the
+  scripted expert driving, one chunk apart, every frame new), embedded, with the oracle and with
+  the learned segmenter (``CBF_SEGMENTER=learned``) in the same run: what the learned segmenter
+  adds a camera is the difference of their perception medians, divided by the cameras.
 
 Defaults of the stack: oracle segmentation, geometric relations, ``cpu`` preset, ONNX
 Runtime. Per-stage medians come from the planner's ``timing_ms``. Writes
 ``bench/results/act_latency.md``; the last line is
 ``act_p50_ms: <p50> act_p99_ms: <p99>`` for 1 episode, a new frame every request, msgpack,
-embedded (then the same for the repeated frame, ``warm_p50_ms``).
+embedded (then the same for the repeated frame, ``warm_p50_ms``; with ``--real``,
+``learned_segmenter_ms_per_camera`` and its ratio to the oracle's perception stage).
 """
 
 from __future__ import annotations
@@ -72,6 +77,53 @@ def run_episode(url: str, n: int, fmt: str, warm: bool, size: int, out: list, st
     c.close()
 
 
+REAL_SCENE, REAL_SEED = "CBF-CubeOutAndIn-v1", 20000
+
+
+def real_frames(n: int, every: int = 8) -> tuple[str, list[dict]]:
+    """The instruction and ``n + 2`` ``/act`` observations of one expert episode of the real
+    scene, ``every`` control steps apart (a chunk, as the sim client sends them)."""
+    from cbfocus.sim.episodes import expert_actions, make_env, step_physics
+    from clients.sim import observation as sim_observation
+
+    actions, _ = expert_actions(REAL_SCENE, REAL_SEED)
+    env = make_env(REAL_SCENE)
+    try:
+        obs, _ = env.reset(seed=REAL_SEED)
+        u = env.unwrapped
+        out = []
+        for t, a in enumerate(actions):
+            if t % every == 0:
+                out.append(sim_observation(env, u.get_obs(u.get_info())))
+                if len(out) == n + 2:
+                    break
+            step_physics(env, a)
+        return u.instruction, out
+    finally:
+        env.close()
+
+
+def run_real(url: str, instruction: str, frames: list[dict], every: int) -> tuple[list[float], list[dict], list[bool]]:
+    c = httpx.Client(base_url=url, timeout=120)
+    eid = wire.unpackb(c.post("/episodes", content=wire.packb({"instruction": instruction, "observation": frames[0]}),
+                              headers=MP).content)["episode_id"]
+    out, stages, hits = [], [], []
+    for i, obs in enumerate(frames):
+        t = time.perf_counter()
+        r = c.post("/act", content=wire.packb({"episode_id": eid, "step": i * every, "observation": obs, "seed": 0}),
+                   headers=MP)
+        dt = (time.perf_counter() - t) * 1e3
+        if r.status_code != 200:
+            raise RuntimeError(r.text)
+        if i >= 2:
+            d = wire.unpackb(r.content)
+            out.append(dt)
+            stages.append(d["timing_ms"])
+            hits.append(bool(d.get("feature_cached")))
+    c.close()
+    return out, stages, hits
+
+
 def measure(url, episodes, n, fmt, warm, size):
     out, stages, hits, threads = [], [], [], []
     for _ in range(episodes):
@@ -127,6 +179,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--requests", type=int, default=40, help="requests per episode")
     ap.add_argument("--size", type=int, default=128, help="camera image side (one RGB-D frame per camera)")
+    ap.add_argument("--real", action="store_true",
+                    help="also frames of a real ManiSkill episode, with the oracle and with the learned segmenter")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "act_latency.md"))
     args = ap.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -147,6 +201,25 @@ def main(argv=None) -> int:
                       f"feature cache hits {hit:.0%}", file=sys.stderr, flush=True)
         finally:
             st.stop()
+    real = {}
+    if args.real:
+        every = 8
+        instruction, frames = real_frames(args.requests, every)
+        cams = len(frames[0]["frames"])
+        for seg in ("oracle", "learned"):
+            os.environ["CBF_SEGMENTER"] = seg
+            st = start("embedded", log)
+            try:
+                out, stages, hits = run_real(st.s.url("planner"), instruction, frames, every)
+            finally:
+                st.stop()
+                os.environ.pop("CBF_SEGMENTER")
+            per_stage = {s: statistics.median([t.get(s, 0.0) for t in stages]) for s in STAGES}
+            real[seg] = per_stage["perception"]
+            rows.append(("embedded", "msgpack", f"{REAL_SCENE} frames, {seg}", 1, pct(out, 50), pct(out, 99),
+                         per_stage, sum(hits) / max(1, len(hits))))
+            print(f"  embedded msgpack {REAL_SCENE} {seg:8s} p50 {pct(out, 50):7.1f} ms  perception "
+                  f"{real[seg]:.1f} ms ({cams} camera)", file=sys.stderr, flush=True)
     ref = rows[0][4]
     head = ["| planner | body | frames | episodes | p50 ms | p99 ms | p50 vs http/msgpack/new/1 | feature cache hits | "
             + " | ".join(f"{s} ms" for s in STAGES) + " |", "|" + "---|" * (8 + len(STAGES))]
@@ -161,8 +234,13 @@ def main(argv=None) -> int:
     print(table)
     new = next(r for r in rows if r[:4] == ("embedded", "msgpack", "new frame", 1))
     same = next(r for r in rows if r[:4] == ("embedded", "msgpack", "same frame", 1))
+    extra = ""
+    if real:
+        added = (real["learned"] - real["oracle"]) / cams
+        extra = (f" learned_segmenter_ms_per_camera: {added:.1f} "
+                 f"learned_vs_oracle_perception: {real['learned'] / max(real['oracle'], 1e-9):.2f}x")
     print(f"act_p50_ms: {new[4]:.1f} act_p99_ms: {new[5]:.1f} warm_p50_ms: {same[4]:.1f} "
-          f"new_frame_cache_hits: {new[7]:.2f}")
+          f"new_frame_cache_hits: {new[7]:.2f}{extra}")
     return 0
 
 
