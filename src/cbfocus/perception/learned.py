@@ -112,18 +112,18 @@ class LearnedSegmenter:
             raise SegmentationError("the learned segmenter needs an RGB image")
         names = list(names)
         wanted = self._indices(names)
-        if scene is None:
-            pool = list(self.vocabulary)
-        else:
-            self._indices(list(scene), "scene")   # an unknown scene name is refused as an asked one is
-            pool = list(dict.fromkeys([normalize_name(n) for n in names] + [normalize_name(n) for n in scene]))
-        prob = self.probabilities(rgb, depth, pool)
-        best = prob.argmax(axis=0) if len(pool) else None
-        on = prob.max(axis=0) > self.cfg.threshold if len(pool) else None
+        if not wanted:
+            return {}
+        # the vocabulary indices that compete; an unknown scene name is refused as an asked one is
+        pool = list(range(len(self.vocabulary))) if scene is None else \
+            list(dict.fromkeys(wanted + self._indices(list(scene), "scene")))
+        prob = self.probabilities(rgb, depth, [self.vocabulary[i] for i in pool])
+        best = prob.argmax(axis=0)
+        on = prob.max(axis=0) > self.cfg.threshold
         H, W = np.asarray(rgb).shape[:2]
         out = {}
         for name, i in zip(names, wanted):
-            m = on & (best == pool.index(self.vocabulary[i]))
+            m = on & (best == pool.index(i))
             if m.shape != (H, W):
                 m = cv2.resize(m.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
             out[name] = m if int(m.sum()) >= self.min_pixels else np.zeros((H, W), bool)

@@ -236,8 +236,14 @@ class Trainer:
             data, ends = store.load_episodes(episodes)
         self.relative = cfg.action_space == "relative"
         skill_texts = store.skill_texts(episodes)
-        if self.relative:   # chunks offset from the newest frame's raw joints: fitted on every sequence's
+        if self.relative:   # chunks offset from the newest frame's raw joints
             data = with_joint_ref(data, cfg, store.texts, skill_texts, store.texts_by_skill(episodes))
+        if keep_normalizer:   # the start policy's scaling, nothing fitted on this store
+            if init.config.action_space != cfg.action_space or \
+                    (init.normalizer.absolute is None) != (not (self.relative and cfg.absolute_skills)):
+                raise ValueError("keep_normalizer: the checkpoint's action spaces differ from this run's")
+            self.normalizer = init.normalizer
+        elif self.relative:   # fitted on every sequence's chunks
             chunks = SequenceSampler.for_policy(data, ends, cfg)
             every = np.arange(len(chunks))
             drawn, kept = chunks.chunks(every), chunks.absolute_rows(every)
@@ -249,11 +255,7 @@ class Trainer:
             del drawn
         else:
             self.normalizer = PolicyNormalizer.fit(data["state"], data["action"])
-        if keep_normalizer:
-            if (init.normalizer.absolute is None) != (self.normalizer.absolute is None):
-                raise ValueError("keep_normalizer: the checkpoint's action spaces differ from this run's")
-            self.normalizer = init.normalizer
-        elif self.frozen:   # the encoder reads normalized states: keep the scaling it was trained with
+        if self.frozen and not keep_normalizer:   # the encoder reads normalized states: keep its scaling
             self.normalizer = PolicyNormalizer(init.normalizer.state, self.normalizer.action, self.normalizer.absolute)
         data["state"] = self.normalizer.state.normalize(data["state"])
         if not self.relative:   # relative chunks are normalized as they are drawn (each its own offset)
