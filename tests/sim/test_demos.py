@@ -27,3 +27,14 @@ def test_generate_parallel_and_resume(tmp_path):
                 assert actions.shape == (ep["elapsed_steps"], 8) and ep["success"]
     assert generate("put_into_bin", tmp_path, 3, progress=False) == 3  # nothing missing: nothing made
     assert len(sorted(tmp_path.glob("*.json"))) == 3
+
+
+def test_env_kwargs_are_recorded_for_the_conversion(tmp_path):
+    """A tool skill's demonstrations in the composition layout keep the keyword in their json,
+    which the conversion replays the scenes with."""
+    assert generate("push_cube_with_stick", tmp_path, 1, progress=False, first_seed=30000,
+                    env_kwargs={"layout": "composition"}) == 1
+    (j,) = tmp_path.glob("*.json")
+    doc = json.loads(j.read_text())
+    assert doc["env_info"]["env_kwargs"]["layout"] == "composition"
+    assert all(e["episode_seed"] >= 30000 for e in doc["episodes"])

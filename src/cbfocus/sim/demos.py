@@ -17,7 +17,11 @@ import multiprocessing as mp
 import time
 from pathlib import Path
 
+from cbfocus.planner.skills import SKILLS
 from cbfocus.sim.registry import TRAINING as SKILL_ENVS
+
+LAYOUTS = ("training", "composition")          # cbfocus.sim.tasks.tools.LAYOUTS, without importing the scenes
+TOOL_SKILLS = tuple(s for s in SKILL_ENVS if SKILLS[s].family in ("tools", "obstacles"))
 
 
 def recorded_seeds(out: Path, skill: str) -> set[int]:
@@ -42,7 +46,7 @@ def recorded_lengths(out: Path, skill: str) -> dict[int, int]:
     return lengths
 
 
-def _worker(skill: str, out: str, seeds: list[int], need: int, run: str, k: int, q) -> None:
+def _worker(skill: str, out: str, seeds: list[int], need: int, run: str, k: int, q, env_kwargs: dict) -> None:
     import gymnasium as gym
     from mani_skill.utils.wrappers.record import RecordEpisode
 
@@ -50,7 +54,7 @@ def _worker(skill: str, out: str, seeds: list[int], need: int, run: str, k: int,
     from cbfocus.sim.experts import solve
 
     env_id = SKILL_ENVS[skill]
-    env = RecordEpisode(gym.make(env_id, obs_mode="state", control_mode="pd_joint_pos"), out, save_trajectory=True,
+    env = RecordEpisode(gym.make(env_id, obs_mode="state", control_mode="pd_joint_pos", **env_kwargs), out, save_trajectory=True,
                         save_video=False,
                         trajectory_name=f"{env_id}.{skill}.w{k}.{run}", source_type="motion_planning",
                         source_desc="cbfocus scripted expert (mplib)")
@@ -69,9 +73,11 @@ def _worker(skill: str, out: str, seeds: list[int], need: int, run: str, k: int,
 
 
 def generate(skill: str, out: str | Path, n: int, workers: int = 1, max_tries: int = 3, progress: bool = True,
-             first_seed: int = 0) -> int:
+             first_seed: int = 0, env_kwargs: dict | None = None) -> int:
     """Make ``n`` successful demonstrations of ``skill`` in ``out`` (counting those already there),
-    from seed ``first_seed`` up (a training set starts at 0; fresh demonstrations elsewhere)."""
+    from seed ``first_seed`` up (a training set starts at 0; fresh demonstrations elsewhere).
+    ``env_kwargs`` go to the training scene (``{"layout": "composition"}`` for a tool skill); the
+    recordings keep them, so the conversion replays the same scenes."""
     from tqdm.auto import tqdm
 
     if skill not in SKILL_ENVS:
@@ -88,7 +94,8 @@ def generate(skill: str, out: str | Path, n: int, workers: int = 1, max_tries: i
     per = [missing // workers + (i < missing % workers) for i in range(workers)]
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    procs = [ctx.Process(target=_worker, args=(skill, str(out), candidates[i::workers], per[i], run, i, q))
+    procs = [ctx.Process(target=_worker, args=(skill, str(out), candidates[i::workers], per[i], run, i, q,
+                                                  dict(env_kwargs or {})))
              for i in range(workers)]
     for p in procs:
         p.start()
@@ -116,8 +123,14 @@ def main(argv=None) -> int:
     ap.add_argument("--max-tries", type=int, default=3)
     ap.add_argument("--first-seed", type=int, default=0, help="seeds from here up (fresh demonstrations: beyond a "
                     "training set's)")
+    ap.add_argument("--layout", choices=LAYOUTS, default=None,
+                    help="a tool skill's cube where its family's composition scene puts it (composition), "
+                         "or as in its training scene (training, the default)")
     args = ap.parse_args(argv)
-    total = generate(args.skill, args.out, args.n, args.workers, args.max_tries, first_seed=args.first_seed)
+    if args.layout is not None and args.skill not in TOOL_SKILLS:
+        ap.error(f"--layout applies to the tool skills only: {', '.join(TOOL_SKILLS)}")
+    total = generate(args.skill, args.out, args.n, args.workers, args.max_tries, first_seed=args.first_seed,
+                     env_kwargs={"layout": args.layout} if args.layout else None)
     print(f"{args.skill}: {total} successful demonstrations in {args.out}")
     return 0 if total >= args.n else 1
 

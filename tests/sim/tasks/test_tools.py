@@ -113,6 +113,36 @@ def test_obstacle_composition_side_and_held_out_shape():
     assert sides == {"pull_around_obstacle_left", "pull_around_obstacle_right"}
 
 
+@pytest.mark.parametrize("env_id,composition_id", [("CBF-PushPastObstacle-v1", "CBF-ObstacleAvoidance-v1"),
+                                                   ("CBF-PullCubeWithTool-v1", "CBF-ToolsUsage-v1")])
+def test_composition_layout_draws_the_cube_where_the_composition_does(env_id, composition_id):
+    """``layout="composition"``: an atomic scene, its own objects only, its cube drawn within the
+    sideways range its family's composition scene draws that cube from (the training layout's
+    range lies across the middle)."""
+    def cube_y(eid, **kw):
+        env = gym.make(eid, obs_mode="state", variation={}, **kw)
+        try:
+            ys, names = [], None
+            for seed in range(12):
+                env.reset(seed=seed)
+                u = env.unwrapped
+                skill = u.episode_skills()[-1 if "Push" in env_id else 0]
+                ys.append(float(u.objects[u.episode_bindings()[skill]["obj"]].pose.p[0, 1]))
+                names = set(u.objects)
+            return ys, names
+        finally:
+            env.close()
+    wide, names = cube_y(env_id, layout="composition")
+    plain, plain_names = cube_y(env_id)
+    composed, _ = cube_y(composition_id)
+    assert names == plain_names                                     # no other object joins the scene
+    lo, hi = min(composed) - 0.01, max(composed) + 0.01
+    assert all(lo <= y <= hi for y in wide), (wide, composed)
+    assert sum(lo <= y <= hi for y in plain) < len(plain) / 2, (plain, composed)
+    with pytest.raises(ValueError, match="layout"):
+        gym.make(env_id, obs_mode="state", layout="cluttered")
+
+
 def test_obstacle_predicate_on_constructed_states():
     env = gym.make("CBF-PushPastObstacle-v1", obs_mode="state")
     try:

@@ -16,6 +16,11 @@ pushes) from where it started and rests on the table, and the hand has let go of
 lies still (the expert puts it back where it was taken). Without the release, a composition's
 next sub-goal began with this tool in the hand, and the pulled cube was dragged on with it.
 
+The env keyword ``layout="composition"`` draws an atomic scene's cube where its family's
+composition scene puts it (the pulled cube right of the middle, the pushed one left of it), with
+only the skill's own objects: demonstrations recorded so (``python -m cbfocus.sim demos --layout
+composition``) cover the composition's positions in plain scenes.
+
 Composition scene ``CBF-ToolsUsage-v1``: both tools and both cubes; "pull back the blue cube
 with red tool and push away the green cube with yellow tool", or, drawn from the seed, the
 reverse (the green cube pulled, the blue one pushed). Varied by default.
@@ -69,6 +74,10 @@ BRICK_HALF = 0.012                       # the held-out shape: three bricks in a
 PULL_OBSTACLE_BEHIND = 0.22              # how far behind the pulled cube the block lies
 PUSH_OBSTACLE_AHEAD = 0.09               # how far in front of the pushed cube
 GREY_BROWN = (0.47, 0.39, 0.35, 1.0)
+# where an atomic tool scene draws its cube: "training" (y in [-0.08, 0.08] m), or "composition",
+# where the composition scene of its family puts that cube (the pulled one on the right, the
+# pushed one on the left, further out with obstacles); only the skill's own objects either way
+LAYOUTS = ("training", "composition")
 
 
 def tool_bindings(skills, reverse: bool = False) -> dict[str, dict[str, str]]:
@@ -119,6 +128,12 @@ class ToolsEnv(FocusTableEnv):
     bindings = tool_bindings(skills)
     instruction = "pull back the blue cube with red tool and push away the green cube with yellow tool"
 
+    def __init__(self, *args, layout: str = "training", **kwargs):
+        if layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+        self.layout = layout
+        super().__init__(*args, **kwargs)
+
     def _load_objects(self) -> dict:
         o = {}
         pulls = [s for s in self.skills if s in PULL_SKILLS]
@@ -153,7 +168,7 @@ class ToolsEnv(FocusTableEnv):
             set_xy(o["red tool"], torch.stack([_u(n, -0.3, -0.24), _u(n, -0.28, -0.22)], 1), TOOL_HALF_H)
         if "yellow tool" in o:
             set_xy(o["yellow tool"], torch.stack([_u(n, -0.3, -0.24), _u(n, 0.24, 0.3)], 1), TOOL_HALF_H)
-        both = "red tool" in o and "yellow tool" in o
+        both = ("red tool" in o and "yellow tool" in o) or self.layout == "composition"
         side = self.pull_side if self.pull_side != "random" else ("left" if bool(torch.rand(1) < 0.5) else "right")
         self._pull_side = side
         obstacles = "pull obstacle" in o or "push obstacle" in o
