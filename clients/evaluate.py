@@ -43,6 +43,7 @@ from typing import Any
 
 import httpx
 
+from cbfocus.sim.registry import VARIATIONS
 from clients import records as episode_records
 
 EVAL_SEED_BASE = 10_000   # the test split
@@ -157,7 +158,13 @@ def _episode(job: tuple[str, int, str | None, int | None, str | None, str | None
     from clients.client import FocusClientError
     from clients.sim import run_episode
 
-    env_id, seed, video, max_steps, checkpoint_id, sampling, conditioning, execute, returns, on_budget, segmenter = job
+    env_id, seed, video, max_steps, checkpoint_id, sampling, conditioning, execute, returns, on_budget, segmenter, \
+        variation = job
+    env_kwargs = {"on_budget": on_budget}
+    if variation != "scene":
+        from cbfocus.sim.tasks.base import SceneVariation
+
+        env_kwargs["variation"] = SceneVariation.named(variation).model_dump()
     t0 = time.perf_counter()
 
     def say(text: str) -> None:
@@ -166,14 +173,14 @@ def _episode(job: tuple[str, int, str | None, int | None, str | None, str | None
     if _CLIENT.get("verbose"):
         say("started")
     try:
-        rec = run_episode(_CLIENT["c"], env_id, seed, max_steps, video=video, env_kwargs={"on_budget": on_budget},
+        rec = run_episode(_CLIENT["c"], env_id, seed, max_steps, video=video, env_kwargs=env_kwargs,
                           on_event=say if _CLIENT.get("verbose") else None, sample_seed=seed, execute=execute)
     except (FocusClientError, httpx.HTTPError) as exc:   # the stack could not serve: not the episode's outcome
         return {"env_id": env_id, "seed": seed, "unserved": f"{type(exc).__name__}: {exc}"}
     rec["wall_s"] = round(time.perf_counter() - t0, 2)
     rec["checkpoint_id"], rec["sampling"], rec["max_steps"] = checkpoint_id, sampling, max_steps
     rec["conditioning"], rec["sample_seed"], rec["return_to_start"] = conditioning, seed, returns
-    rec["segmenter"] = segmenter
+    rec["segmenter"], rec["variation"] = segmenter, variation
     if _CLIENT.get("verbose"):
         say(f"score {rec['score']:.2f} ({rec.get('ended', rec.get('error'))}), sub-skills {rec['sub_skills']}, "
             f"{rec.get('steps', 0)} steps in {rec['wall_s']:.0f} s")
@@ -194,10 +201,11 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
         checkpoint_id: str | None = None, sampling: str | None = None,
         conditioning: str | None = None, execute: int | None = None,
         return_to_start: bool = False, on_budget: str = "next",
-        segmenter: str = "oracle") -> tuple[list[dict], int, list[dict]]:
+        segmenter: str = "oracle", variation: str = "scene") -> tuple[list[dict], int, list[dict]]:
     """Every (scene, seed) episode not yet under ``out`` for this checkpoint, sampling (the
     executed actions a chunk included), text conditioning, return between sub-goals, step limit,
-    budget rule, sub-skill budgets and segmenter (a record without one used the oracle); returns the
+    budget rule, sub-skill budgets, segmenter (a record without one used the oracle) and scene
+    variation (``scene``: each scene's own; ``plain``; ``clutter``, 4-6 distractors); returns the
     records of these scenes and seeds, how many ran now, and the unserved ones."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
@@ -213,11 +221,13 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
             if old and (old.get("checkpoint_id"), old.get("sampling"), old.get("conditioning"), old.get("max_steps"),
                         old.get("sample_seed"), old.get("return_to_start", False), old.get("on_budget", "end")) \
                     == (checkpoint_id, sampling, conditioning, max_steps, seed, return_to_start, on_budget) \
-                    and old.get("budgets") == current_budgets(old) and old.get("segmenter", "oracle") == segmenter:
+                    and old.get("budgets") == current_budgets(old) and old.get("segmenter", "oracle") == segmenter \
+                    and old.get("variation", "scene") == variation:
                 records.append(old)
             else:
                 jobs.append((env_id, seed, str(out / "videos") if i < videos else None, max_steps,
-                             checkpoint_id, sampling, conditioning, execute, return_to_start, on_budget, segmenter))
+                             checkpoint_id, sampling, conditioning, execute, return_to_start, on_budget, segmenter,
+                             variation))
     bar = tqdm(total=len(jobs) + len(records), initial=len(records), desc="episodes", disable=not progress,
                dynamic_ncols=True)
     scores: list[float] = [r["score"] for r in records]
@@ -254,12 +264,15 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
 def summarize(records: list[dict], scenes: list[tuple[str, str, str]], checkpoint_sha: str | None,
               seeds: list[int], wall_s: float | None = None, ran: int | None = None,
               sampling: str | None = None, conditioning: str | None = None,
-              return_to_start: bool | None = None, on_budget: str = "next", segmenter: str | None = None) -> dict:
+              return_to_start: bool | None = None, on_budget: str = "next", segmenter: str | None = None,
+              variation: str | None = None) -> dict:
     """Per scene and per family; ``ran`` episodes took ``wall_s`` (the episodes per hour). The
     summary names the split its seeds lie in, the scoring (the budget rule) and the segmenter
     (None: the one the records name, the oracle for records that name none)."""
     if segmenter is None:
         segmenter = ", ".join(sorted({r.get("segmenter", "oracle") for r in records})) or "oracle"
+    if variation is None:
+        variation = ", ".join(sorted({r.get("variation", "scene") for r in records})) or "scene"
     by_scene: dict[str, list[dict]] = {}
     for r in records:
         by_scene.setdefault(r["env_id"], []).append(r)
@@ -291,7 +304,7 @@ def summarize(records: list[dict], scenes: list[tuple[str, str, str]], checkpoin
                            "seed_range": [min(seeds), max(seeds)] if seeds else [],
                            "on_budget": on_budget, "scoring": BUDGET_RULES[on_budget],
                            "checkpoint_sha256": checkpoint_sha, "sampling": sampling, "conditioning": conditioning,
-                           "segmenter": segmenter,
+                           "segmenter": segmenter, "variation": variation,
                            **({} if return_to_start is None else {"return_to_start": return_to_start})},
            "scenes": rows, "seed_range": [min(seeds), max(seeds)] if seeds else [], "split": split_of(seeds)}
     if wall_s and ran:
@@ -309,6 +322,9 @@ def markdown(summary: dict) -> str:
              + (f", conditioned on the {sg['conditioning']}" if sg.get("conditioning") else "")
              + (", the arm back to its start pose between sub-goals" if sg.get("return_to_start") else "")
              + f", object masks by the {sg.get('segmenter', 'oracle')} segmenter"
+             + {"scene": "", "plain": ", every scene plain (no distractors or other variation)",
+                "clutter": ", every scene cluttered (4–6 distractors, every variation on)"}.get(
+                 sg.get("variation", "scene"), f", variation {sg.get('variation')}")
              + ". Score: the fraction of the episode's sub-skills "
              "completed under the step limits (the env's predicates), mean over seeds; "
              + BUDGET_RULES.get(sg.get("on_budget", "end"), "") + ".", ""]
@@ -381,6 +397,10 @@ def main(argv=None) -> int:
     ap.add_argument("--seed-base", type=int, help="the first seed, in place of the split's (a custom range)")
     ap.add_argument("--on-budget", choices=sorted(BUDGET_RULES), default="next",
                     help="what a spent sub-skill budget does: next (the paper's scoring) or end (the rule before)")
+    ap.add_argument("--variation", choices=VARIATIONS, default="scene",
+                    help="scene variation: scene (each scene's own: the compositions' 1-3 distractors, colours, "
+                         "light and camera jitter; none in the training scenes), plain (none), or clutter "
+                         "(4-6 distractors and every variation, in every scene)")
     ap.add_argument("--workers", type=int, default=2, help="episode processes")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per episode process")
     ap.add_argument("--video", type=int, default=0, help="mp4s of the first K seeds of each scene")
@@ -457,9 +477,9 @@ def main(argv=None) -> int:
                                  max_steps=args.max_steps, verbose=args.verbose, progress=not args.verbose,
                                  checkpoint_id=served, sampling=sampling, conditioning=conditioning,
                                  execute=args.execute, return_to_start=returns, on_budget=args.on_budget,
-                                 segmenter=segmenter)
+                                 segmenter=segmenter, variation=args.variation)
     summary = summarize(records, chosen, sha or served, seeds, time.perf_counter() - t0, ran, sampling, conditioning,
-                        returns, args.on_budget, segmenter)
+                        returns, args.on_budget, segmenter, args.variation)
     summary["unserved"] = len(unserved)
     write(summary, args.out)
     print(markdown(summary))

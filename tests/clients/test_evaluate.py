@@ -187,9 +187,9 @@ def test_resume_skips_the_recorded_episodes_and_reruns_the_torn_one(tmp_path, mo
 
 
 def test_resume_reruns_episodes_scored_otherwise(tmp_path, monkeypatch):
-    """A recorded episode is reused only under the same budget rule and the sub-skills' budgets of
-    now: one from before the rule was recorded (it ran under "end"), one of the other rule and one
-    under other budgets run again."""
+    """A recorded episode is reused only under the same budget rule, the sub-skills' budgets of now
+    and the same scene variation: one from before the rule was recorded (it ran under "end"), one
+    of the other rule, one under other budgets and one of a cluttered scene run again."""
     import clients.evaluate as ev
 
     out = tmp_path / "eval"
@@ -200,7 +200,8 @@ def test_resume_reruns_episodes_scored_otherwise(tmp_path, monkeypatch):
                 {"budgets": now},                                             # no rule recorded: "end"
                 {"on_budget": "end", "budgets": now},                         # the other rule
                 {"on_budget": "next", "budgets": {"put_into_bin": 350}},      # the old budget
-                {"on_budget": "next"}]                                        # no budgets recorded
+                {"on_budget": "next"},                                        # no budgets recorded
+                {"on_budget": "next", "budgets": now, "variation": "clutter"}]   # another scene variation
     seeds = eval_seeds(len(variants), SPLITS["val"])
     for seed, v in zip(seeds, variants):
         records.append(out, {"env_id": "CBF-PutIntoBin-v1", "seed": seed, "sample_seed": seed, **base, **v})
@@ -215,8 +216,8 @@ def test_resume_reruns_episodes_scored_otherwise(tmp_path, monkeypatch):
     recs, n, _ = ev.run("http://unused", [("CBF-PutIntoBin-v1", "training", "cube_out_in")], seeds, out,
                         progress=False, checkpoint_id="ck", sampling="s", conditioning="c", return_to_start=True,
                         on_budget="next")
-    assert ran == seeds[1:] and n == 4
-    assert [r["score"] for r in sorted(recs, key=lambda r: r["seed"])] == [1.0, 0.0, 0.0, 0.0, 0.0]
+    assert ran == seeds[1:] and n == 5
+    assert [r["score"] for r in sorted(recs, key=lambda r: r["seed"])] == [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
 
 
 _ORPHAN = """

@@ -33,6 +33,9 @@ COMPOSITIONS: dict[str, str] = {
     "CBF-ObstacleAvoidance-v1": "obstacles",
     "CBF-ObstacleAvoidanceBricks-v1": "obstacles",   # held out: an obstacle shape no training scene has
 }
+# named scene variations (cbfocus.sim.tasks.base.SceneVariation.named): each scene's own default,
+# none, or the compositions' variation with 4-6 distractors
+VARIATIONS = ("scene", "plain", "clutter")
 # the paper's composition success of its scene-graph policy, per family of the results table
 PAPER_COMPOSITION: dict[str, float] = {"cube_out_in": 0.78, "sort_by_color": 0.79, "blocks_stacking": 0.93,
                                        "tools_usage": 0.88, "obstacle_avoidance": 0.90}

@@ -72,6 +72,31 @@ def test_composition_variation_is_seeded_and_switchable():
         plain.close()
 
 
+def test_clutter_variation_brings_four_to_six_distractors_into_view():
+    """``clutter`` (the evaluation's ``--variation clutter``): 4-6 distractors in every scene,
+    composition or training, kept clear of the task's objects; ``plain`` has none."""
+    from cbfocus.sim.tasks.base import SceneVariation
+
+    counts = []
+    for env_id in ("CBF-StackingGame-v1", "CBF-PutIntoBin-v1"):
+        env = gym.make(env_id, obs_mode="state", variation=SceneVariation.named("clutter").model_dump())
+        try:
+            for seed in range(3):
+                env.reset(seed=seed)
+                u = env.unwrapped
+                counts.append(len(u._distractors))
+                for d in u._distractors:
+                    for name, a in u.objects.items():
+                        gap = float(np.linalg.norm((d.pose.p[0, :2] - a.pose.p[0, :2]).numpy()))
+                        assert gap > u.keepout(name), (env_id, seed, d.name, name, gap)
+        finally:
+            env.close()
+    assert min(counts) >= 4 and max(counts) <= 6, counts
+    assert SceneVariation.named("plain") == SceneVariation() and SceneVariation.named("scene") is None
+    with pytest.raises(ValueError, match="variation"):
+        SceneVariation.named("busy")
+
+
 def _idle(on_budget: str):
     """CubeOutAndIn with the arm held still from the reset: (steps run, terminated, last info, env
     budgets, episode limit, the sub-skills that spent their budget)."""

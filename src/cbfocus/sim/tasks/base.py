@@ -48,6 +48,7 @@ from mani_skill.utils.structs import Pose
 
 from cbfocus.config import _Cfg
 from cbfocus.planner.skills import SKILLS
+from cbfocus.sim.registry import VARIATIONS
 from cbfocus.sim.robot import FocusPanda
 
 CUBE_HALF = 0.02
@@ -89,6 +90,19 @@ class SceneVariation(_Cfg):
     @classmethod
     def composition(cls) -> "SceneVariation":
         return cls(distractors=(1, 3), table_color=True, background_color=True, lighting=True, camera_jitter=0.02)
+
+    @classmethod
+    def clutter(cls) -> "SceneVariation":
+        """The composition scenes' variation with 4-6 distractors: what clutter costs."""
+        return cls(distractors=(4, 6), table_color=True, background_color=True, lighting=True, camera_jitter=0.02)
+
+    @classmethod
+    def named(cls, name: str) -> "SceneVariation | None":
+        """``scene`` (None: each scene's own default), ``plain`` (none) or ``clutter``."""
+        if name not in VARIATIONS:
+            raise ValueError(f"variation must be one of {VARIATIONS}, got {name!r}")
+        return {"scene": None, "plain": cls(), "clutter": cls.clutter()}[name]
+
 
 
 def _paint(actor, color) -> None:
