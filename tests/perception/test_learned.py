@@ -40,13 +40,14 @@ def test_only_the_scenes_objects_compete_for_a_pixel(segmenter_checkpoint, segme
     a, b, c = V[0], V[1], V[2]
     probs = {a: 0.7, b: 0.9, c: 0.6}     # the left half: b most probable, then a
 
-    def designed(rgb_, depth_, names):
-        out = np.zeros((len(names), 128, 128), np.float32)
+    def designed(rgb_, depth_, names):   # the logits of those probabilities (-20 elsewhere)
+        out = np.full((len(names), 128, 128), -20.0, np.float32)
         for k, n in enumerate(names):
-            out[k, :, :64] = probs.get(n, 0.0)
+            if n in probs:
+                out[k, :, :64] = np.log(probs[n] / (1.0 - probs[n]))
         return out
 
-    monkeypatch.setattr(seg, "probabilities", designed)
+    monkeypatch.setattr(seg, "logits", designed)
     whole = seg.segment(rgb[0], depth[0], [a])
     assert not whole[a].any()                                     # b, not in the focus, wins the pixels
     prompted = seg.segment(rgb[0], depth[0], [a], scene=[a, c])

@@ -87,8 +87,8 @@ class LearnedSegmenter:
             out.append(i)
         return out
 
-    def probabilities(self, rgb: np.ndarray, depth: np.ndarray | None, names: list[str]) -> np.ndarray:
-        """(K, S, S) mask probabilities of ``names`` at the network's resolution."""
+    def logits(self, rgb: np.ndarray, depth: np.ndarray | None, names: list[str]) -> np.ndarray:
+        """(K, S, S) mask logits of ``names`` at the network's resolution."""
         from cbfocus.models.segmenter import image_tensor
 
         idx = self._indices(names)
@@ -98,8 +98,11 @@ class LearnedSegmenter:
         if not idx:
             return np.zeros((0, self.cfg.image_size, self.cfg.image_size), np.float32)
         img = image_tensor(rgb, depth, self.cfg)[None]
-        logits = np.asarray(self._run(img, self.embeddings[idx]), np.float32)
-        return 0.5 * (1.0 + np.tanh(0.5 * logits))   # the logistic function, without overflow
+        return np.asarray(self._run(img, self.embeddings[idx]), np.float32)
+
+    def probabilities(self, rgb: np.ndarray, depth: np.ndarray | None, names: list[str]) -> np.ndarray:
+        """(K, S, S) mask probabilities of ``names`` at the network's resolution."""
+        return 0.5 * (1.0 + np.tanh(0.5 * self.logits(rgb, depth, names)))   # the logistic function, without overflow
 
     def segment(self, rgb, depth, names, extras=None, *, scene=None) -> dict[str, np.ndarray]:
         """The masks of ``names``. The names that compete are scored (one image pass, a mask head
@@ -117,9 +120,11 @@ class LearnedSegmenter:
         # the vocabulary indices that compete; an unknown scene name is refused as an asked one is
         pool = list(range(len(self.vocabulary))) if scene is None else \
             list(dict.fromkeys(wanted + self._indices(list(scene), "scene")))
-        prob = self.probabilities(rgb, depth, [self.vocabulary[i] for i in pool])
-        best = prob.argmax(axis=0)
-        on = prob.max(axis=0) > self.cfg.threshold
+        # the most probable name and the threshold, on the logits (the logistic function keeps the order)
+        logits = self.logits(rgb, depth, [self.vocabulary[i] for i in pool])
+        best = logits.argmax(axis=0)
+        t = self.cfg.threshold
+        on = np.take_along_axis(logits, best[None], axis=0)[0] > np.log(t / (1.0 - t))
         H, W = np.asarray(rgb).shape[:2]
         out = {}
         for name, i in zip(names, wanted):
