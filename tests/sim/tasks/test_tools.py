@@ -143,6 +143,26 @@ def test_composition_layout_draws_the_cube_where_the_composition_does(env_id, co
         gym.make(env_id, obs_mode="state", layout="cluttered")
 
 
+def test_the_two_obstacles_look_different():
+    """The composition holds both blocks: rendered, the pull obstacle is darker than the push
+    obstacle by far, so a segmenter told one name can tell the other apart (it could not when
+    both had one colour)."""
+
+    env = gym.make("CBF-ObstacleAvoidance-v1", obs_mode="rgb+depth+segmentation", variation={})
+    try:
+        obs, _ = env.reset(seed=0)
+        cam = obs["sensor_data"]["base_camera"]
+        rgb, seg = cam["rgb"][0].numpy().astype(float), cam["segmentation"][0, ..., 0].numpy()
+        mean = {}
+        for k, a in env.unwrapped.segmentation_id_map.items():
+            if a.name in ("pull_obstacle", "push_obstacle") and (seg == k).sum() > 0:
+                mean[a.name] = rgb[seg == k].mean()
+        assert set(mean) == {"pull_obstacle", "push_obstacle"}
+        assert mean["push_obstacle"] - mean["pull_obstacle"] > 80, mean
+    finally:
+        env.close()
+
+
 def test_obstacle_predicate_on_constructed_states():
     env = gym.make("CBF-PushPastObstacle-v1", obs_mode="state")
     try:

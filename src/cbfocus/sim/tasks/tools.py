@@ -59,7 +59,7 @@ from mani_skill.utils.registration import register_env
 
 from cbfocus.planner.skills import DISPLACEMENT, LATERAL, STILL
 from cbfocus.sim.tasks.base import (BLUE, CUBE_HALF, GREEN, RED, YELLOW, FocusTableEnv, SceneVariation, build_boxes,
-                                    cube, episode_limit, set_xy)
+                                    cube, episode_limit, rgba, set_xy)
 
 TOOL_LEN, TOOL_HALF_W, TOOL_HALF_H = 0.2, 0.0125, 0.0125     # handle (and stick) length, half width, half height
 HOOK_LEN = 0.07                                              # how far the hook sticks out sideways
@@ -73,7 +73,10 @@ OBSTACLE_HALF = (0.015, 0.04, 0.02)      # a block lying across the path
 BRICK_HALF = 0.012                       # the held-out shape: three bricks in a row
 PULL_OBSTACLE_BEHIND = 0.22              # how far behind the pulled cube the block lies
 PUSH_OBSTACLE_AHEAD = 0.09               # how far in front of the pushed cube
-GREY_BROWN = (0.47, 0.39, 0.35, 1.0)
+# the blocks' colours: the pull obstacle charcoal, the push obstacle ivory, so that a segmenter
+# told their names can tell the two apart in the composition scenes, which hold both; both grey
+# enough to carry no colour word (cbfocus.perception.segment.color_name)
+OBSTACLE_COLORS = {"pull_obstacle": rgba(60, 60, 65), "push_obstacle": rgba(225, 220, 205)}
 # where an atomic tool scene draws its cube: "training" (y in [-0.08, 0.08] m), or "composition",
 # where the composition scene of its family puts that cube (the pulled one on the right, the
 # pushed one on the left, further out with obstacles); only the skill's own objects either way
@@ -100,7 +103,7 @@ def build_obstacle(scene, name: str, bricks: bool):
         parts = [(sapien.Pose([0, y, h]), [h, h, h]) for y in (-OBSTACLE_HALF[1] + h, 0.0, OBSTACLE_HALF[1] - h)]
     else:
         parts = [(sapien.Pose([0, 0, OBSTACLE_HALF[2]]), list(OBSTACLE_HALF))]
-    return build_boxes(scene, name, parts, GREY_BROWN, density=2000)
+    return build_boxes(scene, name, parts, OBSTACLE_COLORS[name], density=2000)
 
 
 HANDLE = (sapien.Pose([TOOL_LEN / 2, 0, 0]), [TOOL_LEN / 2, TOOL_HALF_W, TOOL_HALF_H])
