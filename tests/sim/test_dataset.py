@@ -27,3 +27,23 @@ def test_dataset_command_builds_and_resumes(tmp_path, capsys):
     assert again["episodes"] == 2 and all(v["converted"] == 0 for v in again["last_run"].values())
     with pytest.raises(ValueError, match="points per node"):
         build_dataset(out, 1, workers=1, points_per_node=100, skills=["put_into_bin"], progress=False)
+
+
+def test_composition_layout_demonstrations_join_the_store(tmp_path):
+    """``composition_layouts``: a tool skill gets demonstrations in the composition layout too,
+    from their own seeds, converted into the same store with the layout replayed (the pushed
+    cube's node starts left of the middle, where the composition scene puts it)."""
+    from cbfocus.sim.dataset import LAYOUT_SEED_BASE
+
+    out = tmp_path / "data"
+    m = build_dataset(out, 1, workers=1, points_per_node=32, skills=["push_cube_with_stick"], progress=False,
+                      composition_layouts=1)
+    store = EpisodeStore(out / "skills.zarr")
+    seeds = [int(e["seed"]) for e in store.episodes]
+    assert len(seeds) == 2 and seeds[0] < LAYOUT_SEED_BASE <= seeds[1]
+    assert sorted(m["seeds"]["push_cube_with_stick"]) == sorted(seeds) and m["composition_layouts"] == 1
+    assert sorted(demo_seeds(out / "dataset.json")["push_cube_with_stick"]) == sorted(seeds)
+    d, _ = store.load_episodes([1])
+    node = store.episodes[1]["node_names"].index("green cube")
+    y = float(d["points"][0, node, :, 1].mean())
+    assert 0.05 <= y <= 0.15, y      # the composition draws the pushed cube at y in [0.06, 0.14]

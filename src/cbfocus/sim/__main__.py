@@ -88,7 +88,8 @@ def _dataset(args) -> int:
     from cbfocus.sim.dataset import build_dataset
 
     try:
-        m = build_dataset(args.out, args.n, args.workers, args.frame_stride, args.points, args.skills)
+        m = build_dataset(args.out, args.n, args.workers, args.frame_stride, args.points, args.skills,
+                          composition_layouts=args.composition_layouts)
     except (ValueError, RuntimeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -177,6 +178,9 @@ def main(argv=None) -> int:
     d.add_argument("--frame-stride", type=_positive, default=4, help="render every k-th step (a divisor of obs_stride)")
     d.add_argument("--points", type=int, default=100, help="points per node")
     d.add_argument("--skills", nargs="+", choices=sorted(TRAINING), help="default: all 13")
+    d.add_argument("--composition-layouts", type=int, default=0, metavar="N",
+                   help="also N demonstrations of each tool skill in the composition layout (its cube where "
+                        "the composition scene puts it; seeds from 30000), into the same store")
     le = sub.add_parser("lengths", help="the experts' demonstration lengths per skill beside the step budgets")
     le.add_argument("--demos", default="data/demos", help="a data set's demos/ folder (one folder per skill)")
     le.add_argument("--out", help="also write the table as JSON here")

@@ -10,6 +10,12 @@ atomic skill in its plain training scene, converted into one episode store throu
    ``frame_stride``-th step rendered. The policy's history spacing (``obs_stride``, 8) must be a
    multiple of the stride.
 
+3. With ``composition_layouts`` N > 0, also N demonstrations of each tool skill in its training
+   scene with ``layout="composition"`` (:mod:`cbfocus.sim.tasks.tools`: the cube where the
+   family's composition scene puts it, only the skill's own objects; seeds from
+   :data:`LAYOUT_SEED_BASE`), in ``<out>/demos-composition/<skill>/``, converted into the same
+   store.
+
 Each step skips what is already there, so an interrupted run picks up where it stopped.
 ``<out>/dataset.json`` keeps the seeds of every skill's demonstrations, so evaluation seeds can
 be kept apart from them.
@@ -24,13 +30,15 @@ from pathlib import Path
 from cbfocus.sim.registry import TRAINING
 
 DEFAULT_FRAME_STRIDE = 4
+LAYOUT_SEED_BASE = 30_000   # the composition-layout demonstrations' seeds: apart from the splits' (10000-, 20000-)
 
 
 def build_dataset(out: str | Path = "data", n: int = 100, workers: int = 2, frame_stride: int = DEFAULT_FRAME_STRIDE,
-                  points_per_node: int = 100, skills: list[str] | None = None, progress: bool = True) -> dict:
+                  points_per_node: int = 100, skills: list[str] | None = None, progress: bool = True,
+                  composition_layouts: int = 0) -> dict:
     """Demonstrations, then the store; returns the manifest written to ``<out>/dataset.json``."""
     from cbfocus.sim.convert import convert_demos
-    from cbfocus.sim.demos import generate, recorded_seeds
+    from cbfocus.sim.demos import TOOL_SKILLS, generate, recorded_seeds
     from cbfocus.training.dataset import EpisodeStore
 
     out = Path(out)
@@ -56,11 +64,26 @@ def build_dataset(out: str | Path = "data", n: int = 100, workers: int = 2, fram
                               progress=progress, frame_stride=frame_stride, max_episodes=n)
         t2 = time.perf_counter()
         timings[skill] = {"demos_s": round(t1 - t0, 1), "convert_s": round(t2 - t1, 1), **stats}
+        if composition_layouts > 0 and skill in TOOL_SKILLS:
+            where = out / "demos-composition" / skill
+            made = generate(skill, where, composition_layouts, workers=workers, progress=progress,
+                            first_seed=LAYOUT_SEED_BASE, env_kwargs={"layout": "composition"})
+            if made < composition_layouts:
+                raise RuntimeError(f"{skill}: only {made} of {composition_layouts} composition-layout "
+                                   "demonstrations succeeded")
+            t3 = time.perf_counter()
+            stats = convert_demos(where, store_path, skill, points_per_node, workers=workers, progress=progress,
+                                  frame_stride=frame_stride, max_episodes=n + composition_layouts)
+            timings[skill]["composition_layout"] = {"demos_s": round(t3 - t2, 1),
+                                                    "convert_s": round(time.perf_counter() - t3, 1), **stats}
     store = EpisodeStore(store_path)
     manifest = {
         "store": str(store_path), "frame_stride": frame_stride, "points_per_node": points_per_node,
         "demos_per_skill": n, "episodes": store.n_episodes, "frames": int(store.episode_ends[-1]),
-        "seeds": {s: sorted(recorded_seeds(out / "demos" / s, s)) for s in skills},
+        "composition_layouts": composition_layouts,
+        "seeds": {s: sorted(recorded_seeds(out / "demos" / s, s)
+                            | (recorded_seeds(out / "demos-composition" / s, s) if composition_layouts else set()))
+                  for s in skills},
         "store_seeds": {s: sorted(int(e["seed"]) for e in store.episodes if e["skill"] == s) for s in skills},
         "last_run": timings,
     }
