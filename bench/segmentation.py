@@ -32,10 +32,10 @@ from cbfocus.perception.segment import ColorSegmenter, OracleSegmenter, Segmenta
 from cbfocus.sim.convert import camera_frames
 from cbfocus.sim.episodes import expert_actions, make_env, step_physics
 from cbfocus.sim.registry import COMPOSITIONS
+from cbfocus.sim.tasks.base import SceneVariation
 
 OUT = Path(__file__).parent / "results"
 VAL_SEED = 20000
-CLUTTER = dict(distractors=(4, 6), table_color=True, background_color=True, lighting=True, camera_jitter=0.03)
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -69,10 +69,11 @@ def main(argv=None) -> int:
     ap.add_argument("--every", type=int, default=40, help="render every k-th step of the expert's episode")
     ap.add_argument("--scenes", nargs="*", default=list(COMPOSITIONS))
     ap.add_argument("--clutter", action="store_true", help="4-6 distractors and every variation on")
-    ap.add_argument("--out", default=None)
+    ap.add_argument("--out", default=None, help="where the results go, without a suffix (.json and .md are "
+                    "added); default bench/results/segmentation[-clutter]")
     args = ap.parse_args(argv)
     learned, color, oracle = LearnedSegmenter(args.checkpoint), ColorSegmenter(), OracleSegmenter()
-    env_kwargs = {"variation": CLUTTER} if args.clutter else {}
+    env_kwargs = {"variation": SceneVariation.clutter().model_dump()} if args.clutter else {}
     scores: dict[str, dict[str, list[float]]] = {"learned": {}, "unprompted": {}, "color": {}}
     per_scene: dict[str, list[float]] = {}
     false_masks = absent = 0
@@ -118,9 +119,9 @@ def main(argv=None) -> int:
               "worst_object": min(med["learned"].items(), key=lambda kv: kv[1]),
               "false_mask_rate": false_masks / absent if absent else 0.0,
               "segment_ms_median": statistics.median(ms) if ms else None}
-    name = args.out or ("segmentation-clutter" if args.clutter else "segmentation")
-    OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / f"{name}.json").write_text(json.dumps(result, indent=1) + "\n")
+    dest = Path(args.out) if args.out else OUT / ("segmentation-clutter" if args.clutter else "segmentation")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    dest.with_name(dest.name + ".json").write_text(json.dumps(result, indent=1) + "\n")
     what = "4-6 distractors, every variation" if args.clutter else "default variation"
     cmd = f"python bench/segmentation.py{' --clutter' if args.clutter else ''} --seeds {args.seeds} --every {args.every}"
     lines = [f"# Learned segmenter on composition frames ({what})", "",
@@ -135,7 +136,7 @@ def main(argv=None) -> int:
               f"{absent} asks.",
               f"- One camera's masks, all of a scene's names, prompted with them: {result['segment_ms_median']:.2f} ms "
               "median (ONNX Runtime, one thread).", ""]
-    (OUT / f"{name}.md").write_text("\n".join(lines))
+    dest.with_name(dest.name + ".md").write_text("\n".join(lines))
     print("\n".join(lines))
     ratio = overall["learned"] / overall["color"] if overall["color"] else float("inf")
     print(f"median_iou: {overall['learned']:.3f} color_median_iou: {overall['color']:.3f} ratio: {ratio:.2f}")
