@@ -115,12 +115,17 @@ def run_real(url: str, instruction: str, frames: list[dict], every: int) -> tupl
         dt = (time.perf_counter() - t) * 1e3
         if r.status_code != 200:
             raise RuntimeError(r.text)
-        if i >= 2:
-            d = wire.unpackb(r.content)
+        d = wire.unpackb(r.content)
+        # only answers the policy computed count: a move back to the start pose between sub-goals,
+        # or an episode the planner has ended, runs no stage and would flatter the figure
+        if i >= 2 and d["timing_ms"].get("policy", 0.0) > 0.0:
             out.append(dt)
             stages.append(d["timing_ms"])
             hits.append(bool(d.get("feature_cached")))
     c.close()
+    if len(out) < 3:
+        raise RuntimeError(f"only {len(out)} of {len(frames)} answers ran the policy (the planner ended the "
+                           f"episode or moved back to the start pose): no latency to report")
     return out, stages, hits
 
 
