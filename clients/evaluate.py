@@ -43,7 +43,6 @@ from typing import Any
 
 import httpx
 
-from cbfocus.sim.registry import VARIATIONS
 from clients import records as episode_records
 
 EVAL_SEED_BASE = 10_000   # the test split
@@ -384,6 +383,8 @@ def write(summary: dict, out: str | Path) -> None:
 
 
 def main(argv=None) -> int:
+    from cbfocus.sim.registry import VARIATIONS   # the scenes' side: not imported with the light client
+
     ap = argparse.ArgumentParser(prog="python -m clients.evaluate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--url", default="http://127.0.0.1:8000")
