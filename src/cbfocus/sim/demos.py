@@ -18,9 +18,9 @@ import time
 from pathlib import Path
 
 from cbfocus.planner.skills import SKILLS
+from cbfocus.sim.registry import LAYOUTS
 from cbfocus.sim.registry import TRAINING as SKILL_ENVS
 
-LAYOUTS = ("training", "composition")          # cbfocus.sim.tasks.tools.LAYOUTS, without importing the scenes
 TOOL_SKILLS = tuple(s for s in SKILL_ENVS if SKILLS[s].family in ("tools", "obstacles"))
 
 

@@ -36,6 +36,9 @@ COMPOSITIONS: dict[str, str] = {
 # named scene variations (cbfocus.sim.tasks.base.SceneVariation.named): each scene's own default,
 # none, or the compositions' variation with 4-6 distractors
 VARIATIONS = ("scene", "plain", "clutter")
+# where an atomic tool scene draws its cube (cbfocus.sim.tasks.tools): as in its training scene, or
+# where its family's composition scene puts it
+LAYOUTS = ("training", "composition")
 # the paper's composition success of its scene-graph policy, per family of the results table
 PAPER_COMPOSITION: dict[str, float] = {"cube_out_in": 0.78, "sort_by_color": 0.79, "blocks_stacking": 0.93,
                                        "tools_usage": 0.88, "obstacle_avoidance": 0.90}

@@ -94,7 +94,7 @@ class SceneVariation(_Cfg):
     @classmethod
     def clutter(cls) -> "SceneVariation":
         """The composition scenes' variation with 4-6 distractors: what clutter costs."""
-        return cls(distractors=(4, 6), table_color=True, background_color=True, lighting=True, camera_jitter=0.02)
+        return cls.composition().model_copy(update={"distractors": (4, 6)})
 
     @classmethod
     def named(cls, name: str) -> "SceneVariation | None":
@@ -102,7 +102,6 @@ class SceneVariation(_Cfg):
         if name not in VARIATIONS:
             raise ValueError(f"variation must be one of {VARIATIONS}, got {name!r}")
         return {"scene": None, "plain": cls(), "clutter": cls.clutter()}[name]
-
 
 
 def _paint(actor, color) -> None:

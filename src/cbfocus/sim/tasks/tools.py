@@ -58,6 +58,7 @@ import torch
 from mani_skill.utils.registration import register_env
 
 from cbfocus.planner.skills import DISPLACEMENT, LATERAL, STILL
+from cbfocus.sim.registry import LAYOUTS   # "training" (y in [-0.08, 0.08] m) or "composition"
 from cbfocus.sim.tasks.base import (BLUE, CUBE_HALF, GREEN, RED, YELLOW, FocusTableEnv, SceneVariation, build_boxes,
                                     cube, episode_limit, rgba, set_xy)
 
@@ -77,10 +78,6 @@ PUSH_OBSTACLE_AHEAD = 0.09               # how far in front of the pushed cube
 # told their names can tell the two apart in the composition scenes, which hold both; both grey
 # enough to carry no colour word (cbfocus.perception.segment.color_name)
 OBSTACLE_COLORS = {"pull_obstacle": rgba(60, 60, 65), "push_obstacle": rgba(225, 220, 205)}
-# where an atomic tool scene draws its cube: "training" (y in [-0.08, 0.08] m), or "composition",
-# where the composition scene of its family puts that cube (the pulled one on the right, the
-# pushed one on the left, further out with obstacles); only the skill's own objects either way
-LAYOUTS = ("training", "composition")
 
 
 def tool_bindings(skills, reverse: bool = False) -> dict[str, dict[str, str]]:
