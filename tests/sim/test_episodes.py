@@ -115,3 +115,55 @@ def test_a_spent_budget_moves_on_to_the_next_sub_goal(on_budget):
     assert all("step budget" in r["reason"] for r in rec["planner"])
     assert rec["planner"][1]["end_step"] - rec["planner"][1]["start_step"] >= second
     assert rec["steps"] >= first + second
+
+
+def test_the_step_limit_is_the_scenes_own():
+    """The loop reads each episode's limit from the scene (the sum of its sub-skills' budgets and
+    the steps between them). ManiSkill keeps ``gym.make``'s time limit on its own wrapper, so
+    ``env.spec.max_episode_steps`` is None, and a fixed fallback of 1,000 steps once cut the last
+    sub-goal short in the three-skill scenes."""
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    from cbfocus.planner.skills import SKILLS
+    from cbfocus.sim.episodes import step_limit
+    from cbfocus.sim.tasks.base import AFTER_LAST_SUB_SKILL, BETWEEN_SUB_SKILLS
+
+    for env_id in ("CBF-SortByColor-v1", "CBF-ToolsUsage-v1", "CBF-ObstacleAvoidance-v1", "CBF-StackingGame-v1",
+                   "CBF-PutIntoBin-v1"):
+        env = make_env(env_id, {"obs_mode": "state"})
+        try:
+            for seed in range(3):
+                env.reset(seed=seed)
+                skills = env.unwrapped.episode_skills()
+                want = (sum(SKILLS[s].step_budget for s in skills) + BETWEEN_SUB_SKILLS * (len(skills) - 1)
+                        + AFTER_LAST_SUB_SKILL)
+                assert step_limit(env) == want <= REGISTERED_ENVS[env_id].max_episode_steps
+        finally:
+            env.close()
+    env = make_env("CBF-SortByColor-v1", {"obs_mode": "state"})
+    try:
+        env.reset(seed=0)
+        assert step_limit(env) > 1000   # three sub-skills: more than the old fallback
+    finally:
+        env.close()
+
+
+def test_the_last_of_three_sub_goals_gets_its_whole_budget():
+    """SortByColor with the arm held still: every sub-goal spends its budget, and the third still
+    runs its whole budget before the episode ends (the planner ends it, not the step limit)."""
+    from cbfocus.planner.skills import SKILLS
+
+    torch.set_num_threads(1)
+    policy = FocusPolicy.fresh("tiny")
+    runner = EpisodeRunner(_Hold(LocalStages(default_builder(policy.cfg.points_per_node), policy)),
+                           RuleBasedDecomposer(), ReturnToStartConfig())
+    env = make_env("CBF-SortByColor-v1", {"variation": {}})
+    try:
+        rec = run_episode(runner, env, EVAL_SEED)
+    finally:
+        env.close()
+    assert rec["score"] == 0.0 and rec["ended"] == "planner done", rec["ended"]
+    assert [r["skill"] for r in rec["planner"]] == [s for s, _ in rec["expected_plan"]]
+    for r in rec["planner"]:
+        assert not r["success"] and r["end_step"] - r["start_step"] >= SKILLS[r["skill"]].step_budget
+    assert rec["episode_limit"] > rec["steps"] > 1000

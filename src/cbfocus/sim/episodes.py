@@ -50,6 +50,19 @@ def make_env(env_id: str, env_kwargs: dict | None = None, render: bool = False):
     return env
 
 
+def step_limit(env) -> int:
+    """The reset episode's step limit: the scene's own (the sum of its sub-skills' budgets and the
+    steps between them), else the time limit ``gym.make`` wrapped it in. ManiSkill keeps that
+    limit on its own wrapper, so ``env.spec.max_episode_steps`` reads None."""
+    own = getattr(env.unwrapped, "step_limit", None)
+    if own is not None:
+        return int(own())
+    limit = getattr(env, "_max_episode_steps", None) or (env.spec.max_episode_steps if env.spec else None)
+    if not limit:
+        raise ValueError(f"{env.spec.id if env.spec else env!r} has no step limit: pass max_steps")
+    return int(limit)
+
+
 def step_physics(env, action) -> tuple[dict, bool]:
     """One control step without rendering any camera: ``(info, terminated)``. ManiSkill's own
     ``step`` renders every sensor on every step; a chunked policy looks only at the first."""
@@ -136,7 +149,7 @@ def drive(env, seed: int, start: Callable[[dict], dict], act: Callable[[int, dic
     goals = [g["skill"] for g in plan["sub_goals"]]
     env_done: dict[str, int] = {}   # skill -> the step its predicate first held
     view = None
-    limit = max_steps or env.spec.max_episode_steps or 1000
+    limit = max_steps or step_limit(env)
     frames: list[np.ndarray] = []
     steps, requests, ended, final, grace, source_done = 0, 0, "step limit", None, None, False
     while steps < limit and (grace is None or grace > 0):

@@ -133,10 +133,10 @@ def test_a_spent_budget_moves_on_to_the_next_sub_skill():
     """The default rule: a spent budget fails that sub-skill only; the next gets its own budget and
     the env never fails the episode (the planner ends it after its last sub-goal), so idling runs
     to the episode limit, which holds both budgets and the steps between them."""
-    from cbfocus.sim.tasks.base import BETWEEN_SUB_SKILLS
+    from cbfocus.sim.tasks.base import AFTER_LAST_SUB_SKILL, BETWEEN_SUB_SKILLS
 
     t, terminated, truncated, info, budgets, limit, spent = _idle("next")
-    assert limit == sum(budgets.values()) + BETWEEN_SUB_SKILLS
+    assert limit == sum(budgets.values()) + BETWEEN_SUB_SKILLS + AFTER_LAST_SUB_SKILL
     assert t == limit and truncated and not terminated and not bool(info["fail"][0])
     assert spent == ["take_out_of_bin", "put_into_bin"]
     assert float(info["score"][0]) == 0.0

@@ -23,9 +23,10 @@ does is the env's ``on_budget``:
 Either way the score is the fraction of sub-skills whose predicate holds at the end (or when
 they first all hold): a later sub-goal can undo an earlier one.
 
-The episode limit (``max_episode_steps`` at registration) is the sum of the budgets plus
+The episode limit (``max_episode_steps`` at registration, the largest over the scene's episodes;
+:meth:`FocusTableEnv.step_limit` for the reset episode) is the sum of the budgets plus
 :data:`BETWEEN_SUB_SKILLS` steps between each two sub-skills (a planner may move the arm back to its
-start pose there).
+start pose there) and :data:`AFTER_LAST_SUB_SKILL` after the last.
 """
 
 from __future__ import annotations
@@ -57,8 +58,12 @@ CAMERA_EYE, CAMERA_TARGET = (0.35, 0.0, 0.45), (-0.05, 0.0, 0.0)
 # end the episode
 BUDGET_RULES = ("next", "end")
 # steps between two sub-skills in the episode limit: a planner's return to the start pose takes at
-# most 96 (cbfocus.config.ReturnToStartConfig.max_steps)
-BETWEEN_SUB_SKILLS = 100
+# most 96 (cbfocus.config.ReturnToStartConfig.max_steps), and a sub-goal runs whole chunks, so up to
+# one chunk (8 steps) past its budget
+BETWEEN_SUB_SKILLS = 110
+# steps after the last sub-skill's budget: one chunk past it and the 10 steps the loop lets the
+# scene settle once the planner ends the episode (cbfocus.sim.episodes.drive)
+AFTER_LAST_SUB_SKILL = 20
 # the region where objects may be placed (world frame; the robot base is at x = -0.615)
 TABLE_REGION = ((-0.22, 0.22), (-0.3, 0.3))
 
@@ -321,6 +326,11 @@ class FocusTableEnv(BaseEnv):
     def sub_skill_budgets(self) -> dict[str, int]:
         return {s: SKILLS[s].step_budget for s in self.episode_skills()}
 
+    def step_limit(self) -> int:
+        """This episode's step limit: :func:`episode_limit` of the sub-skills it drew (the
+        registered ``max_episode_steps`` is the largest over the scene's episodes)."""
+        return episode_limit(self.episode_skills())
+
     def evaluate(self):
         subs = self.sub_skill_success()
         order = self.episode_skills()
@@ -381,10 +391,13 @@ def spread(k: int, min_dist: float, region=((-0.15, 0.15), (-0.25, 0.25)), fixed
 
 
 def episode_limit(skills) -> int:
-    """The episode step limit of a task: the sum of its sub-skills' budgets, and
-    :data:`BETWEEN_SUB_SKILLS` steps between each two."""
+    """The episode step limit of a task: the sum of its sub-skills' budgets,
+    :data:`BETWEEN_SUB_SKILLS` steps between each two and :data:`AFTER_LAST_SUB_SKILL` after the
+    last, so that the limit never ends an episode before the planner has given every sub-goal its
+    whole budget."""
     skills = list(skills)
-    return sum(SKILLS[s].step_budget for s in skills) + BETWEEN_SUB_SKILLS * max(0, len(skills) - 1)
+    return (sum(SKILLS[s].step_budget for s in skills) + BETWEEN_SUB_SKILLS * max(0, len(skills) - 1)
+            + AFTER_LAST_SUB_SKILL)
 
 
 def cube(scene, name: str, color, half: float = CUBE_HALF):
