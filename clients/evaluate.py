@@ -18,8 +18,8 @@ each with its own client and scene. Per episode one JSON line in ``<out>/episode
 of the run), with the served checkpoint's id, sampling, text conditioning and whether the arm
 returned to its start pose between sub-goals (the planner's ``/metadata``); an interrupted run
 resumes, losing at most the episode being written and skipping the episodes already there of the
-same checkpoint, sampling, conditioning, return, step limit, budget rule, sub-skill budgets and
-segmenter whose noise was seeded as now.
+same checkpoint, sampling, conditioning, return, step limit (the episode's, as the scene sets it
+now), budget rule, sub-skill budgets and segmenter whose noise was seeded as now.
 Every chunk's diffusion noise is seeded from the episode's seed, so an episode replays exactly on
 the same machine. An episode the stack could not serve (it was down, refused the client, or a
 worker died) is not recorded, and the command exits 1 after the others. Then ``<out>/results.md``
@@ -194,6 +194,14 @@ def current_budgets(record: dict) -> dict[str, int]:
     return {s: SKILLS[s].step_budget for s in record.get("sub_skills", {}) if s in SKILLS}
 
 
+def current_limit(record: dict, max_steps: int | None) -> int:
+    """The step limit a recorded episode would run under now: ``max_steps``, else its scene's
+    limit for the sub-skills it drew (an episode recorded under another limit is run again)."""
+    from cbfocus.sim.tasks.base import episode_limit
+
+    return max_steps or episode_limit(list(record.get("sub_skills", {})))
+
+
 def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str | Path, workers: int = 2,
         videos: int = 0, token: str | None = None, threads: int = 1, progress: bool = True,
         max_steps: int | None = None, verbose: bool = False,
@@ -221,6 +229,7 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
                         old.get("sample_seed"), old.get("return_to_start", False), old.get("on_budget", "end")) \
                     == (checkpoint_id, sampling, conditioning, max_steps, seed, return_to_start, on_budget) \
                     and old.get("budgets") == current_budgets(old) and old.get("segmenter", "oracle") == segmenter \
+                    and old.get("episode_limit") == current_limit(old, max_steps) \
                     and old.get("variation", "scene") == variation:
                 records.append(old)
             else:

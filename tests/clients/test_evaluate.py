@@ -165,7 +165,7 @@ def test_resume_skips_the_recorded_episodes_and_reruns_the_torn_one(tmp_path, mo
 
     out = tmp_path / "eval"
     settings = {"checkpoint_id": "ck", "sampling": "ddim 1 step(s)", "conditioning": "skill text", "max_steps": 8,
-                "return_to_start": False, "on_budget": "next", "budgets": {}}
+                "return_to_start": False, "on_budget": "next", "budgets": {}, "episode_limit": 8}
     for seed in (EVAL_SEED_BASE, EVAL_SEED_BASE + 1):
         records.append(out, {"env_id": "CBF-PutIntoBin-v1", "seed": seed, "score": 1.0, "sample_seed": seed, **settings})
     with open(out / "episodes.jsonl", "ab") as f:            # the kill fell inside the third record's write
@@ -187,21 +187,25 @@ def test_resume_skips_the_recorded_episodes_and_reruns_the_torn_one(tmp_path, mo
 
 
 def test_resume_reruns_episodes_scored_otherwise(tmp_path, monkeypatch):
-    """A recorded episode is reused only under the same budget rule, the sub-skills' budgets of now
-    and the same scene variation: one from before the rule was recorded (it ran under "end"), one
-    of the other rule, one under other budgets and one of a cluttered scene run again."""
+    """A recorded episode is reused only under the same budget rule, the sub-skills' budgets and
+    step limit of now and the same scene variation: one from before the rule was recorded (it ran
+    under "end"), one of the other rule, one under other budgets, one of a cluttered scene and one
+    under the old fixed limit of 1,000 steps run again."""
     import clients.evaluate as ev
+    from cbfocus.sim.tasks.base import episode_limit
 
     out = tmp_path / "eval"
     base = {"checkpoint_id": "ck", "sampling": "s", "conditioning": "c", "max_steps": None, "return_to_start": True,
             "score": 1.0, "sub_skills": {"put_into_bin": True}}
     now = {"put_into_bin": SKILLS["put_into_bin"].step_budget}
+    base["episode_limit"] = limit = episode_limit(["put_into_bin"])
     variants = [{"on_budget": "next", "budgets": now},                       # reused
                 {"budgets": now},                                             # no rule recorded: "end"
                 {"on_budget": "end", "budgets": now},                         # the other rule
                 {"on_budget": "next", "budgets": {"put_into_bin": 350}},      # the old budget
                 {"on_budget": "next"},                                        # no budgets recorded
-                {"on_budget": "next", "budgets": now, "variation": "clutter"}]   # another scene variation
+                {"on_budget": "next", "budgets": now, "variation": "clutter"},   # another scene variation
+                {"on_budget": "next", "budgets": now, "episode_limit": 1000}]    # the old fixed limit
     seeds = eval_seeds(len(variants), SPLITS["val"])
     for seed, v in zip(seeds, variants):
         records.append(out, {"env_id": "CBF-PutIntoBin-v1", "seed": seed, "sample_seed": seed, **base, **v})
@@ -216,8 +220,8 @@ def test_resume_reruns_episodes_scored_otherwise(tmp_path, monkeypatch):
     recs, n, _ = ev.run("http://unused", [("CBF-PutIntoBin-v1", "training", "cube_out_in")], seeds, out,
                         progress=False, checkpoint_id="ck", sampling="s", conditioning="c", return_to_start=True,
                         on_budget="next")
-    assert ran == seeds[1:] and n == 5
-    assert [r["score"] for r in sorted(recs, key=lambda r: r["seed"])] == [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    assert ran == seeds[1:] and n == 6 and limit < 1000
+    assert [r["score"] for r in sorted(recs, key=lambda r: r["seed"])] == [1.0] + [0.0] * 6
 
 
 _ORPHAN = """
