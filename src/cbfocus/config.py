@@ -246,6 +246,19 @@ class SegmenterConfig(_Cfg):
         return self
 
 
+class DiscoveryRule(_Cfg):
+    """When the learned segmenter says a camera shows an object, for describing a scene to the
+    planner: a mask (in the whole vocabulary's competition) of at least ``min_pixels`` whose
+    pixels are on average at least ``min_probability`` sure. A false object can change the plan,
+    so this is stricter than what a focused mask needs."""
+
+    min_pixels: int = Field(4, ge=1)
+    min_probability: float = Field(0.0, ge=0.0, lt=1.0)
+
+    def keeps(self, pixels: int, probability: float) -> bool:
+        return pixels >= self.min_pixels and probability >= self.min_probability
+
+
 class SegmenterTrainConfig(_Cfg):
     """Optimisation of the segmenter (``python -m cbfocus.training.segmenter``)."""
 

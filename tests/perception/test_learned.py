@@ -55,3 +55,48 @@ def test_only_the_scenes_objects_compete_for_a_pixel(segmenter_checkpoint, segme
     assert not seg.segment(rgb[0], depth[0], [c], scene=[a])[c].any()   # a is in the scene, and more probable
     with pytest.raises(SegmentationError, match="knows only"):
         seg.segment(rgb[0], depth[0], [a], scene=["purple elephant"])
+
+
+def test_discovery_keeps_objects_by_their_pixels_and_confidence(segmenter_checkpoint, segmenter_frames, monkeypatch,
+                                                                 tmp_path):
+    """Describing a scene for the planner: each name's pixels in the whole vocabulary's
+    competition and their mean probability, kept by the discovery rule; the checkpoint's own
+    rule is the default, a rule passed in wins."""
+    import json
+    import shutil
+
+    import numpy as np
+
+    from cbfocus.config import DiscoveryRule
+
+    rgb, depth, _ = FrameStore(segmenter_frames).read([0])
+    ckpt = tmp_path / "seg"
+    shutil.copytree(segmenter_checkpoint, ckpt)
+    meta = json.loads((ckpt / "config.json").read_text())
+    meta["discovery"] = {"min_pixels": 100, "min_probability": 0.8}
+    (ckpt / "config.json").write_text(json.dumps(meta))
+    seg = LearnedSegmenter(ckpt)
+    assert seg.discovery == DiscoveryRule(min_pixels=100, min_probability=0.8)
+    V = seg.vocabulary
+    big, faint, small = V[0], V[1], V[2]
+
+    def designed(rgb_, depth_, names):
+        out = np.full((len(names), 128, 128), -20.0, np.float32)
+        for k, n in enumerate(names):
+            if n == big:
+                out[k, :40, :] = 3.0          # 5,120 pixels at p 0.95
+            elif n == faint:
+                out[k, 60:100, :] = 0.5       # 5,120 pixels at p 0.62
+            elif n == small:
+                out[k, 120:, :5] = 3.0        # 40 pixels at p 0.95
+        return out
+
+    monkeypatch.setattr(seg, "logits", designed)
+    ev = seg.presence(rgb[0], depth[0])
+    assert ev[big][0] == 5120 and ev[faint][0] == 5120 and ev[small][0] == 40
+    assert abs(ev[big][1] - 1 / (1 + np.exp(-3.0))) < 1e-5 and abs(ev[faint][1] - 1 / (1 + np.exp(-0.5))) < 1e-5
+    assert all(ev[n] == (0, 0.0) for n in V[3:])
+    assert seg.discover(rgb[0], depth[0]) == [big]                               # the checkpoint's rule
+    assert seg.discover(rgb[0], depth[0], rule=DiscoveryRule(min_pixels=4)) == [big, faint, small]
+    assert seg.discover(rgb[0], depth[0], rule=DiscoveryRule(min_pixels=4, min_probability=0.9)) == [big, small]
+    assert LearnedSegmenter(segmenter_checkpoint).discovery == DiscoveryRule(min_pixels=4)   # none stored: any 4 pixels

@@ -24,17 +24,18 @@ from typing import Any
 import cv2
 import numpy as np
 
-from cbfocus.config import SegmenterConfig
+from cbfocus.config import DiscoveryRule, SegmenterConfig
 from cbfocus.perception.segment import SegmentationError, normalize_name
 
 CHECKPOINT_TYPE = "text_segmenter"
+
 
 
 class LearnedSegmenter:
     name = "learned"
 
     def __init__(self, checkpoint: str | Path, backend: str = "onnx", min_pixels: int = 4,
-                 intra_op_threads: int = 1) -> None:
+                 intra_op_threads: int = 1, discovery: DiscoveryRule | None = None) -> None:
         path = Path(checkpoint)
         try:
             meta = json.loads((path / "config.json").read_text())
@@ -47,6 +48,9 @@ class LearnedSegmenter:
         self.vocabulary = [normalize_name(n) for n in meta["vocabulary"]]
         self.index = {n: i for i, n in enumerate(self.vocabulary)}
         self.min_pixels = min_pixels
+        # how the scene's objects are found for planning: the argument, else the rule the checkpoint
+        # was given (bench/discovery.py chooses it on validation frames), else any mask of min_pixels
+        self.discovery = discovery or DiscoveryRule.model_validate(meta.get("discovery") or {"min_pixels": min_pixels})
         from safetensors.numpy import load_file
 
         weights = load_file(str(path / "model.safetensors"))
@@ -104,6 +108,15 @@ class LearnedSegmenter:
         """(K, S, S) mask probabilities of ``names`` at the network's resolution."""
         return 0.5 * (1.0 + np.tanh(0.5 * self.logits(rgb, depth, names)))   # the logistic function, without overflow
 
+    def _competition(self, rgb, depth, pool: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The logits of the vocabulary's ``pool``, each pixel's most probable of them, and whether
+        that one is above the threshold (all at the network's resolution)."""
+        logits = self.logits(rgb, depth, [self.vocabulary[i] for i in pool])
+        best = logits.argmax(axis=0)
+        t = self.cfg.threshold
+        on = np.take_along_axis(logits, best[None], axis=0)[0] > np.log(t / (1.0 - t))
+        return logits, best, on
+
     def segment(self, rgb, depth, names, extras=None, *, scene=None) -> dict[str, np.ndarray]:
         """The masks of ``names``. The names that compete are scored (one image pass, a mask head
         each) and each pixel goes to the one most probable there, when above the threshold: a
@@ -121,10 +134,7 @@ class LearnedSegmenter:
         pool = list(range(len(self.vocabulary))) if scene is None else \
             list(dict.fromkeys(wanted + self._indices(list(scene), "scene")))
         # the most probable name and the threshold, on the logits (the logistic function keeps the order)
-        logits = self.logits(rgb, depth, [self.vocabulary[i] for i in pool])
-        best = logits.argmax(axis=0)
-        t = self.cfg.threshold
-        on = np.take_along_axis(logits, best[None], axis=0)[0] > np.log(t / (1.0 - t))
+        _, best, on = self._competition(rgb, depth, pool)
         H, W = np.asarray(rgb).shape[:2]
         out = {}
         for name, i in zip(names, wanted):
@@ -134,11 +144,26 @@ class LearnedSegmenter:
             out[name] = m if int(m.sum()) >= self.min_pixels else np.zeros((H, W), bool)
         return out
 
-    def discover(self, rgb, depth, extras: dict[str, Any] | None = None, min_pixels: int | None = None) -> list[str]:
-        """The vocabulary's objects this camera shows (a mask of at least ``min_pixels``), in
-        vocabulary order. The vocabulary holds no background names."""
+    def presence(self, rgb, depth) -> dict[str, tuple[int, float]]:
+        """Each vocabulary name's evidence in this camera, the whole vocabulary competing (one
+        pixel, one name): its pixels at the camera's resolution and their mean probability."""
         if rgb is None:
             raise SegmentationError("the learned segmenter needs an RGB image")
-        masks = self.segment(rgb, depth, self.vocabulary)   # one pixel, one name
-        least = self.min_pixels if min_pixels is None else min_pixels
-        return [n for n in self.vocabulary if int(masks[n].sum()) >= least]
+        pool = list(range(len(self.vocabulary)))
+        logits, best, on = self._competition(rgb, depth, pool)
+        H, W = np.asarray(rgb).shape[:2]
+        scale = H * W / float(on.size)
+        out = {}
+        for i, name in enumerate(self.vocabulary):
+            m = on & (best == i)
+            k = int(m.sum())
+            p = float(np.mean(0.5 * (1.0 + np.tanh(0.5 * logits[i][m])))) if k else 0.0
+            out[name] = (int(round(k * scale)), p)
+        return out
+
+    def discover(self, rgb, depth, extras: dict[str, Any] | None = None,
+                 rule: DiscoveryRule | None = None) -> list[str]:
+        """The vocabulary's objects this camera shows, by the discovery ``rule`` (default: the
+        segmenter's), in vocabulary order. The vocabulary holds no background names."""
+        rule = rule or self.discovery
+        return [n for n, (k, p) in self.presence(rgb, depth).items() if rule.keeps(k, p)]
