@@ -125,13 +125,16 @@ def compare(a: str | Path, b: str | Path, min_seed: int | None = None, boots: in
     return {"a": str(a), "b": str(b), "a_sampling": ha.get("sampling"), "b_sampling": hb.get("sampling"),
             "a_scoring": rule_a, "b_scoring": rule_b, "scoring_differs": budgets_differ,
             "a_return_to_start": bool(ha.get("return_to_start")), "b_return_to_start": bool(hb.get("return_to_start")),
+            "a_release_after_failure": bool(ha.get("release_after_failure")),
+            "b_release_after_failure": bool(hb.get("release_after_failure")),
             "a_checkpoint": ha.get("checkpoint_sha256"), "b_checkpoint": hb.get("checkpoint_sha256"),
             "min_seed": min_seed, "max_seed": max_seed, "seeds": sorted({k[1] for k in keys}), "scenes": rows,
             "groups": groups}
 
 
 def _returns(c: dict, side: str) -> str:
-    return ", the arm back to its start pose between sub-goals" if c.get(f"{side}_return_to_start") else ""
+    return ((", the arm back to its start pose between sub-goals" if c.get(f"{side}_return_to_start") else "")
+            + (", the hand opened on the way back after a failed one" if c.get(f"{side}_release_after_failure") else ""))
 
 
 def markdown(c: dict) -> str:

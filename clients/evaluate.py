@@ -158,7 +158,7 @@ def _episode(job: tuple[str, int, str | None, int | None, str | None, str | None
     from clients.sim import run_episode
 
     env_id, seed, video, max_steps, checkpoint_id, sampling, conditioning, execute, returns, on_budget, segmenter, \
-        variation = job
+        variation, release = job
     env_kwargs = {"on_budget": on_budget}
     if variation != "scene":
         from cbfocus.sim.tasks.base import SceneVariation
@@ -180,6 +180,8 @@ def _episode(job: tuple[str, int, str | None, int | None, str | None, str | None
     rec["checkpoint_id"], rec["sampling"], rec["max_steps"] = checkpoint_id, sampling, max_steps
     rec["conditioning"], rec["sample_seed"], rec["return_to_start"] = conditioning, seed, returns
     rec["segmenter"], rec["variation"] = segmenter, variation
+    if release:   # absent in a record from before the setting (or without it): the hand held its last target
+        rec["release_after_failure"] = True
     if _CLIENT.get("verbose"):
         say(f"score {rec['score']:.2f} ({rec.get('ended', rec.get('error'))}), sub-skills {rec['sub_skills']}, "
             f"{rec.get('steps', 0)} steps in {rec['wall_s']:.0f} s")
@@ -208,10 +210,12 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
         checkpoint_id: str | None = None, sampling: str | None = None,
         conditioning: str | None = None, execute: int | None = None,
         return_to_start: bool = False, on_budget: str = "next",
-        segmenter: str = "oracle", variation: str = "scene") -> tuple[list[dict], int, list[dict]]:
+        segmenter: str = "oracle", variation: str = "scene",
+        release_after_failure: bool = False) -> tuple[list[dict], int, list[dict]]:
     """Every (scene, seed) episode not yet under ``out`` for this checkpoint, sampling (the
     executed actions a chunk included), text conditioning, return between sub-goals, step limit,
-    budget rule, sub-skill budgets, segmenter (a record without one used the oracle) and scene
+    budget rule, sub-skill budgets, segmenter (a record without one used the oracle), hand on the way
+    back after a failed sub-goal (``release_after_failure``: opened; else its last target) and scene
     variation (``scene``: each scene's own; ``plain``; ``clutter``, 4-6 distractors); returns the
     records of these scenes and seeds, how many ran now, and the unserved ones."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -230,12 +234,13 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
                     == (checkpoint_id, sampling, conditioning, max_steps, seed, return_to_start, on_budget) \
                     and old.get("budgets") == current_budgets(old) and old.get("segmenter", "oracle") == segmenter \
                     and old.get("episode_limit") == current_limit(old, max_steps) \
-                    and old.get("variation", "scene") == variation:
+                    and old.get("variation", "scene") == variation \
+                    and old.get("release_after_failure", False) == release_after_failure:
                 records.append(old)
             else:
                 jobs.append((env_id, seed, str(out / "videos") if i < videos else None, max_steps,
                              checkpoint_id, sampling, conditioning, execute, return_to_start, on_budget, segmenter,
-                             variation))
+                             variation, release_after_failure))
     bar = tqdm(total=len(jobs) + len(records), initial=len(records), desc="episodes", disable=not progress,
                dynamic_ncols=True)
     scores: list[float] = [r["score"] for r in records]
@@ -313,7 +318,9 @@ def summarize(records: list[dict], scenes: list[tuple[str, str, str]], checkpoin
                            "on_budget": on_budget, "scoring": BUDGET_RULES[on_budget],
                            "checkpoint_sha256": checkpoint_sha, "sampling": sampling, "conditioning": conditioning,
                            "segmenter": segmenter, "variation": variation,
-                           **({} if return_to_start is None else {"return_to_start": return_to_start})},
+                           **({} if return_to_start is None else {"return_to_start": return_to_start}),
+                           **({"release_after_failure": True} if any(r.get("release_after_failure") for r in records)
+                              else {})},
            "scenes": rows, "seed_range": [min(seeds), max(seeds)] if seeds else [], "split": split_of(seeds)}
     if wall_s and ran:
         out["episodes_per_hour"] = round(ran / wall_s * 3600, 1)
@@ -329,6 +336,7 @@ def markdown(summary: dict) -> str:
              + (f", sampling {sg['sampling']}" if sg.get("sampling") else "")
              + (f", conditioned on the {sg['conditioning']}" if sg.get("conditioning") else "")
              + (", the arm back to its start pose between sub-goals" if sg.get("return_to_start") else "")
+             + (", the hand opened on the way back after a failed one" if sg.get("release_after_failure") else "")
              + f", object masks by the {sg.get('segmenter', 'oracle')} segmenter"
              + {"scene": "", "plain": ", every scene plain (no distractors or other variation)",
                 "clutter": ", every scene cluttered (4–6 distractors, every variation on)"}.get(
@@ -471,6 +479,7 @@ def main(argv=None) -> int:
         conditioning = meta.get("conditioning", "sub-goal text")
         segmenter = meta.get("segmenter", "oracle")
         returns = bool(meta.get("return_to_start", False))   # a planner setting, not the checkpoint's
+        release = returns and bool(meta.get("release_after_failure", False))
     except (FocusClientError, OSError, httpx.HTTPError) as exc:
         print(f"error: the planner at {args.url} does not answer /metadata: {exc}", file=sys.stderr)
         return 1
@@ -487,7 +496,7 @@ def main(argv=None) -> int:
                                  max_steps=args.max_steps, verbose=args.verbose, progress=not args.verbose,
                                  checkpoint_id=served, sampling=sampling, conditioning=conditioning,
                                  execute=args.execute, return_to_start=returns, on_budget=args.on_budget,
-                                 segmenter=segmenter, variation=args.variation)
+                                 segmenter=segmenter, variation=args.variation, release_after_failure=release)
     summary = summarize(records, chosen, sha or served, seeds, time.perf_counter() - t0, ran, sampling, conditioning,
                         returns, args.on_budget, segmenter, args.variation)
     summary["unserved"] = len(unserved)

@@ -69,6 +69,8 @@ class StackSettings(BaseSettings):
     completion: Literal["geometric", "llm"] = "geometric"
     # between sub-goals, drive the arm back to the joints the episode began with (ReturnToStartConfig)
     return_to_start: bool = True
+    # on that way back after a failed sub-goal, open the hand (ReturnToStartConfig.release_after_failure)
+    release_after_failure: bool = False
     llm_base_url: str | None = None
     llm_model: str | None = None
     llm_api_key: str | None = None

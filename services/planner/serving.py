@@ -79,7 +79,8 @@ class PlannerServing:
 
     def runner(self, rid: str | None) -> EpisodeRunner:
         stages = self.local or HttpStages(self.down, self.detector, self.settings, self.meta, rid, self.relations)
-        return EpisodeRunner(stages, self.decomposer, ReturnToStartConfig(enabled=self.settings.return_to_start))
+        return EpisodeRunner(stages, self.decomposer, ReturnToStartConfig(
+            enabled=self.settings.return_to_start, release_after_failure=self.settings.release_after_failure))
 
     async def _run(self, fn, *args):
         """A runner call in a worker thread, its errors as HTTP errors."""
@@ -156,6 +157,7 @@ class PlannerServing:
                                denoise_steps=info.denoise_steps, action_smoothing=info.action_smoothing,
                                sampling=info.sampling,
                                return_to_start=self.settings.return_to_start,
+                               release_after_failure=self.settings.release_after_failure,
                                skill_texts=dict(info.skill_texts),
                                conditioning=info.conditioning, segmenter=self.settings.segmenter)
 

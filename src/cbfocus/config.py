@@ -103,6 +103,11 @@ class ReturnToStartConfig(_Cfg):
     max_joint_step: float = Field(0.03, gt=0)   # rad per control step, the joint that moves most
     tolerance: float = Field(0.05, gt=0)        # rad: arrived once every joint is this close
     max_steps: int = Field(96, ge=1)            # then the next sub-goal starts wherever the arm is
+    # after a sub-goal that failed (a spent budget, a lost focus), open the hand on the way back: the
+    # next skill's demonstrations begin with an open, empty hand, and one that still holds the
+    # failed sub-goal's object cannot grasp the next; a sub-goal that held has let go already
+    release_after_failure: bool = False
+    open_gripper: float = 1.0                   # the gripper action that opens the hand (the Panda's)
 
 
 class PolicyConfig(_Cfg):

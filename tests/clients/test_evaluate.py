@@ -190,7 +190,8 @@ def test_resume_reruns_episodes_scored_otherwise(tmp_path, monkeypatch):
     """A recorded episode is reused only under the same budget rule, the sub-skills' budgets and
     step limit of now and the same scene variation: one from before the rule was recorded (it ran
     under "end"), one of the other rule, one under other budgets, one of a cluttered scene and one
-    under the old fixed limit of 1,000 steps run again."""
+    under the old fixed limit of 1,000 steps run again, as does one whose hand opened on the way back
+    after a failed sub-goal."""
     import clients.evaluate as ev
     from cbfocus.sim.tasks.base import episode_limit
 
@@ -205,7 +206,8 @@ def test_resume_reruns_episodes_scored_otherwise(tmp_path, monkeypatch):
                 {"on_budget": "next", "budgets": {"put_into_bin": 350}},      # the old budget
                 {"on_budget": "next"},                                        # no budgets recorded
                 {"on_budget": "next", "budgets": now, "variation": "clutter"},   # another scene variation
-                {"on_budget": "next", "budgets": now, "episode_limit": 1000}]    # the old fixed limit
+                {"on_budget": "next", "budgets": now, "episode_limit": 1000},    # the old fixed limit
+                {"on_budget": "next", "budgets": now, "release_after_failure": True}]   # another return
     seeds = eval_seeds(len(variants), SPLITS["val"])
     for seed, v in zip(seeds, variants):
         records.append(out, {"env_id": "CBF-PutIntoBin-v1", "seed": seed, "sample_seed": seed, **base, **v})
@@ -213,15 +215,15 @@ def test_resume_reruns_episodes_scored_otherwise(tmp_path, monkeypatch):
 
     def episode(job):
         ran.append(job[1])
-        return {"env_id": job[0], "seed": job[1], "sample_seed": job[1], **base, "on_budget": job[-1], "budgets": now,
+        return {"env_id": job[0], "seed": job[1], "sample_seed": job[1], **base, "on_budget": job[9], "budgets": now,
                 "score": 0.0}
 
     _run_inline(monkeypatch, episode)
     recs, n, _ = ev.run("http://unused", [("CBF-PutIntoBin-v1", "training", "cube_out_in")], seeds, out,
                         progress=False, checkpoint_id="ck", sampling="s", conditioning="c", return_to_start=True,
                         on_budget="next")
-    assert ran == seeds[1:] and n == 6 and limit < 1000
-    assert [r["score"] for r in sorted(recs, key=lambda r: r["seed"])] == [1.0] + [0.0] * 6
+    assert ran == seeds[1:] and n == 7 and limit < 1000
+    assert [r["score"] for r in sorted(recs, key=lambda r: r["seed"])] == [1.0] + [0.0] * 7
 
 
 _ORPHAN = """

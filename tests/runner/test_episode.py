@@ -184,12 +184,20 @@ class TwoSubGoalStages(RecordingStages):
         return CompletionResult(first and self.step >= 16, first and self.step >= 16, "scripted", "test")
 
 
-def drive_two_sub_goals(config, steps=120, episode=None, execute=None):
+class FirstFailsStages(TwoSubGoalStages):
+    """The first sub-goal ends at step 16 without holding (as on a spent budget)."""
+
+    def complete(self, ctx):
+        first = ctx.sub_goal.skill == "take_out_of_bin"
+        return CompletionResult(first and self.step >= 16, False, "scripted", "test")
+
+
+def drive_two_sub_goals(config, steps=120, episode=None, execute=None, stages=None):
     """A robot that reaches every target at once: its joints are the last executed action's
     (``execute``: the first K of each chunk, else all)."""
     from cbfocus.config import ReturnToStartConfig
 
-    stages = TwoSubGoalStages()
+    stages = stages or TwoSubGoalStages()
     runner = EpisodeRunner(stages, None, ReturnToStartConfig(**config))
     plan = Plan(instruction="test", sub_goals=[make_sub_goal("take_out_of_bin", obj="red cube", bin="bin"),
                                                make_sub_goal("put_into_bin", obj="blue cube", bin="bin")])
@@ -237,3 +245,17 @@ def test_without_returning_the_next_sub_goal_starts_where_the_arm_is():
     for config, episode, returned in (({"enabled": True}, False, False), ({"enabled": False}, True, True)):
         stages, st, _ = drive_two_sub_goals(config, episode=episode)            # the episode's own choice wins
         assert (stages.predicted_at[2][0] > 16) == returned
+
+
+def test_the_hand_opens_on_the_way_back_after_a_failed_sub_goal_only_when_asked():
+    def gripper_on_the_way_back(config, stages):
+        stages, st, outs = drive_two_sub_goals(config, stages=stages)
+        back = [o for t, o, _ in outs if t >= 16 and o.graph is None and not o.episode_done]
+        assert back and st.results[0].end_step == 16
+        return st.results[0].success, {float(v) for o in back for v in o.actions[:, 3]}
+
+    release = {"enabled": True, "release_after_failure": True}
+    assert gripper_on_the_way_back(release, FirstFailsStages()) == (False, {1.0})          # opened
+    assert gripper_on_the_way_back({**release, "open_gripper": 0.9}, FirstFailsStages()) == (False, {np.float32(0.9)})
+    assert gripper_on_the_way_back({"enabled": True}, FirstFailsStages()) == (False, {np.float32(-0.5)})  # held
+    assert gripper_on_the_way_back(release, TwoSubGoalStages()) == (True, {np.float32(-0.5)})   # it held: as it was

@@ -256,6 +256,8 @@ class EpisodeRunner:
         if st.gripper_targets:   # the last target the robot was given: step - chunk_step actions ran
             k = min(max(step - st.chunk_step, 1), len(st.gripper_targets)) - 1
             st.gripper_target = st.gripper_targets[k]
+            if self.return_to_start.release_after_failure and st.results and not st.results[-1].success:
+                st.gripper_target = self.return_to_start.open_gripper
         return self._return_chunk(st, step, state, info)
 
     @staticmethod
