@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from clients import records
-from clients.evaluate import HELD_OUT
+from clients.evaluate import HELD_OUT, LOOP_SETTINGS
 
 GROUPS = ("single", "composition", "held_out")
 
@@ -125,8 +125,7 @@ def compare(a: str | Path, b: str | Path, min_seed: int | None = None, boots: in
     return {"a": str(a), "b": str(b), "a_sampling": ha.get("sampling"), "b_sampling": hb.get("sampling"),
             "a_scoring": rule_a, "b_scoring": rule_b, "scoring_differs": budgets_differ,
             "a_return_to_start": bool(ha.get("return_to_start")), "b_return_to_start": bool(hb.get("return_to_start")),
-            "a_release_after_failure": bool(ha.get("release_after_failure")),
-            "b_release_after_failure": bool(hb.get("release_after_failure")),
+            **{f"{side}_{k}": bool(h.get(k)) for side, h in (("a", ha), ("b", hb)) for k in LOOP_SETTINGS},
             "a_checkpoint": ha.get("checkpoint_sha256"), "b_checkpoint": hb.get("checkpoint_sha256"),
             "min_seed": min_seed, "max_seed": max_seed, "seeds": sorted({k[1] for k in keys}), "scenes": rows,
             "groups": groups}
@@ -134,7 +133,7 @@ def compare(a: str | Path, b: str | Path, min_seed: int | None = None, boots: in
 
 def _returns(c: dict, side: str) -> str:
     return ((", the arm back to its start pose between sub-goals" if c.get(f"{side}_return_to_start") else "")
-            + (", the hand opened on the way back after a failed one" if c.get(f"{side}_release_after_failure") else ""))
+            + "".join(words for k, words in LOOP_SETTINGS.items() if c.get(f"{side}_{k}")))
 
 
 def markdown(c: dict) -> str:

@@ -58,6 +58,10 @@ DEFAULT_DATASET = "data/dataset.json"   # make dataset's manifest
 FAMILY_KEYS = {"cube_in_out": "cube_out_in", "sort_by_color": "sort_by_color", "stacking": "blocks_stacking",
                "tools": "tools_usage", "obstacles": "obstacle_avoidance"}
 HELD_OUT = ("CBF-ObstacleAvoidanceBricks-v1",)
+# the planner's loop settings besides the return to the start pose, as /metadata names them (each off
+# by default; an episode is recorded with those that were on), with the words summaries use for them
+LOOP_SETTINGS = {"release_after_failure": ", the hand opened on the way back after a failed one",
+                 "retry_failed": ", each failed sub-goal tried once more after the plan's last (not the paper's scoring)"}
 
 
 def suite(name: str) -> list[tuple[str, str, str]]:
@@ -158,7 +162,7 @@ def _episode(job: tuple[str, int, str | None, int | None, str | None, str | None
     from clients.sim import run_episode
 
     env_id, seed, video, max_steps, checkpoint_id, sampling, conditioning, execute, returns, on_budget, segmenter, \
-        variation, release = job
+        variation, loop = job
     env_kwargs = {"on_budget": on_budget}
     if variation != "scene":
         from cbfocus.sim.tasks.base import SceneVariation
@@ -180,8 +184,7 @@ def _episode(job: tuple[str, int, str | None, int | None, str | None, str | None
     rec["checkpoint_id"], rec["sampling"], rec["max_steps"] = checkpoint_id, sampling, max_steps
     rec["conditioning"], rec["sample_seed"], rec["return_to_start"] = conditioning, seed, returns
     rec["segmenter"], rec["variation"] = segmenter, variation
-    if release:   # absent in a record from before the setting (or without it): the hand held its last target
-        rec["release_after_failure"] = True
+    rec.update({k: True for k, on in loop.items() if on})   # absent in a record without the setting (or before it)
     if _CLIENT.get("verbose"):
         say(f"score {rec['score']:.2f} ({rec.get('ended', rec.get('error'))}), sub-skills {rec['sub_skills']}, "
             f"{rec.get('steps', 0)} steps in {rec['wall_s']:.0f} s")
@@ -211,11 +214,11 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
         conditioning: str | None = None, execute: int | None = None,
         return_to_start: bool = False, on_budget: str = "next",
         segmenter: str = "oracle", variation: str = "scene",
-        release_after_failure: bool = False) -> tuple[list[dict], int, list[dict]]:
+        loop: dict[str, bool] | None = None) -> tuple[list[dict], int, list[dict]]:
     """Every (scene, seed) episode not yet under ``out`` for this checkpoint, sampling (the
     executed actions a chunk included), text conditioning, return between sub-goals, step limit,
-    budget rule, sub-skill budgets, segmenter (a record without one used the oracle), hand on the way
-    back after a failed sub-goal (``release_after_failure``: opened; else its last target) and scene
+    budget rule, sub-skill budgets, segmenter (a record without one used the oracle), the loop's
+    other settings (``loop``, of :data:`LOOP_SETTINGS`: a record without one ran without it) and scene
     variation (``scene``: each scene's own; ``plain``; ``clutter``, 4-6 distractors); returns the
     records of these scenes and seeds, how many ran now, and the unserved ones."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -223,7 +226,7 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
 
     from tqdm.auto import tqdm
 
-    out = Path(out)
+    out, loop = Path(out), loop or {}
     jobs, records, unserved = [], [], []
     have = episode_records.load(out)   # the .gz, the journal of a run cut short, or an older episodes/ folder
     for env_id, _, _ in scenes:
@@ -235,12 +238,12 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
                     and old.get("budgets") == current_budgets(old) and old.get("segmenter", "oracle") == segmenter \
                     and old.get("episode_limit") == current_limit(old, max_steps) \
                     and old.get("variation", "scene") == variation \
-                    and old.get("release_after_failure", False) == release_after_failure:
+                    and all(bool(old.get(k)) == bool(loop.get(k)) for k in LOOP_SETTINGS):
                 records.append(old)
             else:
                 jobs.append((env_id, seed, str(out / "videos") if i < videos else None, max_steps,
                              checkpoint_id, sampling, conditioning, execute, return_to_start, on_budget, segmenter,
-                             variation, release_after_failure))
+                             variation, loop))
     bar = tqdm(total=len(jobs) + len(records), initial=len(records), desc="episodes", disable=not progress,
                dynamic_ncols=True)
     scores: list[float] = [r["score"] for r in records]
@@ -319,8 +322,7 @@ def summarize(records: list[dict], scenes: list[tuple[str, str, str]], checkpoin
                            "checkpoint_sha256": checkpoint_sha, "sampling": sampling, "conditioning": conditioning,
                            "segmenter": segmenter, "variation": variation,
                            **({} if return_to_start is None else {"return_to_start": return_to_start}),
-                           **({"release_after_failure": True} if any(r.get("release_after_failure") for r in records)
-                              else {})},
+                           **{k: True for k in LOOP_SETTINGS if any(r.get(k) for r in records)}},
            "scenes": rows, "seed_range": [min(seeds), max(seeds)] if seeds else [], "split": split_of(seeds)}
     if wall_s and ran:
         out["episodes_per_hour"] = round(ran / wall_s * 3600, 1)
@@ -336,7 +338,7 @@ def markdown(summary: dict) -> str:
              + (f", sampling {sg['sampling']}" if sg.get("sampling") else "")
              + (f", conditioned on the {sg['conditioning']}" if sg.get("conditioning") else "")
              + (", the arm back to its start pose between sub-goals" if sg.get("return_to_start") else "")
-             + (", the hand opened on the way back after a failed one" if sg.get("release_after_failure") else "")
+             + "".join(words for k, words in LOOP_SETTINGS.items() if sg.get(k))
              + f", object masks by the {sg.get('segmenter', 'oracle')} segmenter"
              + {"scene": "", "plain": ", every scene plain (no distractors or other variation)",
                 "clutter": ", every scene cluttered (4–6 distractors, every variation on)"}.get(
@@ -479,7 +481,8 @@ def main(argv=None) -> int:
         conditioning = meta.get("conditioning", "sub-goal text")
         segmenter = meta.get("segmenter", "oracle")
         returns = bool(meta.get("return_to_start", False))   # a planner setting, not the checkpoint's
-        release = returns and bool(meta.get("release_after_failure", False))
+        loop = {k: bool(meta.get(k, False)) for k in LOOP_SETTINGS}   # the planner's, as /metadata names them
+        loop["release_after_failure"] &= returns
     except (FocusClientError, OSError, httpx.HTTPError) as exc:
         print(f"error: the planner at {args.url} does not answer /metadata: {exc}", file=sys.stderr)
         return 1
@@ -496,7 +499,7 @@ def main(argv=None) -> int:
                                  max_steps=args.max_steps, verbose=args.verbose, progress=not args.verbose,
                                  checkpoint_id=served, sampling=sampling, conditioning=conditioning,
                                  execute=args.execute, return_to_start=returns, on_budget=args.on_budget,
-                                 segmenter=segmenter, variation=args.variation, release_after_failure=release)
+                                 segmenter=segmenter, variation=args.variation, loop=loop)
     summary = summarize(records, chosen, sha or served, seeds, time.perf_counter() - t0, ran, sampling, conditioning,
                         returns, args.on_budget, segmenter, args.variation)
     summary["unserved"] = len(unserved)

@@ -71,6 +71,9 @@ class StackSettings(BaseSettings):
     return_to_start: bool = True
     # on that way back after a failed sub-goal, open the hand (ReturnToStartConfig.release_after_failure)
     release_after_failure: bool = False
+    # beyond the paper: once the plan's last sub-goal has had its turn, try each failed one once more
+    # (RetryConfig; the paper scores first attempts only)
+    retry_failed: bool = False
     llm_base_url: str | None = None
     llm_model: str | None = None
     llm_api_key: str | None = None

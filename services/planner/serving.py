@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cbfocus.config import ReturnToStartConfig
+from cbfocus.config import RetryConfig, ReturnToStartConfig
 from cbfocus.graph.builder import FocusError
 from cbfocus.perception.segment import SegmentationError
 from cbfocus.planner.completion import CompletionChain, StepBudget, default_detector
@@ -80,7 +80,8 @@ class PlannerServing:
     def runner(self, rid: str | None) -> EpisodeRunner:
         stages = self.local or HttpStages(self.down, self.detector, self.settings, self.meta, rid, self.relations)
         return EpisodeRunner(stages, self.decomposer, ReturnToStartConfig(
-            enabled=self.settings.return_to_start, release_after_failure=self.settings.release_after_failure))
+            enabled=self.settings.return_to_start, release_after_failure=self.settings.release_after_failure),
+            RetryConfig(enabled=self.settings.retry_failed))
 
     async def _run(self, fn, *args):
         """A runner call in a worker thread, its errors as HTTP errors."""
@@ -117,7 +118,7 @@ class PlannerServing:
 
     async def status(self, eid: str) -> EpisodeStatus:
         st = await self._state(eid)
-        return EpisodeStatus(episode_id=eid, instruction=st.instruction, plan=st.plan, sub_goal_index=st.index,
+        return EpisodeStatus(episode_id=eid, instruction=st.instruction, plan=st.plan, sub_goal_index=st.sub_goal_index,
                              episode_done=st.done, last_step=st.last_step, results=st.results, score=st.score,
                              state_backend="memory" if self.redis.degraded else "redis",
                              return_to_start=self.settings.return_to_start if st.return_to_start is None
@@ -158,6 +159,7 @@ class PlannerServing:
                                sampling=info.sampling,
                                return_to_start=self.settings.return_to_start,
                                release_after_failure=self.settings.release_after_failure,
+                               retry_failed=self.settings.retry_failed,
                                skill_texts=dict(info.skill_texts),
                                conditioning=info.conditioning, segmenter=self.settings.segmenter)
 

@@ -110,6 +110,16 @@ class ReturnToStartConfig(_Cfg):
     open_gripper: float = 1.0                   # the gripper action that opens the hand (the Panda's)
 
 
+class RetryConfig(_Cfg):
+    """Beyond the paper: once every sub-goal of the plan has had its turn, try each one whose last
+    attempt failed again, in the plan's order, each with its own step budget (and the return to the
+    start pose before it); the scene's step limit ends the episode whenever it comes. The paper
+    scores first attempts only, so this is off by default and reported apart."""
+
+    enabled: bool = False
+    attempts: int = Field(1, ge=1)   # further attempts of each failed sub-goal
+
+
 class PolicyConfig(_Cfg):
     preset: str = "cpu"
     state_dim: int = 9               # 7 arm joints + 2 finger joints

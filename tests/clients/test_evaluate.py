@@ -84,6 +84,10 @@ def test_summary_scores_by_family():
     assert sg["segmenter"] == "oracle" and "by the oracle segmenter" in markdown(s)
     learned = summarize([{**r, "segmenter": "learned"} for r in recs], scenes, "abc", [1, 2])
     assert learned["scene_graph"]["segmenter"] == "learned"
+    # the loop's settings are the records' own: named in the header only when the episodes ran with them
+    assert not {"release_after_failure", "retry_failed"} & set(sg) and "tried once more" not in markdown(s)
+    retried = summarize([{**r, "retry_failed": True} for r in recs], scenes, "abc", [1, 2])
+    assert retried["scene_graph"]["retry_failed"] is True and "tried once more" in markdown(retried)
 
 
 def test_evaluation_over_http(stack, tmp_path, capsys):
@@ -191,7 +195,7 @@ def test_resume_reruns_episodes_scored_otherwise(tmp_path, monkeypatch):
     step limit of now and the same scene variation: one from before the rule was recorded (it ran
     under "end"), one of the other rule, one under other budgets, one of a cluttered scene and one
     under the old fixed limit of 1,000 steps run again, as does one whose hand opened on the way back
-    after a failed sub-goal."""
+    after a failed sub-goal or that retried one."""
     import clients.evaluate as ev
     from cbfocus.sim.tasks.base import episode_limit
 
@@ -207,7 +211,8 @@ def test_resume_reruns_episodes_scored_otherwise(tmp_path, monkeypatch):
                 {"on_budget": "next"},                                        # no budgets recorded
                 {"on_budget": "next", "budgets": now, "variation": "clutter"},   # another scene variation
                 {"on_budget": "next", "budgets": now, "episode_limit": 1000},    # the old fixed limit
-                {"on_budget": "next", "budgets": now, "release_after_failure": True}]   # another return
+                {"on_budget": "next", "budgets": now, "release_after_failure": True},   # another return
+                {"on_budget": "next", "budgets": now, "retry_failed": True}]   # with retries
     seeds = eval_seeds(len(variants), SPLITS["val"])
     for seed, v in zip(seeds, variants):
         records.append(out, {"env_id": "CBF-PutIntoBin-v1", "seed": seed, "sample_seed": seed, **base, **v})
@@ -222,8 +227,8 @@ def test_resume_reruns_episodes_scored_otherwise(tmp_path, monkeypatch):
     recs, n, _ = ev.run("http://unused", [("CBF-PutIntoBin-v1", "training", "cube_out_in")], seeds, out,
                         progress=False, checkpoint_id="ck", sampling="s", conditioning="c", return_to_start=True,
                         on_budget="next")
-    assert ran == seeds[1:] and n == 7 and limit < 1000
-    assert [r["score"] for r in sorted(recs, key=lambda r: r["seed"])] == [1.0] + [0.0] * 7
+    assert ran == seeds[1:] and n == 8 and limit < 1000
+    assert [r["score"] for r in sorted(recs, key=lambda r: r["seed"])] == [1.0] + [0.0] * 8
 
 
 _ORPHAN = """

@@ -192,13 +192,26 @@ class FirstFailsStages(TwoSubGoalStages):
         return CompletionResult(first and self.step >= 16, False, "scripted", "test")
 
 
-def drive_two_sub_goals(config, steps=120, episode=None, execute=None, stages=None):
+class RetriedStages(TwoSubGoalStages):
+    """Each sub-goal ends 16 steps after it starts; the second holds, the first only from step
+    ``first_holds_from`` of the episode on (never by default)."""
+
+    def __init__(self, first_holds_from=10**9):
+        super().__init__()
+        self.first_holds_from = first_holds_from
+
+    def complete(self, ctx):
+        held = ctx.sub_goal.skill == "put_into_bin" or self.step >= self.first_holds_from
+        return CompletionResult(ctx.steps >= 16, ctx.steps >= 16 and held, "scripted", "test")
+
+
+def drive_two_sub_goals(config, steps=120, episode=None, execute=None, stages=None, retry=None):
     """A robot that reaches every target at once: its joints are the last executed action's
     (``execute``: the first K of each chunk, else all)."""
-    from cbfocus.config import ReturnToStartConfig
+    from cbfocus.config import RetryConfig, ReturnToStartConfig
 
     stages = stages or TwoSubGoalStages()
-    runner = EpisodeRunner(stages, None, ReturnToStartConfig(**config))
+    runner = EpisodeRunner(stages, None, ReturnToStartConfig(**config), RetryConfig(**(retry or {})))
     plan = Plan(instruction="test", sub_goals=[make_sub_goal("take_out_of_bin", obj="red cube", bin="bin"),
                                                make_sub_goal("put_into_bin", obj="blue cube", bin="bin")])
     st, state, outs, t = new_episode("test", plan, return_to_start=episode), np.array([0.2, -0.1, 0.3, 0.04], np.float32), [], 0
@@ -207,6 +220,8 @@ def drive_two_sub_goals(config, steps=120, episode=None, execute=None, stages=No
         st = EpisodeState.model_validate(wire.unpackb(wire.packb(st.model_dump())))   # through Redis and back
         out = runner.act(st, t, Observation([], state.copy()))
         outs.append((t, out, state.copy()))
+        if out.episode_done:
+            break
         ran = out.actions[:execute] if execute else out.actions
         state[:3] = ran[-1, :3]
         t += len(ran)
@@ -259,3 +274,23 @@ def test_the_hand_opens_on_the_way_back_after_a_failed_sub_goal_only_when_asked(
     assert gripper_on_the_way_back({**release, "open_gripper": 0.9}, FirstFailsStages()) == (False, {np.float32(0.9)})
     assert gripper_on_the_way_back({"enabled": True}, FirstFailsStages()) == (False, {np.float32(-0.5)})  # held
     assert gripper_on_the_way_back(release, TwoSubGoalStages()) == (True, {np.float32(-0.5)})   # it held: as it was
+
+
+def test_a_failed_sub_goal_is_tried_again_after_the_plans_last_only_when_asked():
+    def results(stages, retry):
+        stages, st, outs = drive_two_sub_goals({"enabled": True}, steps=400, stages=stages, retry=retry)
+        assert st.done and outs[-1][1].episode_done
+        return st, outs, [(r.index, r.success, r.attempt) for r in st.results]
+
+    st, _, got = results(RetriedStages(first_holds_from=60), None)                  # off (the default)
+    assert got == [(0, False, 0), (1, True, 0)] and st.score == 0.5
+    st, outs, got = results(RetriedStages(first_holds_from=60), {"enabled": True})
+    assert got == [(0, False, 0), (1, True, 0), (0, True, 1)] and st.score == 1.0   # the retry held
+    second = st.results[1]
+    again = [o for t, o, _ in outs if t > second.end_step and not o.episode_done]
+    assert again and all(o.sub_goal_index == 0 and o.sub_goal == st.plan.sub_goals[0].text for o in again)
+    assert st.results[2].start_step > second.end_step + 8                         # after the return to the start pose
+    st, _, got = results(RetriedStages(), {"enabled": True})                       # it never holds: one more try
+    assert got == [(0, False, 0), (1, True, 0), (0, False, 1)] and st.score == 0.5
+    st, _, got = results(RetriedStages(), {"enabled": True, "attempts": 2})
+    assert got == [(0, False, 0), (1, True, 0), (0, False, 1), (0, False, 2)]

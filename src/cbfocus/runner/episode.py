@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from cbfocus.config import ReturnToStartConfig
+from cbfocus.config import RetryConfig, ReturnToStartConfig
 from cbfocus.graph.builder import GRIPPER, FocusError, FocusLost, FocusObject, NodeMemory, SegmentationError
 from cbfocus.graph.scene_graph import FrameMeta, SceneGraph
 from cbfocus.planner.completion import CompletionContext
@@ -49,6 +49,7 @@ class SubGoalResult(BaseModel):
     reason: str
     start_step: int
     end_step: int
+    attempt: int = 0                       # 0: the plan's turn; 1, 2, ...: the retries (RetryConfig)
 
 
 class EpisodeState(BaseModel):
@@ -60,7 +61,10 @@ class EpisodeState(BaseModel):
     episode_id: str
     instruction: str
     plan: Plan
-    index: int = 0
+    # the plan's sub-goals in the order they get their turns (empty: the plan's order); a retry
+    # (RetryConfig) appends the failed ones once the plan's last has had its turn
+    agenda: list[int] = Field(default_factory=list)
+    index: int = 0                               # into the agenda
     start_step: int | None = None
     start_graph: dict[str, Any] | None = None    # SceneGraph.to_dict() at the sub-goal's start
     history: list[dict[str, Any]] = Field(default_factory=list)
@@ -79,13 +83,28 @@ class EpisodeState(BaseModel):
     returning_since: int | None = None
     gripper_target: float | None = None
 
+    def model_post_init(self, __context: Any) -> None:
+        if not self.agenda:
+            self.agenda = list(range(len(self.plan.sub_goals)))
+
+    @property
+    def sub_goal_index(self) -> int:
+        """The plan's index of the current sub-goal (the plan's length once done)."""
+        return self.agenda[self.index] if self.index < len(self.agenda) else len(self.plan.sub_goals)
+
     @property
     def sub_goal(self) -> SubGoal | None:
-        return None if self.done else self.plan.sub_goals[self.index]
+        return None if self.done else self.plan.sub_goals[self.sub_goal_index]
+
+    def latest(self) -> dict[int, SubGoalResult]:
+        """Each sub-goal's last attempt so far, by its index in the plan."""
+        return {r.index: r for r in self.results}
 
     @property
     def score(self) -> float:
-        return sum(r.success for r in self.results) / len(self.plan.sub_goals)
+        """The fraction of the plan's sub-goals whose last attempt held (without retries, the
+        only one)."""
+        return sum(r.success for r in self.latest().values()) / len(self.plan.sub_goals)
 
 
 @dataclass
@@ -107,9 +126,11 @@ class ActOutcome:
 class EpisodeRunner:
     """Runs composed episodes over a set of :class:`~cbfocus.runner.stages.Stages`."""
 
-    def __init__(self, stages: Stages, decomposer: Decomposer, return_to_start: ReturnToStartConfig | None = None) -> None:
+    def __init__(self, stages: Stages, decomposer: Decomposer, return_to_start: ReturnToStartConfig | None = None,
+                 retry: RetryConfig | None = None) -> None:
         self.stages, self.decomposer = stages, decomposer
         self.return_to_start = return_to_start or ReturnToStartConfig()
+        self.retry = retry or RetryConfig()
 
     @contextmanager
     def _timed(self, stage: str, timings: dict[str, float]):
@@ -227,7 +248,7 @@ class EpisodeRunner:
         st.last_step = step
         if st.done:
             timings["total"] = round((time.perf_counter() - t0) * 1e3, 3)
-            return ActOutcome(np.zeros((0, info.action_dim), np.float32), st.index, None, sub_goal_done, True,
+            return ActOutcome(np.zeros((0, info.action_dim), np.float32), st.sub_goal_index, None, sub_goal_done, True,
                               completion, timings_ms=timings)
         with self._timed("graph", timings):
             enc = self.stages.encode(graph)
@@ -243,8 +264,8 @@ class EpisodeRunner:
         older = [h for h in st.history if h["step"] < oldest]
         st.history = older[-1:] + keep   # the frame at the window's edge may still be needed next time
         timings["total"] = round((time.perf_counter() - t0) * 1e3, 3)
-        return ActOutcome(np.asarray(actions, np.float32), st.index, sg.text, sub_goal_done, False, completion, graph,
-                          enc.key, [int(h["step"]) for h in window], enc.cached, timings, text)
+        return ActOutcome(np.asarray(actions, np.float32), st.sub_goal_index, sg.text, sub_goal_done, False, completion,
+                          graph, enc.key, [int(h["step"]) for h in window], enc.cached, timings, text)
 
     def _go_back(self, st: EpisodeState, step: int, state: np.ndarray, info: PolicyInfo) -> np.ndarray | None:
         """After a sub-goal ended at ``step``: the first chunk back to the start pose when the episode
@@ -267,7 +288,7 @@ class EpisodeRunner:
         (``completion``: the reason the one before it just ended, when it ended at this call)."""
         st.memory, st.last_step = memory.to_dict(), step
         timings["total"] = round((time.perf_counter() - t0) * 1e3, 3)
-        return ActOutcome(chunk, st.index, st.sub_goal.text, completion is not None, False, completion,
+        return ActOutcome(chunk, st.sub_goal_index, st.sub_goal.text, completion is not None, False, completion,
                           timings_ms=timings)
 
     def _return_chunk(self, st: EpisodeState, step: int, state: np.ndarray, info: PolicyInfo) -> np.ndarray | None:
@@ -289,14 +310,18 @@ class EpisodeRunner:
         chunk[:, J] = st.gripper_target
         return chunk
 
-    @staticmethod
-    def _finish(st: EpisodeState, step: int, success: bool, reason: str) -> str:
-        sg = st.plan.sub_goals[st.index]
-        st.results.append(SubGoalResult(index=st.index, text=sg.text, skill=sg.skill, success=success, reason=reason,
-                                        start_step=st.start_step if st.start_step is not None else step, end_step=step))
+    def _finish(self, st: EpisodeState, step: int, success: bool, reason: str) -> str:
+        i = st.sub_goal_index
+        sg = st.plan.sub_goals[i]
+        attempt = sum(1 for r in st.results if r.index == i)
+        st.results.append(SubGoalResult(index=i, text=sg.text, skill=sg.skill, success=success, reason=reason,
+                                        start_step=st.start_step if st.start_step is not None else step, end_step=step,
+                                        attempt=attempt))
         st.index += 1
         st.start_graph, st.start_step, st.history = None, None, []
-        st.done = st.index >= len(st.plan.sub_goals)
+        if st.index >= len(st.agenda) and self.retry.enabled:   # every turn taken: the failed ones again
+            st.agenda += [j for j, r in sorted(st.latest().items()) if not r.success and r.attempt < self.retry.attempts]
+        st.done = st.index >= len(st.agenda)
         return reason
 
 
