@@ -66,7 +66,7 @@ def test_composition_episode_with_the_shipped_checkpoint(tmp_path, monkeypatch):
     subs = rec["sub_skills"]
     assert set(subs) == {"take_out_of_bin", "put_into_bin"}
     assert rec["score"] == pytest.approx(sum(subs.values()) / len(subs))   # the paper's score: the env's predicates
-    # the policy does the first sub-skill (49 of 50 seeds in results/, 49 of 50 in its single scene)
+    # the policy does the first sub-skill (49 of 50 seeds in results/, 47 of 50 in its single scene)
     assert subs["take_out_of_bin"], rec
     held = rec["first_held"]   # when each sub-skill's predicate first held, beside its value at the end
     assert set(held) == set(subs) and 0 < held["take_out_of_bin"] <= rec["steps"]
