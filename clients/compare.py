@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from clients import records
-from clients.evaluate import HELD_OUT, LOOP_SETTINGS
+from clients.evaluate import HELD_OUT, LOOP_SETTINGS, loop_words
 
 GROUPS = ("single", "composition", "held_out")
 
@@ -132,8 +132,7 @@ def compare(a: str | Path, b: str | Path, min_seed: int | None = None, boots: in
 
 
 def _returns(c: dict, side: str) -> str:
-    return ((", the arm back to its start pose between sub-goals" if c.get(f"{side}_return_to_start") else "")
-            + "".join(words for k, words in LOOP_SETTINGS.items() if c.get(f"{side}_{k}")))
+    return loop_words(lambda k: c.get(f"{side}_{k}"))
 
 
 def markdown(c: dict) -> str:

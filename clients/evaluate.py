@@ -64,6 +64,13 @@ LOOP_SETTINGS = {"release_after_failure": ", the hand opened on the way back aft
                  "retry_failed": ", each failed sub-goal tried once more after the plan's last (not the paper's scoring)"}
 
 
+def loop_words(setting) -> str:
+    """The loop's settings in the words summaries use: ``setting(name)`` is true for each that was
+    on (``return_to_start`` and those of :data:`LOOP_SETTINGS`)."""
+    words = {"return_to_start": ", the arm back to its start pose between sub-goals", **LOOP_SETTINGS}
+    return "".join(w for k, w in words.items() if setting(k))
+
+
 def suite(name: str) -> list[tuple[str, str, str]]:
     """(env id, kind, family key) of a suite's scenes."""
     from cbfocus.sim.registry import scenes
@@ -337,8 +344,7 @@ def markdown(summary: dict) -> str:
              f"Checkpoint sha256: `{sg['checkpoint_sha256']}`"
              + (f", sampling {sg['sampling']}" if sg.get("sampling") else "")
              + (f", conditioned on the {sg['conditioning']}" if sg.get("conditioning") else "")
-             + (", the arm back to its start pose between sub-goals" if sg.get("return_to_start") else "")
-             + "".join(words for k, words in LOOP_SETTINGS.items() if sg.get(k))
+             + loop_words(sg.get)
              + f", object masks by the {sg.get('segmenter', 'oracle')} segmenter"
              + {"scene": "", "plain": ", every scene plain (no distractors or other variation)",
                 "clutter": ", every scene cluttered (4–6 distractors, every variation on)"}.get(

@@ -30,6 +30,10 @@ from cbfocus.perception.segment import SegmentationError, normalize_name
 CHECKPOINT_TYPE = "text_segmenter"
 
 
+def _logistic(x: np.ndarray) -> np.ndarray:
+    """The logistic function, without overflow."""
+    return 0.5 * (1.0 + np.tanh(0.5 * x))
+
 
 class LearnedSegmenter:
     name = "learned"
@@ -106,7 +110,7 @@ class LearnedSegmenter:
 
     def probabilities(self, rgb: np.ndarray, depth: np.ndarray | None, names: list[str]) -> np.ndarray:
         """(K, S, S) mask probabilities of ``names`` at the network's resolution."""
-        return 0.5 * (1.0 + np.tanh(0.5 * self.logits(rgb, depth, names)))   # the logistic function, without overflow
+        return _logistic(self.logits(rgb, depth, names))
 
     def _competition(self, rgb, depth, pool: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The logits of the vocabulary's ``pool``, each pixel's most probable of them, and whether
@@ -157,7 +161,7 @@ class LearnedSegmenter:
         for i, name in enumerate(self.vocabulary):
             m = on & (best == i)
             k = int(m.sum())
-            p = float(np.mean(0.5 * (1.0 + np.tanh(0.5 * logits[i][m])))) if k else 0.0
+            p = float(np.mean(_logistic(logits[i][m]))) if k else 0.0
             out[name] = (int(round(k * scale)), p)
         return out
 
