@@ -58,10 +58,21 @@ DEFAULT_DATASET = "data/dataset.json"   # make dataset's manifest
 FAMILY_KEYS = {"cube_in_out": "cube_out_in", "sort_by_color": "sort_by_color", "stacking": "blocks_stacking",
                "tools": "tools_usage", "obstacles": "obstacle_avoidance"}
 HELD_OUT = ("CBF-ObstacleAvoidanceBricks-v1",)
-# the planner's loop settings besides the return to the start pose, as /metadata names them (each off
-# by default; an episode is recorded with those that were on), with the words summaries use for them
+# the planner's loop settings besides the return to the start pose, as /metadata names them (an
+# episode is recorded with those that were on), with the words summaries use for them
 LOOP_SETTINGS = {"release_after_failure": ", the hand opened on the way back after a failed one",
                  "retry_failed": ", each failed sub-goal tried once more after the plan's last (not the paper's scoring)"}
+
+
+def same_loop(record: dict, loop: dict[str, bool]) -> bool:
+    """Whether a recorded episode ran under the loop settings ``loop`` (those of
+    :data:`LOOP_SETTINGS`; a record without one ran without it), or under others that could not have
+    changed it: the hand opened on the way back after a failed sub-goal acts only where another
+    sub-goal follows, so an episode of one sub-goal without retries ran the same with it or without."""
+    retries = bool(record.get("retry_failed")) or bool(loop.get("retry_failed"))
+    alone = len(record.get("plan") or record.get("sub_skills") or ()) < 2 and not retries
+    return all(bool(record.get(k)) == bool(loop.get(k)) or (k == "release_after_failure" and alone)
+               for k in LOOP_SETTINGS)
 
 
 def loop_words(setting) -> str:
@@ -225,7 +236,7 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
     """Every (scene, seed) episode not yet under ``out`` for this checkpoint, sampling (the
     executed actions a chunk included), text conditioning, return between sub-goals, step limit,
     budget rule, sub-skill budgets, segmenter (a record without one used the oracle), the loop's
-    other settings (``loop``, of :data:`LOOP_SETTINGS`: a record without one ran without it) and scene
+    other settings (``loop``, of :data:`LOOP_SETTINGS`, as :func:`same_loop` compares them) and scene
     variation (``scene``: each scene's own; ``plain``; ``clutter``, 4-6 distractors); returns the
     records of these scenes and seeds, how many ran now, and the unserved ones."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -245,7 +256,7 @@ def run(url: str, scenes: list[tuple[str, str, str]], seeds: list[int], out: str
                     and old.get("budgets") == current_budgets(old) and old.get("segmenter", "oracle") == segmenter \
                     and old.get("episode_limit") == current_limit(old, max_steps) \
                     and old.get("variation", "scene") == variation \
-                    and all(bool(old.get(k)) == bool(loop.get(k)) for k in LOOP_SETTINGS):
+                    and same_loop(old, loop):
                 records.append(old)
             else:
                 jobs.append((env_id, seed, str(out / "videos") if i < videos else None, max_steps,

@@ -70,7 +70,7 @@ class StackSettings(BaseSettings):
     # between sub-goals, drive the arm back to the joints the episode began with (ReturnToStartConfig)
     return_to_start: bool = True
     # on that way back after a failed sub-goal, open the hand (ReturnToStartConfig.release_after_failure)
-    release_after_failure: bool = False
+    release_after_failure: bool = True
     # beyond the paper: once the plan's last sub-goal has had its turn, try each failed one once more
     # (RetryConfig; the paper scores first attempts only)
     retry_failed: bool = False

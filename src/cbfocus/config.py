@@ -106,7 +106,7 @@ class ReturnToStartConfig(_Cfg):
     # after a sub-goal that failed (a spent budget, a lost focus), open the hand on the way back: the
     # next skill's demonstrations begin with an open, empty hand, and one that still holds the
     # failed sub-goal's object cannot grasp the next; a sub-goal that held has let go already
-    release_after_failure: bool = False
+    release_after_failure: bool = True
     open_gripper: float = 1.0                   # the gripper action that opens the hand (the Panda's)
 
 

@@ -194,8 +194,9 @@ def test_resume_reruns_episodes_scored_otherwise(tmp_path, monkeypatch):
     """A recorded episode is reused only under the same budget rule, the sub-skills' budgets and
     step limit of now and the same scene variation: one from before the rule was recorded (it ran
     under "end"), one of the other rule, one under other budgets, one of a cluttered scene and one
-    under the old fixed limit of 1,000 steps run again, as does one whose hand opened on the way back
-    after a failed sub-goal or that retried one."""
+    under the old fixed limit of 1,000 steps run again, as does one of two sub-goals whose hand opened
+    on the way back after a failed one or one that retried a sub-goal. The hand opened after a
+    failure changes nothing in an episode of one sub-goal: that one is reused."""
     import clients.evaluate as ev
     from cbfocus.sim.tasks.base import episode_limit
 
@@ -211,7 +212,9 @@ def test_resume_reruns_episodes_scored_otherwise(tmp_path, monkeypatch):
                 {"on_budget": "next"},                                        # no budgets recorded
                 {"on_budget": "next", "budgets": now, "variation": "clutter"},   # another scene variation
                 {"on_budget": "next", "budgets": now, "episode_limit": 1000},    # the old fixed limit
-                {"on_budget": "next", "budgets": now, "release_after_failure": True},   # another return
+                {"on_budget": "next", "budgets": now, "release_after_failure": True},   # one sub-goal: reused
+                {"on_budget": "next", "budgets": now, "release_after_failure": True,    # two: another return
+                 "plan": [["put_into_bin", ["red cube", "bin"]], ["put_into_bin", ["blue cube", "bin"]]]},
                 {"on_budget": "next", "budgets": now, "retry_failed": True}]   # with retries
     seeds = eval_seeds(len(variants), SPLITS["val"])
     for seed, v in zip(seeds, variants):
@@ -227,8 +230,8 @@ def test_resume_reruns_episodes_scored_otherwise(tmp_path, monkeypatch):
     recs, n, _ = ev.run("http://unused", [("CBF-PutIntoBin-v1", "training", "cube_out_in")], seeds, out,
                         progress=False, checkpoint_id="ck", sampling="s", conditioning="c", return_to_start=True,
                         on_budget="next")
-    assert ran == seeds[1:] and n == 8 and limit < 1000
-    assert [r["score"] for r in sorted(recs, key=lambda r: r["seed"])] == [1.0] + [0.0] * 8
+    assert ran == seeds[1:7] + seeds[8:] and n == 8 and limit < 1000
+    assert [r["score"] for r in sorted(recs, key=lambda r: r["seed"])] == [1.0] + [0.0] * 6 + [1.0] + [0.0] * 2
 
 
 _ORPHAN = """
@@ -275,3 +278,17 @@ def test_workers_end_with_the_evaluation(tmp_path):
     else:
         os.kill(worker, signal.SIGKILL)
         raise AssertionError("the episode process outlived the evaluation")
+
+
+def test_same_loop_ignores_the_release_where_no_sub_goal_follows():
+    """The hand opened after a failed sub-goal acts only where another sub-goal follows: an episode
+    of one sub-goal without retries ran the same with it and without; one of two, or one that
+    retries, did not."""
+    import clients.evaluate as ev
+
+    one, release = {"sub_skills": {"put_into_bin": False}}, {"release_after_failure": True}
+    assert ev.same_loop(one, release) and ev.same_loop({**one, **release}, {})
+    assert not ev.same_loop({**one, "retry_failed": True}, {**release, "retry_failed": True})
+    two = {"sub_skills": {"take_out_of_bin": False}, "plan": [["take_out_of_bin", []], ["put_into_bin", []]]}
+    assert not ev.same_loop(two, release) and ev.same_loop({**two, **release}, release)
+    assert not ev.same_loop(one, {"retry_failed": True})

@@ -39,6 +39,7 @@ def test_composition_episode_with_the_shipped_checkpoint(tmp_path, monkeypatch):
     monkeypatch.delenv("CBF_CHECKPOINT", raising=False)      # the default: the shipped checkpoint
     monkeypatch.delenv("CBF_POINTS_PER_NODE", raising=False)
     monkeypatch.delenv("CBF_RETURN_TO_START", raising=False)   # the default: the arm returns between sub-goals
+    monkeypatch.delenv("CBF_RELEASE_AFTER_FAILURE", raising=False)   # and opens the hand after a failed one
     monkeypatch.setenv("CBF_PLANNER_MODE", "http")
     monkeypatch.setenv("CBF_TORCH_THREADS", "1")
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
@@ -73,7 +74,7 @@ def test_composition_episode_with_the_shipped_checkpoint(tmp_path, monkeypatch):
     assert all(h is not None for s, h in held.items() if subs[s])
     assert [r["skill"] for r in rec["planner"]][:1] == ["take_out_of_bin"] and rec["planner"][0]["success"]
     # the arm went back to where the episode began before the next sub-goal started (the default)
-    assert meta["return_to_start"] is True and len(rec["planner"]) == 2
+    assert meta["return_to_start"] is True and meta["release_after_failure"] is True and len(rec["planner"]) == 2
     assert rec["planner"][1]["start_step"] > rec["planner"][0]["end_step"]
 
 

@@ -262,17 +262,18 @@ def test_without_returning_the_next_sub_goal_starts_where_the_arm_is():
         assert (stages.predicted_at[2][0] > 16) == returned
 
 
-def test_the_hand_opens_on_the_way_back_after_a_failed_sub_goal_only_when_asked():
+def test_the_hand_opens_on_the_way_back_after_a_failed_sub_goal_unless_turned_off():
     def gripper_on_the_way_back(config, stages):
         stages, st, outs = drive_two_sub_goals(config, stages=stages)
         back = [o for t, o, _ in outs if t >= 16 and o.graph is None and not o.episode_done]
         assert back and st.results[0].end_step == 16
         return st.results[0].success, {float(v) for o in back for v in o.actions[:, 3]}
 
-    release = {"enabled": True, "release_after_failure": True}
+    release = {"enabled": True}                                                            # the default
     assert gripper_on_the_way_back(release, FirstFailsStages()) == (False, {1.0})          # opened
     assert gripper_on_the_way_back({**release, "open_gripper": 0.9}, FirstFailsStages()) == (False, {np.float32(0.9)})
-    assert gripper_on_the_way_back({"enabled": True}, FirstFailsStages()) == (False, {np.float32(-0.5)})  # held
+    held = {"enabled": True, "release_after_failure": False}
+    assert gripper_on_the_way_back(held, FirstFailsStages()) == (False, {np.float32(-0.5)})  # held
     assert gripper_on_the_way_back(release, TwoSubGoalStages()) == (True, {np.float32(-0.5)})   # it held: as it was
 
 

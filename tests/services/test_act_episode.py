@@ -62,7 +62,7 @@ def test_an_episode_chooses_whether_the_arm_returns_between_sub_goals(planner):
     meta = planner.get("/metadata").json()
     plain = planner.post("/episodes", json={"instruction": INSTRUCTION}).json()["episode_id"]
     assert planner.get(f"/episodes/{plain}").json()["return_to_start"] is meta["return_to_start"] is True
-    assert meta["release_after_failure"] is False   # the hand holds its last target on the way back (the default)
+    assert meta["release_after_failure"] is True    # the hand opens on the way back after a failure (the default)
     assert meta["retry_failed"] is False            # first attempts only, as the paper scores (the default)
     eid = planner.post("/episodes", json={"instruction": INSTRUCTION, "return_to_start": False}).json()["episode_id"]
     assert planner.get(f"/episodes/{eid}").json()["return_to_start"] is False
