@@ -132,12 +132,15 @@ def test_card_only_rewrites_the_evaluation_of_the_shipped_weights(tmp_path, caps
     res = _results(tmp_path / "more", sha, "ddim 1 step(s)")
     table = json.loads((Path(res) / "table.json").read_text())
     table["scene_graph"]["seeds"], table["scene_graph"]["composition"]["cube_out_in"] = 50, 0.81
-    table["scene_graph"].update(split="test", seed_range=[10000, 10049], scoring="a spent budget moves on to the next sub-skill")
+    table["scene_graph"].update(split="test", seed_range=[10000, 10049], scoring="a spent budget moves on to the next sub-skill",
+                                return_to_start=True, release_after_failure=True)
     (Path(res) / "table.json").write_text(json.dumps(table))
     assert main(["--card-only", "--out", str(out), "--results", str(res)]) == 0
     card = (out / "MODEL_CARD.md").read_text()
     assert "| cube_out_in | 0.90 | 0.81 | 0.78 |" in card and "50 seeds per scene" in card   # beside the paper's
     assert "of the test split (seeds 10000–10049)" in card and "a spent budget moves on to the next sub-skill;" in card
+    # the loop the episodes ran under: the return and the hand opened after a failure, no retries
+    assert "its hand opened on the way back after a failed sub-goal" in card and "tried once more" not in card
     assert "a spent budget ended the episode" in before   # a table from before the splits: the rule it ran under
     assert "Below the paper's composition success on cube_out_in." in before and "Below the paper" not in card
     assert card.count("## Evaluation") == 1 and card.split("## Evaluation")[0] == before.split("## Evaluation")[0]

@@ -184,7 +184,11 @@ def evaluation_section(results: dict | None) -> list[str]:
              + "sampling "
              f"{sg.get('sampling') or 'not recorded'}; conditioned on the {sg.get('conditioning') or 'sub-goal text'}"
              + ("; between sub-goals the arm went back to its start pose (the planner's default)"
-                if sg.get("return_to_start") else "") + ".",
+                if sg.get("return_to_start") else "")
+             + (", its hand opened on the way back after a failed sub-goal (the default)"
+                if sg.get("release_after_failure") else "")
+             + ("; each failed sub-goal tried once more after the plan's last (not the paper's scoring)"
+                if sg.get("retry_failed") else "") + ".",
              "",
              "| family | single | composition | paper (composition) |", "|---|---|---|---|"]
     below = []
