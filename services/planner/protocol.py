@@ -60,7 +60,8 @@ class PlannerMetadata(_M):
     action_smoothing: int = 1        # the binomial filter's width along each chunk's joint targets (1: none)
     sampling: str = ""               # the three above in words, as evaluations record them ("ddim 1 step(s)")
     return_to_start: bool = True     # the arm goes back to the episode's first joint positions between sub-goals
-    # and opens the hand on the way back after a failed sub-goal (a planner that names neither held it)
+    # and opens the hand on the way back after a failed sub-goal (an older planner that does not
+    # name it held the hand)
     release_after_failure: bool = False
     retry_failed: bool = False       # each failed sub-goal tried once more after the plan's last (not the paper's)
     # the text each atomic skill was trained with: a sub-goal of one of these skills is conditioned
