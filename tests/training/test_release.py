@@ -291,3 +291,24 @@ def test_the_checkpoint_carries_its_data_sets_manifest(tmp_path, capsys):
     assert seed_manifests(None, out) == [out / "dataset.json"]
     bare = release(run, tmp_path / "bare", dataset=tmp_path / "none.json")
     assert not (bare / "dataset.json").exists() and "--no-seed-check" in capsys.readouterr().err
+
+
+def test_card_says_what_a_fine_tune_kept_and_which_layouts_its_data_holds(tmp_path):
+    run, _ = _run(tmp_path)
+    ck = load_checkpoint(run / "checkpoint")
+    save_checkpoint(run / "checkpoint", build_net(ck), ck.config, ck.normalizer,
+                    {**ck.meta, "init_from": {"checkpoint_id": "7c5182415e75cead", "step": 22000, "store": "data/x",
+                                              "kept_normalizer": True}})
+    manifest = {"store_seeds": {"push_past_obstacle": [0, 1, 30000]}, "frame_stride": 4, "demos_per_skill": 2,
+                "episodes": 3, "frames": 30, "composition_layouts": 1}
+    (tmp_path / "dataset.json").write_text(json.dumps(manifest))
+    card = (release(run, tmp_path / "ship", dataset=tmp_path / "dataset.json") / "MODEL_CARD.md").read_text()
+    assert "its normalizer kept (nothing fitted on this run's data)" in card and "normalizer started anew" not in card
+    assert "`python -m cbfocus.sim dataset --composition-layouts 1`" in card
+    assert "and 1 more of each tool skill in its composition layout" in card
+    assert "| push_past_obstacle | 3 | 0–1, 30000 |" in card
+    # a plain data set says neither
+    manifest.pop("composition_layouts")
+    (tmp_path / "dataset.json").write_text(json.dumps(manifest))
+    card = (release(run, tmp_path / "plain", dataset=tmp_path / "dataset.json") / "MODEL_CARD.md").read_text()
+    assert "composition layout" not in card and "`python -m cbfocus.sim dataset`:" in card

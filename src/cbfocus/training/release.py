@@ -151,13 +151,19 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
                          "this run trained the text projection and the U-Net on the graph features of that encoder; "
                          "optimizer and schedule started anew")
         else:
+            kept = ("its normalizer kept (nothing fitted on this run's data); optimizer and schedule started anew"
+                    if src.get("kept_normalizer") else "optimizer, schedule and normalizer started anew on this run's data")
             lines.append(f"- weights started from policy `{src.get('checkpoint_id')}` ({src.get('step')} steps on "
-                         f"{src.get('store')}); optimizer, schedule and normalizer started anew on this run's data")
+                         f"{src.get('store')}); {kept}")
     lines.append("")
     if dataset:
-        lines += ["## Data", "", f"`python -m cbfocus.sim dataset`: {dataset['demos_per_skill']} scripted-expert "
-                  f"demonstrations per skill in its plain training scene, every {dataset['frame_stride']}th step "
-                  f"rendered ({dataset['episodes']} episodes, {dataset['frames']} steps).", "",
+        layouts = dataset.get("composition_layouts") or 0
+        lines += ["## Data", "", f"`python -m cbfocus.sim dataset{f' --composition-layouts {layouts}' if layouts else ''}`: "
+                  f"{dataset['demos_per_skill']} scripted-expert demonstrations per skill in its plain training scene"
+                  + (f", and {layouts} more of each tool skill in its composition layout (the cube where the family's "
+                     "composition scene puts it, only the skill's own objects)" if layouts else "")
+                  + f"; every {dataset['frame_stride']}th step rendered ({dataset['episodes']} episodes, "
+                  f"{dataset['frames']} steps).", "",
                   "| skill | demonstrations | seeds |", "|---|---|---|"]
         for skill, seeds in dataset.get("store_seeds", {}).items():
             lines.append(f"| {skill} | {len(seeds)} | {_ranges(seeds)} |")
