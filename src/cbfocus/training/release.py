@@ -147,7 +147,8 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
         src = meta["init_from"]
         if src.get("frozen_encoder"):
             lines.append(f"- weights started from policy `{src.get('checkpoint_id')}` ({src.get('step')} steps on "
-                         f"{src.get('store')}), its graph encoder (node encoder and GAT) and state normalizer kept frozen: "
+                         f"{src.get('store')}), its graph encoder (node encoder and GAT) and "
+                         f"{'normalizer' if src.get('kept_normalizer') else 'state normalizer'} kept frozen: "
                          "this run trained the text projection and the U-Net on the graph features of that encoder; "
                          "optimizer and schedule started anew")
         else:
