@@ -118,3 +118,20 @@ def test_copy_paste_puts_other_frames_objects_in_front(segmenter_frames, tmp_pat
     assert (lab[:2, :2] == 3).all() and np.allclose(img[:, :2, :2], 0.2)
     assert (lab[6:, 6:] == 0).all() and np.allclose(img[3, 6:, 6:], 0.5)   # occluded: not pasted
     assert (lab[2:6] == 0).all()
+
+
+def test_a_release_measures_the_store_its_run_trained_on_and_bad_paths_are_clear_errors(segmenter_frames, tmp_path,
+                                                                                       capsys):
+    from cbfocus.training.segmenter import main
+
+    tcfg = SegmenterTrainConfig(steps=2, batch_size=2, prompts=2, val_fraction=0.5, log_every=2, checkpoint_every=2)
+    SegmenterTrainer(FrameStore(segmenter_frames), tmp_path / "run", SegmenterConfig(channels=(8, 16)), tcfg,
+                     progress=False).train()
+    assert main(["--release", str(tmp_path / "run"), "--out", str(tmp_path / "ckpt")]) == 0   # no --frames
+    held = json.loads((tmp_path / "ckpt" / "config.json").read_text())["held_out"]
+    assert held is not None and held["frames"] > 0
+    for argv, message in ((["--release", str(tmp_path / "none"), "--out", str(tmp_path / "c2")], "no training state"),
+                          (["--frames", str(tmp_path / "missing.zarr"), "--out", str(tmp_path / "r2")], "no frame store")):
+        with pytest.raises(SystemExit) as exit_:
+            main(argv)
+        assert exit_.value.code == 2 and message in capsys.readouterr().err

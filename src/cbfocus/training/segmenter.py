@@ -197,7 +197,8 @@ class SegmenterTrainer:
             for name, v in st.items():
                 tensors[f"opt.{pid}.{name}"] = torch.as_tensor(v).detach().contiguous()
         doc = {"step": self.step, "param_groups": opt["param_groups"], "config": self.cfg.model_dump(mode="json"),
-               "train": self.tcfg.model_dump(mode="json"), "vocabulary": self.vocabulary}
+               "train": self.tcfg.model_dump(mode="json"), "vocabulary": self.vocabulary,
+               "frames": str(self.store.path)}   # the frame store: a release measures its held-out frames again
         tmp = self.out / (STATE_FILE + ".tmp")
         save_file(tensors, str(tmp), metadata={"train_state": json.dumps(doc)})
         os.replace(tmp, self.out / STATE_FILE)
@@ -271,6 +272,18 @@ class SegmenterTrainer:
 
 
 # ---- the serving checkpoint ------------------------------------------------------------------
+DEFAULT_FRAMES = "data/segframes.zarr"
+
+
+def trained_on(run: str | os.PathLike) -> str | None:
+    """The frame store a run's saved state names (None: a run saved before states named it)."""
+    path = Path(run) / STATE_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"no training state at {str(path)!r}")
+    with safe_open(str(path), "pt") as f:
+        return json.loads((f.metadata() or {})["train_state"]).get("frames")
+
+
 def release(run: str | os.PathLike, out: str | os.PathLike, store: FrameStore | None = None) -> dict:
     """A run's weights as the serving checkpoint in ``out``: config.json, model.safetensors (float32
     weights, ``vocabulary`` embeddings), segmenter.onnx and MODEL_CARD.md. With ``store``, the
@@ -335,7 +348,8 @@ def model_card(meta: dict, out: Path) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m cbfocus.training.segmenter", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--frames", default="data/segframes.zarr", help="the frame store (python -m cbfocus.sim segframes)")
+    ap.add_argument("--frames", default=None, help="the frame store (python -m cbfocus.sim segframes; default "
+                                                   f"{DEFAULT_FRAMES}, or with --release the store the run trained on)")
     ap.add_argument("--out", required=True, help="the run folder (training), or the checkpoint folder (--release)")
     ap.add_argument("--release", metavar="RUN", help="release this run's weights into --out instead of training")
     ap.add_argument("--steps", type=int, default=SegmenterTrainConfig().steps)
@@ -348,7 +362,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    store = FrameStore(args.frames)
+    try:
+        frames = args.frames or (trained_on(args.release) if args.release else None) or DEFAULT_FRAMES
+        store = FrameStore(frames)
+    except (FileNotFoundError, KeyError, ValueError) as exc:
+        ap.error(f"{exc} (--frames names the frame store)")
     if args.release:
         print(json.dumps(release(args.release, args.out, store)))
         return 0
