@@ -40,6 +40,14 @@ from cbfocus.models.segmenter import TextSegmenterNet, export_onnx
 from cbfocus.training.segframes import FrameStore
 
 STATE_FILE = "train_state.safetensors"
+
+
+def state_doc(path: str | os.PathLike) -> dict:
+    """A saved training state's step and settings (the JSON its tensor file carries)."""
+    with safe_open(str(path), "pt") as f:
+        return json.loads((f.metadata() or {})["train_state"])
+
+
 CHECKPOINT_TYPE = "text_segmenter"
 
 
@@ -207,8 +215,7 @@ class SegmenterTrainer:
         path = self.out / STATE_FILE
         if not path.is_file():
             return False
-        with safe_open(str(path), "pt") as f:
-            doc = json.loads((f.metadata() or {})["train_state"])
+        doc = state_doc(path)
         if doc["config"] != self.cfg.model_dump(mode="json") or doc["vocabulary"] != self.vocabulary:
             raise ValueError(f"the training state in {str(self.out)!r} has another architecture or vocabulary: "
                              "resume it the same way, or start anew (--fresh)")
@@ -280,8 +287,7 @@ def trained_on(run: str | os.PathLike) -> str | None:
     path = Path(run) / STATE_FILE
     if not path.is_file():
         raise FileNotFoundError(f"no training state at {str(path)!r}")
-    with safe_open(str(path), "pt") as f:
-        return json.loads((f.metadata() or {})["train_state"]).get("frames")
+    return state_doc(path).get("frames")
 
 
 def release(run: str | os.PathLike, out: str | os.PathLike, store: FrameStore | None = None) -> dict:
@@ -289,8 +295,7 @@ def release(run: str | os.PathLike, out: str | os.PathLike, store: FrameStore | 
     weights, ``vocabulary`` embeddings), segmenter.onnx and MODEL_CARD.md. With ``store``, the
     held-out IoU is measured again and recorded."""
     run, out = Path(run), Path(out)
-    with safe_open(str(run / STATE_FILE), "pt") as f:
-        doc = json.loads((f.metadata() or {})["train_state"])
+    doc = state_doc(run / STATE_FILE)
     cfg = SegmenterConfig.model_validate(doc["config"])
     net = TextSegmenterNet(cfg)
     net.load_state_dict({k[4:]: v for k, v in load_file(str(run / STATE_FILE)).items() if k.startswith("net.")})
