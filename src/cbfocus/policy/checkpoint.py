@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -88,16 +89,20 @@ def save_checkpoint(path: str | os.PathLike, net: torch.nn.Module, config: Polic
         "checkpoint_id": cid, "meta": meta or {},
     }
     (tmp / CONFIG_FILE).write_text(json.dumps(doc, indent=2))
+    replace_folder(tmp, path)
+    return cid
+
+
+def replace_folder(tmp: Path, path: Path) -> None:
+    """Put the finished folder ``tmp`` where ``path`` is: renamed in, the old one (if any) moved
+    aside first and removed after, so ``path`` is never half-written."""
     if path.exists():
         old = path.parent / f".old-{path.name}-{os.getpid()}"
         path.rename(old)
         tmp.rename(path)
-        for f in old.iterdir():
-            f.unlink()
-        old.rmdir()
+        shutil.rmtree(old)
     else:
         tmp.rename(path)
-    return cid
 
 
 def load_checkpoint(path: str | os.PathLike) -> Checkpoint:

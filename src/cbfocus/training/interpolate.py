@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cbfocus.policy.checkpoint import CheckpointError, build_net, load_checkpoint, save_checkpoint
+from cbfocus.policy.checkpoint import CheckpointError, build_net, load_checkpoint, replace_folder, save_checkpoint
 from cbfocus.training.release import DATASET_FILE, _results_of, evaluation_section
 
 
@@ -129,13 +129,7 @@ def interpolate(start: str | Path, fine_tuned: str | Path, alpha: float, out: st
         command = command or (f"python -m cbfocus.training.interpolate {start} {fine_tuned} --alpha {alpha:g} "
                               f"--out {out}" + (f" --results {results}" if results is not None else ""))
         (tmp / "MODEL_CARD.md").write_text(card(shipped.checkpoint_id, a, b, alpha, made, res, command))
-        if out.exists():
-            old = out.parent / f".old-{out.name}-{os.getpid()}"
-            out.rename(old)
-            tmp.rename(out)
-            shutil.rmtree(old)
-        else:
-            tmp.rename(out)
+        replace_folder(tmp, out)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp)
