@@ -95,3 +95,64 @@ def test_cli_list_and_render(tmp_path, capsys):
     import cv2
     img = cv2.imread(str(png))
     assert img.shape == (512, 512, 3) and img.std() > 10
+
+
+def test_learned_masks_are_the_ones_the_stack_serves(demos, tmp_path):
+    """Train as the stack serves: a store converted through the learned segmenter (the shipped
+    checkpoint) says so, and its frames hold the nodes the stack's perception gives the same
+    observation, the segmenter prompted with the objects the stack's plan of that skill names."""
+    from pathlib import Path
+
+    from cbfocus.graph.builder import FocusObject
+    from cbfocus.planner.decompose import RuleBasedDecomposer
+    from cbfocus.planner.skills import SKILLS
+    from cbfocus.policy.checkpoint import sha256_file
+    from cbfocus.runner.episode import plan_objects
+    from cbfocus.sim.convert import camera_frames, convert_env, gripper_state, recorded_states, skill_scene
+
+    ckpt = Path(__file__).resolve().parents[2] / "checkpoints" / "segmenter"
+    store_path = tmp_path / "learned.zarr"
+    stats = convert_demos(demos, store_path, "put_into_bin", points_per_node=32, limit=1, progress=False,
+                          frame_stride=8, segmenter_checkpoint=ckpt)
+    assert stats["converted"] == 1, stats
+    store = EpisodeStore(store_path)
+    assert store.segmenter == {"name": "learned", "checkpoint": str(ckpt),
+                               "weights": sha256_file(ckpt / "model.safetensors")[:16]}
+    with pytest.raises(ValueError, match="segmented by"):   # one segmenter's frames a store
+        convert_demos(demos, store_path, "put_into_bin", points_per_node=32, progress=False, frame_stride=8)
+    oracle_store = tmp_path / "oracle.zarr"
+    convert_demos(demos, oracle_store, "put_into_bin", points_per_node=32, limit=1, progress=False, frame_stride=8)
+    assert EpisodeStore(oracle_store).segmenter == {"name": "oracle"}
+    with pytest.raises(ValueError, match="segmented by"):
+        convert_demos(demos, oracle_store, "put_into_bin", points_per_node=32, progress=False, frame_stride=8,
+                      segmenter_checkpoint=ckpt)
+
+    # the first frame as the stack perceives it: the skill's instruction planned, its objects the prompt
+    h5 = min(demos.glob("*.h5"), key=lambda p: min(int(e["episode_seed"]) for e in load_trajectories(p)[1]))
+    info, episodes = load_trajectories(h5)
+    episode = min(episodes, key=lambda e: int(e["episode_seed"]))
+    assert (h5.name, episode["episode_id"]) == (store.episodes[0]["source"], store.episodes[0]["episode_id"])
+    env = convert_env(info)
+    try:
+        env.reset(seed=episode["episode_seed"])
+        u = env.unwrapped
+        names = u.episode_bindings()["put_into_bin"]
+        plan = RuleBasedDecomposer().decompose(SKILLS["put_into_bin"].text(**names), list(names.values()))
+        assert len(plan.sub_goals) == 1 and skill_scene("put_into_bin", names) == plan_objects(plan)
+        u.set_state_dict(recorded_states(h5, int(episode["episode_id"]))[1][0])
+        obs = u.get_obs()
+        gripper, tcp = gripper_state(env)
+        learned, oracle = default_builder(32, ckpt), default_builder(32)
+        objects = [FocusObject(o.name, o.role) for o in plan.sub_goals[0].objects]
+        served = learned.perceive(camera_frames(env, obs), objects, tcp_pose=tcp, gripper_width=gripper.width,
+                                  missing="empty", scene=plan_objects(plan)).nodes
+        exact = oracle.perceive(camera_frames(env, obs), objects, tcp_pose=tcp, gripper_width=gripper.width).nodes
+    finally:
+        env.close()
+    d = store.load()
+    assert [n.name for n in served] == store.episodes[0]["node_names"]
+    for i, node in enumerate(served):
+        assert node.mask_area > 0 or node.name == "gripper"
+        assert np.allclose(d["points"][0, i], node.points, atol=1e-5), node.name
+    # the learned masks are not the oracle's (else this would test nothing)
+    assert any(a.mask_area != b.mask_area for a, b in zip(served[1:], exact[1:]))

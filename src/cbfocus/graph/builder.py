@@ -235,9 +235,11 @@ class GraphBuilder:
     def build(self, frames: list[CameraFrame], objects: list[FocusObject], *,
               gripper: GripperState | None = None, tcp_pose: np.ndarray | None = None,
               robot_state: np.ndarray | None = None, meta: FrameMeta | None = None,
-              goals: dict[str, np.ndarray] | None = None, memory: NodeMemory | None = None) -> BuildResult:
+              goals: dict[str, np.ndarray] | None = None, memory: NodeMemory | None = None,
+              scene: list[str] | None = None) -> BuildResult:
+        """The focused scene graph of ``objects``; ``scene``: the segmenter's prompt, as in :meth:`perceive`."""
         width = gripper.width if gripper is not None else 0.08
-        p = self.perceive(frames, objects, tcp_pose=tcp_pose, gripper_width=width, memory=memory)
+        p = self.perceive(frames, objects, tcp_pose=tcp_pose, gripper_width=width, memory=memory, scene=scene)
         res = infer_edges(self.relations, p.nodes, gripper if self.include_gripper else None, goals, frames[0].rgb)
         graph = SceneGraph(nodes=p.nodes, edges=res.edges, meta=meta or FrameMeta(), robot_state=robot_state)
         if memory is not None:

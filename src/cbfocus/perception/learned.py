@@ -85,6 +85,14 @@ class LearnedSegmenter:
             raise SegmentationError(f"unknown learned segmenter backend {backend!r}; choose onnx or torch")
         self.backend = backend
 
+    def record(self) -> dict[str, str]:
+        """What makes this segmenter's masks, for the records of the frames it segments (an
+        episode store's): the backend, the checkpoint folder and its weights' digest."""
+        from cbfocus.policy.checkpoint import sha256_file
+
+        return {"name": self.name, "checkpoint": str(self.path),
+                "weights": sha256_file(self.path / "model.safetensors")[:16]}
+
     def _indices(self, names: list[str], field: str | None = None) -> list[int]:
         out = []
         for name in names:

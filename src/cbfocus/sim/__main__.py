@@ -78,8 +78,12 @@ def _render(args) -> int:
 def _convert(args) -> int:
     from cbfocus.sim.convert import convert_demos
 
-    stats = convert_demos(args.demo_dir, args.out, args.skill, args.points, limit=args.limit, workers=args.workers,
-                          frame_stride=args.frame_stride)
+    try:
+        stats = convert_demos(args.demo_dir, args.out, args.skill, args.points, limit=args.limit, workers=args.workers,
+                              frame_stride=args.frame_stride, segmenter_checkpoint=args.segmenter_checkpoint)
+    except ValueError as exc:   # another segmenter's store, a missing checkpoint
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     print(json.dumps(stats))
     return 0 if stats["episodes_in_store"] > 0 else 1
 
@@ -89,7 +93,7 @@ def _dataset(args) -> int:
 
     try:
         m = build_dataset(args.out, args.n, args.workers, args.frame_stride, args.points, args.skills,
-                          composition_layouts=args.composition_layouts)
+                          composition_layouts=args.composition_layouts, segmenter_checkpoint=args.segmenter_checkpoint)
     except (ValueError, RuntimeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -143,6 +147,10 @@ def _positive(text: str) -> int:
     return value
 
 
+SEGMENTER_HELP = ("segment the frames with this learned segmenter checkpoint (e.g. checkpoints/segmenter), as "
+                  "CBF_SEGMENTER=learned serves, instead of the simulator's ids (default: the oracle)")
+
+
 def main(argv=None) -> int:
     from cbfocus.planner.skills import SKILLS
     from cbfocus.sim.registry import TRAINING, scenes
@@ -171,6 +179,7 @@ def main(argv=None) -> int:
     c.add_argument("--limit", type=int, help="at most this many episodes in the store")
     c.add_argument("--workers", type=int, default=2, help="render processes")
     c.add_argument("--frame-stride", type=_positive, default=1, help="render every k-th step")
+    c.add_argument("--segmenter-checkpoint", help=SEGMENTER_HELP)
     d = sub.add_parser("dataset", help="demonstrations of every atomic skill -> one episode store (resumable)")
     d.add_argument("--out", default="data")
     d.add_argument("-n", type=int, default=100, help="demonstrations per skill")
@@ -181,6 +190,7 @@ def main(argv=None) -> int:
     d.add_argument("--composition-layouts", type=int, default=0, metavar="N",
                    help="also N demonstrations of each tool skill in the composition layout (its cube where "
                         "the composition scene puts it; seeds from 30000), into the same store")
+    d.add_argument("--segmenter-checkpoint", help=SEGMENTER_HELP)
     le = sub.add_parser("lengths", help="the experts' demonstration lengths per skill beside the step budgets")
     le.add_argument("--demos", default="data/demos", help="a data set's demos/ folder (one folder per skill)")
     le.add_argument("--out", help="also write the table as JSON here")

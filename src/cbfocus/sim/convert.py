@@ -54,19 +54,45 @@ def robot_state(env) -> np.ndarray:
     return _np(env.unwrapped.agent.robot.get_qpos())[0].astype(np.float32)
 
 
-def default_builder(points_per_node: int = 100) -> GraphBuilder:
-    return GraphBuilder(OracleSegmenter(), GeometricRelations(), points_per_node=points_per_node)
+def default_builder(points_per_node: int = 100, segmenter_checkpoint: str | Path | None = None) -> GraphBuilder:
+    """The data set's focus path: the oracle's masks, or with ``segmenter_checkpoint`` the learned
+    segmenter's (``CBF_SEGMENTER=learned`` at serving), so that a policy trains on the masks it is served."""
+    if segmenter_checkpoint is None:
+        seg = OracleSegmenter()
+    else:
+        from cbfocus.perception.learned import LearnedSegmenter
+
+        seg = LearnedSegmenter(segmenter_checkpoint)
+    return GraphBuilder(seg, GeometricRelations(), points_per_node=points_per_node)
+
+
+def segmenter_record(builder: GraphBuilder) -> dict:
+    """What segments ``builder``'s frames, as an episode store records it."""
+    record = getattr(builder.segmenter, "record", None)
+    return record() if record is not None else {"name": builder.segmenter.name}
+
+
+def skill_scene(skill: str, names: dict[str, str]) -> list[str]:
+    """The segmenter's prompt for ``skill`` in its training scene: the objects the stack names
+    when its plan is that one sub-goal (:func:`~cbfocus.runner.episode.plan_objects`)."""
+    from cbfocus.planner.decompose import make_sub_goal
+    from cbfocus.planner.plan import Plan
+    from cbfocus.runner.episode import plan_objects
+
+    sub_goal = make_sub_goal(skill, **names)
+    return plan_objects(Plan(instruction=sub_goal.text, sub_goals=[sub_goal]))
 
 
 def skill_graph(env, obs: dict, skill: str, names: dict[str, str], builder: GraphBuilder | None = None,
                 frame: int = 0, memory: NodeMemory | None = None) -> SceneGraph:
-    """The focused graph of ``skill`` (its slots bound by ``names``) for one observation."""
+    """The focused graph of ``skill`` (its slots bound by ``names``) for one observation, the
+    segmenter prompted with the objects the stack names for that sub-goal."""
     s = SKILLS[skill]
     objects = [FocusObject(names[slot], role) for slot, role in s.roles]
     gripper, tcp = gripper_state(env)
     b = builder or default_builder()
     return b.build(camera_frames(env, obs), objects, gripper=gripper, tcp_pose=tcp, robot_state=robot_state(env),
-                   meta=FrameMeta("", frame, s.text(**names)), memory=memory).graph
+                   meta=FrameMeta("", frame, s.text(**names)), memory=memory, scene=skill_scene(skill, names)).graph
 
 
 # ---- demonstrations -> scene-graph episodes -------------------------------------------------
@@ -181,13 +207,14 @@ def convert_env(env_info: dict, render: bool = False):
 
 
 _WORKER_ENVS: dict = {}
+_WORKER_BUILDERS: dict = {}
 
 
 def _restore_job(job) -> tuple:
     """One demonstration in a worker process (one SAPIEN scene per env id, kept for the next
     job); frames travel as msgpack bytes. A demonstration that cannot be converted (e.g. an
     object the camera never sees) comes back as its error, to be counted and skipped."""
-    h5, ep, skill, points, stride, env_info = job
+    h5, ep, skill, points, stride, env_info, seg_ckpt = job
     key = (env_info["env_id"], json.dumps(env_info.get("env_kwargs", {}), sort_keys=True))
     try:
         if key not in _WORKER_ENVS:
@@ -195,7 +222,11 @@ def _restore_job(job) -> tuple:
                 old.close()
             _WORKER_ENVS.clear()
             _WORKER_ENVS[key] = convert_env(env_info)
-        frames = restore_episode(_WORKER_ENVS[key], h5, ep, skill, default_builder(points), stride)
+        bkey = (points, seg_ckpt)
+        if bkey not in _WORKER_BUILDERS:   # a learned segmenter's session, loaded once a worker
+            _WORKER_BUILDERS.clear()
+            _WORKER_BUILDERS[bkey] = default_builder(points, seg_ckpt)
+        frames = restore_episode(_WORKER_ENVS[key], h5, ep, skill, _WORKER_BUILDERS[bkey], stride)
     except ValueError as exc:   # FocusError, SegmentationError: this demonstration's data
         return str(h5), ep, None, f"{type(exc).__name__}: {exc}"
     packed = [(f.graph.to_msgpack() if f.graph is not None else None, f.action, f.text, f.state) for f in frames]
@@ -210,10 +241,14 @@ def _worker_init() -> None:
 
 def convert_demos(demo_dir: str | Path, store_path: str | Path, skill: str, points_per_node: int = 100,
                   max_nodes: int = 4, limit: int | None = None, workers: int = 1, progress: bool = True,
-                  frame_stride: int = 1, max_episodes: int | None = None) -> dict:
+                  frame_stride: int = 1, max_episodes: int | None = None,
+                  segmenter_checkpoint: str | Path | None = None) -> dict:
     """The successful demonstrations of ``skill`` in ``demo_dir`` into an
     :class:`~cbfocus.training.dataset.EpisodeStore` of focused scene-graph frames, through
-    :func:`restore_episode` (every ``frame_stride``-th step observed).
+    :func:`restore_episode` (every ``frame_stride``-th step observed), segmented by the oracle or,
+    with ``segmenter_checkpoint``, by the learned segmenter (the store records which, and holds
+    one segmenter's frames only). A demonstration whose object the segmenter never finds in its
+    first frame is counted as failed and left out, as the stack refuses such a frame.
 
     ``workers`` processes render in parallel (one SAPIEN scene each); this process alone writes
     the store. Resumable: episodes whose (file, episode id) the store already holds are skipped.
@@ -227,6 +262,7 @@ def convert_demos(demo_dir: str | Path, store_path: str | Path, skill: str, poin
     from cbfocus.training.dataset import EpisodeInfo, EpisodeStore, Frame
 
     store = EpisodeStore(store_path, "a", max_nodes=max_nodes, points_per_node=points_per_node, state_dim=9, action_dim=8)
+    store.set_segmenter(segmenter_record(default_builder(points_per_node, segmenter_checkpoint)))
     have = {(e.get("source"), e.get("episode_id")) for e in store.episodes}
     mine = sum(1 for e in store.episodes if e["skill"] == skill)
     todo = []
@@ -242,7 +278,8 @@ def convert_demos(demo_dir: str | Path, store_path: str | Path, skill: str, poin
     if frame_stride < 1:
         raise ValueError(f"frame_stride must be >= 1, got {frame_stride}")
     stats = {"converted": 0, "failed": 0, "frames": 0, "observed_frames": 0, "carried_nodes": 0}
-    jobs = [(str(h5), ep, skill, points_per_node, frame_stride, env_info) for h5, ep, env_info in todo]
+    seg = None if segmenter_checkpoint is None else str(segmenter_checkpoint)
+    jobs = [(str(h5), ep, skill, points_per_node, frame_stride, env_info, seg) for h5, ep, env_info in todo]
     if workers > 1 and len(jobs) > 1:
         pool = mp.get_context("spawn").Pool(min(workers, len(jobs)), initializer=_worker_init)
         results = pool.imap(_restore_job, jobs)   # in order: the store's episode order does not depend on timing
@@ -278,5 +315,6 @@ def convert_demos(demo_dir: str | Path, store_path: str | Path, skill: str, poin
         for env in _WORKER_ENVS.values():
             env.close()
         _WORKER_ENVS.clear()
+        _WORKER_BUILDERS.clear()
     stats["episodes_in_store"] = store.n_episodes
     return stats

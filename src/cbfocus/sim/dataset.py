@@ -35,8 +35,9 @@ LAYOUT_SEED_BASE = 30_000   # the composition-layout demonstrations' seeds: apar
 
 def build_dataset(out: str | Path = "data", n: int = 100, workers: int = 2, frame_stride: int = DEFAULT_FRAME_STRIDE,
                   points_per_node: int = 100, skills: list[str] | None = None, progress: bool = True,
-                  composition_layouts: int = 0) -> dict:
-    """Demonstrations, then the store; returns the manifest written to ``<out>/dataset.json``."""
+                  composition_layouts: int = 0, segmenter_checkpoint: str | Path | None = None) -> dict:
+    """Demonstrations, then the store; returns the manifest written to ``<out>/dataset.json``.
+    ``segmenter_checkpoint``: the frames segmented by that learned segmenter, not the oracle."""
     from cbfocus.sim.convert import convert_demos
     from cbfocus.sim.demos import TOOL_SKILLS, generate, recorded_seeds
     from cbfocus.training.dataset import EpisodeStore
@@ -61,7 +62,8 @@ def build_dataset(out: str | Path = "data", n: int = 100, workers: int = 2, fram
             raise RuntimeError(f"{skill}: only {made} of {n} demonstrations succeeded")
         t1 = time.perf_counter()
         stats = convert_demos(out / "demos" / skill, store_path, skill, points_per_node, workers=workers,
-                              progress=progress, frame_stride=frame_stride, max_episodes=n)
+                              progress=progress, frame_stride=frame_stride, max_episodes=n,
+                              segmenter_checkpoint=segmenter_checkpoint)
         t2 = time.perf_counter()
         timings[skill] = {"demos_s": round(t1 - t0, 1), "convert_s": round(t2 - t1, 1), **stats}
         if composition_layouts > 0 and skill in TOOL_SKILLS:
@@ -73,14 +75,15 @@ def build_dataset(out: str | Path = "data", n: int = 100, workers: int = 2, fram
                                    "demonstrations succeeded")
             t3 = time.perf_counter()
             stats = convert_demos(where, store_path, skill, points_per_node, workers=workers, progress=progress,
-                                  frame_stride=frame_stride, max_episodes=n + composition_layouts)
+                                  frame_stride=frame_stride, max_episodes=n + composition_layouts,
+                                  segmenter_checkpoint=segmenter_checkpoint)
             timings[skill]["composition_layout"] = {"demos_s": round(t3 - t2, 1),
                                                     "convert_s": round(time.perf_counter() - t3, 1), **stats}
     store = EpisodeStore(store_path)
     manifest = {
         "store": str(store_path), "frame_stride": frame_stride, "points_per_node": points_per_node,
         "demos_per_skill": n, "episodes": store.n_episodes, "frames": int(store.episode_ends[-1]),
-        "composition_layouts": composition_layouts,
+        "composition_layouts": composition_layouts, "segmenter": store.segmenter,
         "seeds": {s: sorted(recorded_seeds(out / "demos" / s, s)
                             | (recorded_seeds(out / "demos-composition" / s, s) if composition_layouts else set()))
                   for s in skills},

@@ -14,7 +14,8 @@ without this library. Layout of one store (a zarr v3 group)::
     observed   (T,)         bool      the frame was seen by the camera (its graph is stored)
     attrs: format, max_nodes, points_per_node, state_dim, action_dim, texts, frame_stride,
            episode_ends (cumulative frame counts), episodes (per-episode skill, seed, node names,
-           and ``first_target`` where the episode's first frames are history only)
+           and ``first_target`` where the episode's first frames are history only), segmenter
+           (what made the masks; absent: the oracle)
 
 Every control step of a demonstration is a frame (its action and robot state), but only the
 observed ones hold a graph: conversion may render every k-th step only (``frame_stride``), as
@@ -100,6 +101,20 @@ class EpisodeStore:
         if have is not None and int(have) != int(stride):
             raise ValueError(f"{str(self.path)!r} was observed every {have} steps, not {stride}")
         self.root.attrs["frame_stride"] = int(stride)
+
+    @property
+    def segmenter(self) -> dict[str, Any]:
+        """What segmented the frames: ``{"name": "oracle"}`` (the simulator's ids, the default of a
+        store that does not say), or the learned segmenter's ``name``, ``checkpoint`` and ``weights`` digest."""
+        return dict(self.root.attrs.get("segmenter") or {"name": "oracle"})
+
+    def set_segmenter(self, segmenter: dict[str, Any]) -> None:
+        """Record what segmented the frames; a store holds one segmenter's frames only."""
+        key = lambda d: (d.get("name"), d.get("weights"))  # noqa: E731
+        if self.n_episodes and key(self.segmenter) != key(segmenter):
+            raise ValueError(f"{str(self.path)!r} holds frames segmented by {self.segmenter}, not by {dict(segmenter)}: "
+                             "use another store")
+        self.root.attrs["segmenter"] = dict(segmenter)
 
     def _field(self, name: str, rows=None) -> np.ndarray:
         if name == "observed" and name not in self.root:   # an old store: every frame observed

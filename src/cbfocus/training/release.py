@@ -142,7 +142,8 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
               f"precision {meta.get('precision', 'float32')}",
               _serving_line(cfg),
               f"- text input: {_text_input(meta)}",
-              f"- actions: {_action_space(cfg)}"]
+              f"- actions: {_action_space(cfg)}",
+              f"- masks: {_masks(meta)}"]
     if meta.get("init_from"):
         src = meta["init_from"]
         if src.get("frozen_encoder"):
@@ -172,6 +173,15 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
     lines += ["## Loss", "", "![loss](loss.png)", ""]
     lines += evaluation_section(results)
     return "\n".join(lines)
+
+
+def _masks(meta: dict) -> str:
+    """What segmented the frames the run trained on (a run recorded before the store said: the oracle)."""
+    seg = meta.get("segmenter") or {"name": "oracle"}
+    if seg.get("name") == "oracle":
+        return "the oracle's (the simulator's ids); serve with `CBF_SEGMENTER=oracle` for the observations it trained on"
+    return (f"the {seg['name']} segmenter's (`{seg.get('checkpoint')}`, weights `{seg.get('weights')}`); serve with "
+            f"`CBF_SEGMENTER={seg['name']}` and that checkpoint for the observations it trained on")
 
 
 EVALUATION_HEAD = "## Evaluation"

@@ -290,7 +290,7 @@ class Trainer:
         seq_text = np.asarray(data["text_id"])[self.sampler.indices[:, 0]]
         self.groups = [np.flatnonzero(seq_text == k) for k in np.unique(seq_text)]
         self.step = 0
-        self.meta = {"texts": self.texts, "skill_texts": skill_texts, "store": str(store.path),
+        self.meta = {"texts": self.texts, "skill_texts": skill_texts, "store": str(store.path), "segmenter": store.segmenter,
                      "episodes": store.n_episodes if episodes is None else [int(e) for e in episodes],
                      "train": json.loads(tcfg.model_dump_json()), "processes": self.dist.world,
                      "precision": str(self.amp).replace("torch.", "") if self.amp else "float32"}
