@@ -99,35 +99,45 @@ def test_cli_list_and_render(tmp_path, capsys):
 
 def test_learned_masks_are_the_ones_the_stack_serves(demos, tmp_path):
     """Train as the stack serves: a store converted through the learned segmenter (the shipped
-    checkpoint) says so, and its frames hold the nodes the stack's perception gives the same
-    observation, the segmenter prompted with the objects the stack's plan of that skill names."""
+    checkpoint) says so, and its first frame holds the nodes the stack's own loop (an
+    :class:`EpisodeRunner` over :class:`LocalStages`) gives the same observation: the skill's
+    instruction planned from that frame, the segmenter prompted with the plan's objects, the node
+    memory started from the scene the plan was made from."""
     from pathlib import Path
 
-    from cbfocus.graph.builder import FocusObject
+    from cbfocus.graph.builder import FocusObject, NodeMemory
     from cbfocus.planner.decompose import RuleBasedDecomposer
     from cbfocus.planner.skills import SKILLS
-    from cbfocus.policy.checkpoint import sha256_file
-    from cbfocus.runner.episode import plan_objects
-    from cbfocus.sim.convert import camera_frames, convert_env, gripper_state, recorded_states, skill_scene
+    from cbfocus.policy.policy import FocusPolicy
+    from cbfocus.runner.episode import EpisodeRunner, plan_objects
+    from cbfocus.runner.stages import LocalStages
+    from cbfocus.sim.convert import convert_env, recorded_states, skill_scene
+    from cbfocus.sim.episodes import observation
 
     ckpt = Path(__file__).resolve().parents[2] / "checkpoints" / "segmenter"
+    policy = FocusPolicy.fresh("tiny")
+    points = policy.cfg.points_per_node
     store_path = tmp_path / "learned.zarr"
-    stats = convert_demos(demos, store_path, "put_into_bin", points_per_node=32, limit=1, progress=False,
+    stats = convert_demos(demos, store_path, "put_into_bin", points_per_node=points, limit=1, progress=False,
                           frame_stride=8, segmenter_checkpoint=ckpt)
     assert stats["converted"] == 1, stats
     store = EpisodeStore(store_path)
-    assert store.segmenter == {"name": "learned", "checkpoint": str(ckpt),
-                               "weights": sha256_file(ckpt / "model.safetensors")[:16]}
+    record = default_builder(points, ckpt).segmenter.record()
+    assert store.segmenter == record and record["name"] == "learned" and len(record["weights"]) == 16
     with pytest.raises(ValueError, match="segmented by"):   # one segmenter's frames a store
-        convert_demos(demos, store_path, "put_into_bin", points_per_node=32, progress=False, frame_stride=8)
+        convert_demos(demos, store_path, "put_into_bin", points_per_node=points, progress=False, frame_stride=8)
     oracle_store = tmp_path / "oracle.zarr"
-    convert_demos(demos, oracle_store, "put_into_bin", points_per_node=32, limit=1, progress=False, frame_stride=8)
+    convert_demos(demos, oracle_store, "put_into_bin", points_per_node=points, limit=1, progress=False, frame_stride=8)
     assert EpisodeStore(oracle_store).segmenter == {"name": "oracle"}
     with pytest.raises(ValueError, match="segmented by"):
-        convert_demos(demos, oracle_store, "put_into_bin", points_per_node=32, progress=False, frame_stride=8,
+        convert_demos(demos, oracle_store, "put_into_bin", points_per_node=points, progress=False, frame_stride=8,
                       segmenter_checkpoint=ckpt)
+    with pytest.raises(ValueError, match="no learned segmenter checkpoint"):   # before any store is made
+        convert_demos(demos, tmp_path / "none.zarr", "put_into_bin", points_per_node=points, progress=False,
+                      segmenter_checkpoint=tmp_path / "missing")
+    assert not (tmp_path / "none.zarr").exists()
 
-    # the first frame as the stack perceives it: the skill's instruction planned, its objects the prompt
+    # the first frame as the stack's loop perceives it
     h5 = min(demos.glob("*.h5"), key=lambda p: min(int(e["episode_seed"]) for e in load_trajectories(p)[1]))
     info, episodes = load_trajectories(h5)
     episode = min(episodes, key=lambda e: int(e["episode_seed"]))
@@ -137,22 +147,21 @@ def test_learned_masks_are_the_ones_the_stack_serves(demos, tmp_path):
         env.reset(seed=episode["episode_seed"])
         u = env.unwrapped
         names = u.episode_bindings()["put_into_bin"]
-        plan = RuleBasedDecomposer().decompose(SKILLS["put_into_bin"].text(**names), list(names.values()))
-        assert len(plan.sub_goals) == 1 and skill_scene("put_into_bin", names) == plan_objects(plan)
         u.set_state_dict(recorded_states(h5, int(episode["episode_id"]))[1][0])
-        obs = u.get_obs()
-        gripper, tcp = gripper_state(env)
-        learned, oracle = default_builder(32, ckpt), default_builder(32)
-        objects = [FocusObject(o.name, o.role) for o in plan.sub_goals[0].objects]
-        served = learned.perceive(camera_frames(env, obs), objects, tcp_pose=tcp, gripper_width=gripper.width,
-                                  missing="empty", scene=plan_objects(plan)).nodes
-        exact = oracle.perceive(camera_frames(env, obs), objects, tcp_pose=tcp, gripper_width=gripper.width).nodes
+        obs = observation(env, u.get_obs())
+        runs = {}
+        for key, builder in (("learned", default_builder(points, ckpt)), ("oracle", default_builder(points))):
+            runner = EpisodeRunner(LocalStages(builder, policy), RuleBasedDecomposer())
+            st = runner.start(SKILLS["put_into_bin"].text(**names), obs)
+            assert len(st.plan.sub_goals) == 1 and skill_scene("put_into_bin", names) == plan_objects(st.plan)
+            objects = [FocusObject(o.name, o.role) for o in st.plan.sub_goals[0].objects]
+            runs[key] = runner.observe(st, 0, obs, objects, NodeMemory.from_dict(st.memory), {})
     finally:
         env.close()
-    d = store.load()
-    assert [n.name for n in served] == store.episodes[0]["node_names"]
-    for i, node in enumerate(served):
+    served, d = runs["learned"], store.load()
+    assert served.names == store.episodes[0]["node_names"]
+    for i, node in enumerate(served.nodes):
         assert node.mask_area > 0 or node.name == "gripper"
         assert np.allclose(d["points"][0, i], node.points, atol=1e-5), node.name
     # the learned masks are not the oracle's (else this would test nothing)
-    assert any(a.mask_area != b.mask_area for a, b in zip(served[1:], exact[1:]))
+    assert any(a.mask_area != b.mask_area for a, b in zip(served.nodes[1:], runs["oracle"].nodes[1:]))

@@ -57,7 +57,10 @@ class LearnedSegmenter:
         self.discovery = discovery or DiscoveryRule.model_validate(meta.get("discovery") or {"min_pixels": min_pixels})
         from safetensors.numpy import load_file
 
-        weights = load_file(str(path / "model.safetensors"))
+        try:
+            weights = load_file(str(path / "model.safetensors"))
+        except Exception as exc:   # missing or damaged: the checkpoint's fault, a clear error
+            raise SegmentationError(f"{str(path)!r}: cannot read model.safetensors: {exc}") from None
         self.embeddings = np.asarray(weights.pop("vocabulary"), np.float32)
         if self.embeddings.shape != (len(self.vocabulary), self.cfg.text_dim):
             raise SegmentationError(f"{str(path)!r}: the vocabulary's embeddings do not match its config")
@@ -66,7 +69,10 @@ class LearnedSegmenter:
 
             so = ort.SessionOptions()
             so.intra_op_num_threads, so.inter_op_num_threads = intra_op_threads, 1
-            self.session = ort.InferenceSession(str(path / "segmenter.onnx"), so, providers=["CPUExecutionProvider"])
+            try:
+                self.session = ort.InferenceSession(str(path / "segmenter.onnx"), so, providers=["CPUExecutionProvider"])
+            except Exception as exc:
+                raise SegmentationError(f"{str(path)!r}: cannot load segmenter.onnx: {exc}") from None
             self._run = lambda img, txt: self.session.run(None, {"image": img, "texts": txt})[0]
         elif backend == "torch":
             import torch
@@ -87,11 +93,15 @@ class LearnedSegmenter:
 
     def record(self) -> dict[str, str]:
         """What makes this segmenter's masks, for the records of the frames it segments (an
-        episode store's): the backend, the checkpoint folder and its weights' digest."""
+        episode store's): its name, the checkpoint folder and a digest of what decides a mask
+        there (the weights, the ONNX graph and the config with its threshold and discovery rule)."""
+        import hashlib
+
         from cbfocus.policy.checkpoint import sha256_file
 
-        return {"name": self.name, "checkpoint": str(self.path),
-                "weights": sha256_file(self.path / "model.safetensors")[:16]}
+        files = ("model.safetensors", "segmenter.onnx", "config.json")
+        doc = "\n".join(sha256_file(self.path / f) for f in files if (self.path / f).is_file())
+        return {"name": self.name, "checkpoint": str(self.path), "weights": hashlib.sha256(doc.encode()).hexdigest()[:16]}
 
     def _indices(self, names: list[str], field: str | None = None) -> list[int]:
         out = []

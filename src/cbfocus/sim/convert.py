@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cbfocus.graph.builder import CameraFrame, FocusObject, GraphBuilder, NodeMemory
+from cbfocus.graph.builder import CameraFrame, FocusObject, GraphBuilder, NodeMemory, describe
 from cbfocus.graph.scene_graph import FrameMeta, Role, SceneGraph
 from cbfocus.perception.camera import Camera
 from cbfocus.perception.segment import OracleSegmenter
@@ -84,15 +84,29 @@ def skill_scene(skill: str, names: dict[str, str]) -> list[str]:
 
 
 def skill_graph(env, obs: dict, skill: str, names: dict[str, str], builder: GraphBuilder | None = None,
-                frame: int = 0, memory: NodeMemory | None = None) -> SceneGraph:
+                frame: int = 0, memory: NodeMemory | None = None, scene: list[str] | None = None) -> SceneGraph:
     """The focused graph of ``skill`` (its slots bound by ``names``) for one observation, the
-    segmenter prompted with the objects the stack names for that sub-goal."""
+    segmenter prompted with ``scene`` (default: the objects the stack names for that sub-goal,
+    :func:`skill_scene`)."""
     s = SKILLS[skill]
     objects = [FocusObject(names[slot], role) for slot, role in s.roles]
     gripper, tcp = gripper_state(env)
     b = builder or default_builder()
     return b.build(camera_frames(env, obs), objects, gripper=gripper, tcp_pose=tcp, robot_state=robot_state(env),
-                   meta=FrameMeta("", frame, s.text(**names)), memory=memory, scene=skill_scene(skill, names)).graph
+                   meta=FrameMeta("", frame, s.text(**names)), memory=memory,
+                   scene=skill_scene(skill, names) if scene is None else scene).graph
+
+
+def remember_scene(env, obs: dict, builder: GraphBuilder, memory: NodeMemory) -> None:
+    """How a served episode's node memory starts: with the scene its plan was made from (every
+    object the segmenter finds in the first frame, :func:`~cbfocus.graph.builder.describe`), so
+    that an object its focused masks miss there is carried from that scene. A segmenter that
+    cannot list a scene (one given the names) leaves the memory empty."""
+    if getattr(builder.segmenter, "discover", None) is None:
+        return
+    gripper, tcp = gripper_state(env)
+    memory.remember(describe(builder, camera_frames(env, obs), gripper=gripper, tcp_pose=tcp,
+                             robot_state=robot_state(env)), tcp)
 
 
 # ---- demonstrations -> scene-graph episodes -------------------------------------------------
@@ -179,6 +193,7 @@ def restore_episode(env, h5_path: str | Path, episode: dict, skill: str, builder
     u = env.unwrapped
     names = u.episode_bindings()[skill]
     text = SKILLS[skill].text(**names)
+    scene = skill_scene(skill, names)
     memory = NodeMemory()
     robot = u.agent.robot.name
     dof = (states[0]["articulations"][robot].shape[-1] - 13) // 2   # root pose (13), then qpos, qvel
@@ -193,7 +208,9 @@ def restore_episode(env, h5_path: str | Path, episode: dict, skill: str, builder
         u.set_state_dict(states[t])
         obs = u.get_obs()
         t1 = time.perf_counter()
-        frames.append(Frame(skill_graph(env, obs, skill, names, builder, frame=t, memory=memory), a, text))
+        if t == 0:
+            remember_scene(env, obs, builder, memory)
+        frames.append(Frame(skill_graph(env, obs, skill, names, builder, frame=t, memory=memory, scene=scene), a, text))
         clock["restore"] = clock.get("restore", 0.0) + t1 - t0
         clock["focus"] = clock.get("focus", 0.0) + time.perf_counter() - t1
     return frames
@@ -247,8 +264,9 @@ def convert_demos(demo_dir: str | Path, store_path: str | Path, skill: str, poin
     :class:`~cbfocus.training.dataset.EpisodeStore` of focused scene-graph frames, through
     :func:`restore_episode` (every ``frame_stride``-th step observed), segmented by the oracle or,
     with ``segmenter_checkpoint``, by the learned segmenter (the store records which, and holds
-    one segmenter's frames only). A demonstration whose object the segmenter never finds in its
-    first frame is counted as failed and left out, as the stack refuses such a frame.
+    one segmenter's frames only). The node memory starts as a served episode's does
+    (:func:`remember_scene`); a demonstration with an object that neither its first frame's
+    focused masks nor that scene hold is counted as failed (``stats["errors"]``) and left out.
 
     ``workers`` processes render in parallel (one SAPIEN scene each); this process alone writes
     the store. Resumable: episodes whose (file, episode id) the store already holds are skipped.
@@ -261,8 +279,12 @@ def convert_demos(demo_dir: str | Path, store_path: str | Path, skill: str, poin
 
     from cbfocus.training.dataset import EpisodeInfo, EpisodeStore, Frame
 
+    builder = default_builder(points_per_node, segmenter_checkpoint)   # a bad checkpoint fails before any store is made
+    seg = None if segmenter_checkpoint is None else str(segmenter_checkpoint)
+    _WORKER_BUILDERS.clear()
+    _WORKER_BUILDERS[(points_per_node, seg)] = builder   # in this process (one worker): loaded once
     store = EpisodeStore(store_path, "a", max_nodes=max_nodes, points_per_node=points_per_node, state_dim=9, action_dim=8)
-    store.set_segmenter(segmenter_record(default_builder(points_per_node, segmenter_checkpoint)))
+    store.set_segmenter(segmenter_record(builder))
     have = {(e.get("source"), e.get("episode_id")) for e in store.episodes}
     mine = sum(1 for e in store.episodes if e["skill"] == skill)
     todo = []
@@ -278,7 +300,6 @@ def convert_demos(demo_dir: str | Path, store_path: str | Path, skill: str, poin
     if frame_stride < 1:
         raise ValueError(f"frame_stride must be >= 1, got {frame_stride}")
     stats = {"converted": 0, "failed": 0, "frames": 0, "observed_frames": 0, "carried_nodes": 0}
-    seg = None if segmenter_checkpoint is None else str(segmenter_checkpoint)
     jobs = [(str(h5), ep, skill, points_per_node, frame_stride, env_info, seg) for h5, ep, env_info in todo]
     if workers > 1 and len(jobs) > 1:
         pool = mp.get_context("spawn").Pool(min(workers, len(jobs)), initializer=_worker_init)

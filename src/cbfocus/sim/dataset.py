@@ -38,7 +38,7 @@ def build_dataset(out: str | Path = "data", n: int = 100, workers: int = 2, fram
                   composition_layouts: int = 0, segmenter_checkpoint: str | Path | None = None) -> dict:
     """Demonstrations, then the store; returns the manifest written to ``<out>/dataset.json``.
     ``segmenter_checkpoint``: the frames segmented by that learned segmenter, not the oracle."""
-    from cbfocus.sim.convert import convert_demos
+    from cbfocus.sim.convert import convert_demos, default_builder, segmenter_record
     from cbfocus.sim.demos import TOOL_SKILLS, generate, recorded_seeds
     from cbfocus.training.dataset import EpisodeStore
 
@@ -48,8 +48,11 @@ def build_dataset(out: str | Path = "data", n: int = 100, workers: int = 2, fram
     if unknown:
         raise ValueError(f"no training scene for {unknown}; skills: {sorted(TRAINING)}")
     store_path = out / "skills.zarr"
+    # a bad segmenter checkpoint, or a store of another segmenter's frames, before any demonstration
+    record = segmenter_record(default_builder(points_per_node, segmenter_checkpoint))
     if (store_path / "zarr.json").exists():
         have = EpisodeStore(store_path)
+        have.check_segmenter(record)
         strides = {e.get("frame_stride", 1) for e in have.episodes}
         if have.points_per_node != points_per_node or strides - {frame_stride}:
             raise ValueError(f"{store_path} holds {have.points_per_node} points per node at frame strides {sorted(strides)}; "
@@ -82,7 +85,7 @@ def build_dataset(out: str | Path = "data", n: int = 100, workers: int = 2, fram
     store = EpisodeStore(store_path)
     manifest = {
         "store": str(store_path), "frame_stride": frame_stride, "points_per_node": points_per_node,
-        "demos_per_skill": n, "episodes": store.n_episodes, "frames": int(store.episode_ends[-1]),
+        "demos_per_skill": n, "episodes": store.n_episodes, "frames": int(store.episode_ends[-1]) if store.n_episodes else 0,
         "composition_layouts": composition_layouts, "segmenter": store.segmenter,
         "seeds": {s: sorted(recorded_seeds(out / "demos" / s, s)
                             | (recorded_seeds(out / "demos-composition" / s, s) if composition_layouts else set()))

@@ -108,12 +108,16 @@ class EpisodeStore:
         store that does not say), or the learned segmenter's ``name``, ``checkpoint`` and ``weights`` digest."""
         return dict(self.root.attrs.get("segmenter") or {"name": "oracle"})
 
-    def set_segmenter(self, segmenter: dict[str, Any]) -> None:
-        """Record what segmented the frames; a store holds one segmenter's frames only."""
+    def check_segmenter(self, segmenter: dict[str, Any]) -> None:
+        """Refuse ``segmenter`` (a record as :attr:`segmenter` gives it) where the store holds another one's frames."""
         key = lambda d: (d.get("name"), d.get("weights"))  # noqa: E731
         if self.n_episodes and key(self.segmenter) != key(segmenter):
             raise ValueError(f"{str(self.path)!r} holds frames segmented by {self.segmenter}, not by {dict(segmenter)}: "
                              "use another store")
+
+    def set_segmenter(self, segmenter: dict[str, Any]) -> None:
+        """Record what segmented the frames; a store holds one segmenter's frames only."""
+        self.check_segmenter(segmenter)
         self.root.attrs["segmenter"] = dict(segmenter)
 
     def _field(self, name: str, rows=None) -> np.ndarray:
