@@ -5,7 +5,8 @@ in their training scenes with every scene variation on.
 
 For each demonstration taken (the first ``--per-skill`` of each skill, by seed), the skill's
 training scene is built with :data:`SEG_VARIATION` (0-6 random distractors, the table's and the
-floor's colour, the lighting, the camera jittered by up to 3 cm) and reset with a seed of its own
+floor's colour and the lighting, except in a third of the resets, which keep the training scenes'
+own look, and the camera jittered by up to 3 cm) and reset with a seed of its own
 (from :data:`SEG_SEED_BASE`, apart from the demonstrations', the evaluation splits' and the
 corrections' seeds). ``--frames`` of the demonstration's recorded states are restored into it: the
 robot and the skill's objects as demonstrated, the distractors placed again clear of the objects
@@ -30,7 +31,11 @@ from cbfocus.perception.segment import normalize_name
 from cbfocus.sim.registry import TRAINING as SKILL_ENVS
 
 SEG_SEED_BASE = 60000
-SEG_VARIATION = dict(distractors=(0, 6), table_color=True, background_color=True, lighting=True, camera_jitter=0.03)
+# a third of the resets keep the training scenes' own look (the textured table, the default floor
+# and light), which the policy's plain scenes have: with colours and light always varied, the
+# segmenter never saw that table, and found almost no apple, banana or push obstacle on it
+SEG_VARIATION = dict(distractors=(0, 6), table_color=True, background_color=True, lighting=True, camera_jitter=0.03,
+                     default_look=1 / 3)
 
 
 def benchmark_vocabulary() -> list[str]:
@@ -79,7 +84,8 @@ def render_frames(env, h5_path, episode: dict, seed: int, n_frames: int, vocabul
             depths.append(np.clip(_np(data["depth"])[0, ..., 0], 0, 65535).astype(np.uint16))
             labels.append(label_map(_np(data["segmentation"])[0, ..., 0], ids, vocabulary))
             meta.append({"env_id": env.spec.id, "source": Path(h5_path).name, "episode_id": int(episode["episode_id"]),
-                         "seed": int(seed), "step": int(t), "camera": cam, "distractors": len(u._distractors)})
+                         "seed": int(seed), "step": int(t), "camera": cam, "distractors": len(u._distractors),
+                         "default_look": bool(u._default_look)})
     return np.stack(rgbs), np.stack(depths), np.stack(labels), meta
 
 

@@ -97,6 +97,31 @@ def test_clutter_variation_brings_four_to_six_distractors_into_view():
         SceneVariation.named("busy")
 
 
+def test_default_look_keeps_the_training_scenes_table_floor_and_light():
+    """``default_look``: the chance that a reset with the colour and light parts on keeps the
+    training scene's own look (what the segmenter's frames mix in, :data:`SEG_VARIATION`)."""
+    from cbfocus.sim.segframes import SEG_VARIATION
+    from cbfocus.sim.tasks.base import SceneVariation
+
+    def frame(**variation):
+        kw = {"variation": SceneVariation(**variation).model_dump()} if variation else {}
+        env = gym.make("CBF-PutIntoBin-v1", obs_mode="rgb+depth+segmentation", **kw)
+        try:
+            obs, _ = env.reset(seed=3)
+            return obs["sensor_data"]["base_camera"]["rgb"].cpu().numpy()[0].astype(np.int16), env.unwrapped._default_look
+        finally:
+            env.close()
+
+    looks = dict(table_color=True, background_color=True, lighting=True)
+    plain, _ = frame()
+    kept, default = frame(**looks, default_look=1.0)
+    varied, not_default = frame(**looks)
+    assert default and not not_default
+    assert np.abs(kept - plain).max() == 0            # the same table, floor and light as the plain scene
+    assert np.abs(varied - plain).mean() > 10          # painted and lit apart
+    assert 0 < SEG_VARIATION["default_look"] < 1
+
+
 def _idle(on_budget: str):
     """CubeOutAndIn with the arm held still from the reset: (steps run, terminated, last info, env
     budgets, episode limit, the sub-skills that spent their budget)."""

@@ -86,6 +86,9 @@ class SceneVariation(_Cfg):
     background_color: bool = False          # random floor colour
     lighting: bool = False                  # random ambient level, light direction and intensity
     camera_jitter: float = 0.0              # metres of uniform jitter of the camera eye and target
+    # the chance that a reset keeps the default look (the textured table, the floor and the light
+    # as the training scenes have them) with the colour and light parts on; 0: never drawn
+    default_look: float = 0.0
 
     @property
     def active(self) -> bool:
@@ -253,9 +256,11 @@ class FocusTableEnv(BaseEnv):
         self.objects = self._load_objects()
         v, rng = self.variation, self._rng()
         self._camera_offset = rng.uniform(-v.camera_jitter, v.camera_jitter, 6) if v.camera_jitter > 0 else np.zeros(6)
-        if v.table_color:
+        # drawn only where asked for, so that every other variation's stream stays as it was
+        self._default_look = v.default_look > 0 and rng.uniform() < v.default_look
+        if v.table_color and not self._default_look:
             _paint(self.table_scene.table, [*colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(0, 0.4), rng.uniform(0.4, 0.95)), 1])
-        if v.background_color:
+        if v.background_color and not self._default_look:
             _paint(self.table_scene.ground, [*colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(0, 0.6), rng.uniform(0.2, 0.9)), 1])
         self._distractors = [self._build_distractor(i, rng) for i in range(rng.randint(v.distractors[0], v.distractors[1] + 1))] \
             if v.distractors[1] > 0 else []
@@ -284,7 +289,7 @@ class FocusTableEnv(BaseEnv):
         return actor
 
     def _load_lighting(self, options: dict):
-        if not self.variation.lighting:
+        if not self.variation.lighting or getattr(self, "_default_look", False):
             return super()._load_lighting(options)
         rng = self._rng()
         self.scene.set_ambient_light([rng.uniform(0.15, 0.45)] * 3)
