@@ -32,6 +32,7 @@ def test_frames_of_the_training_scene_with_variation(segmenter_frames, tmp_path)
     meta = store.frames
     assert {m["seed"] for m in meta} == {SEG_SEED_BASE, SEG_SEED_BASE + 1}    # seeds of their own, not the demos'
     assert all(m["env_id"] == "CBF-PutIntoBin-v1" and 0 <= m["distractors"] <= 6 for m in meta)
+    assert all(isinstance(m["default_look"], bool) for m in meta)   # whether the reset kept the plain table
     assert len({m["step"] for m in meta}) > 1
     # the depth is the scene's (millimetres, the table about half a metre to a metre away)
     assert 300 < np.median(depth[depth > 0]) < 1500
