@@ -18,6 +18,10 @@ def test_release_serves_the_same_masks_from_torch_and_onnx(segmenter_checkpoint,
     meta = json.loads((segmenter_checkpoint / "config.json").read_text())
     assert meta["type"] == "text_segmenter" and meta["step"] == 120
     assert {"segmenter.onnx", "model.safetensors", "MODEL_CARD.md"} <= {p.name for p in segmenter_checkpoint.iterdir()}
+    # the card states the frames' look from the store's own records, not a fixed sentence
+    looks = [m["default_look"] for m in FrameStore(segmenter_frames).frames]
+    assert meta["default_look"] == pytest.approx(sum(looks) / len(looks))
+    assert f"kept in {meta['default_look']:.0%} of them" in (segmenter_checkpoint / "MODEL_CARD.md").read_text()
     rgb, depth, labels = FrameStore(segmenter_frames).load()
     onnx, torch_ = LearnedSegmenter(segmenter_checkpoint), LearnedSegmenter(segmenter_checkpoint, backend="torch")
     names = ["bin", "blue cube", "apple"]

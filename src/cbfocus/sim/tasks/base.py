@@ -289,7 +289,7 @@ class FocusTableEnv(BaseEnv):
         return actor
 
     def _load_lighting(self, options: dict):
-        if not self.variation.lighting or getattr(self, "_default_look", False):
+        if not self.variation.lighting or self._default_look:   # _load_scene drew it
             return super()._load_lighting(options)
         rng = self._rng()
         self.scene.set_ambient_light([rng.uniform(0.15, 0.45)] * 3)
