@@ -120,6 +120,8 @@ def test_default_look_keeps_the_training_scenes_table_floor_and_light():
     assert np.abs(kept - plain).max() == 0            # the same table, floor and light as the plain scene
     assert np.abs(varied - plain).mean() > 10          # painted and lit apart
     assert 0 < SEG_VARIATION["default_look"] < 1
+    with pytest.raises(ValueError, match="default_look"):   # a chance, refused outside 0-1
+        SceneVariation(default_look=1.5)
 
 
 def _idle(on_budget: str):

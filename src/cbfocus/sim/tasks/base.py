@@ -46,6 +46,7 @@ from mani_skill.utils import sapien_utils
 from mani_skill.utils.building import actors
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs import Pose
+from pydantic import Field
 
 from cbfocus.config import _Cfg
 from cbfocus.planner.skills import SKILLS
@@ -88,7 +89,7 @@ class SceneVariation(_Cfg):
     camera_jitter: float = 0.0              # metres of uniform jitter of the camera eye and target
     # the chance that a reset keeps the default look (the textured table, the floor and the light
     # as the training scenes have them) with the colour and light parts on; 0: never drawn
-    default_look: float = 0.0
+    default_look: float = Field(0.0, ge=0.0, le=1.0)
 
     @property
     def active(self) -> bool:
