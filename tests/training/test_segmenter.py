@@ -21,7 +21,11 @@ def test_release_serves_the_same_masks_from_torch_and_onnx(segmenter_checkpoint,
     # the card states the frames' look from the store's own records, not a fixed sentence
     looks = [m["default_look"] for m in FrameStore(segmenter_frames).frames]
     assert meta["default_look"] == pytest.approx(sum(looks) / len(looks))
-    assert f"kept in {meta['default_look']:.0%} of them" in (segmenter_checkpoint / "MODEL_CARD.md").read_text()
+    card = (segmenter_checkpoint / "MODEL_CARD.md").read_text()
+    assert f"kept in {meta['default_look']:.0%} of them" in card
+    copied = [bool(m["lookalikes"]) for m in FrameStore(segmenter_frames).frames]   # and the copied objects
+    assert meta["lookalikes"] == pytest.approx(sum(copied) / len(copied))
+    assert f"in {meta['lookalikes']:.0%} of the frames one or more of them a copy" in card
     rgb, depth, labels = FrameStore(segmenter_frames).load()
     onnx, torch_ = LearnedSegmenter(segmenter_checkpoint), LearnedSegmenter(segmenter_checkpoint, backend="torch")
     names = ["bin", "blue cube", "apple"]

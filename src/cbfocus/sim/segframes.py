@@ -4,9 +4,11 @@ in their training scenes with every scene variation on.
     python -m cbfocus.sim segframes --demos data/demos --out data/segframes.zarr [--per-skill 40] [--frames 5]
 
 For each demonstration taken (the first ``--per-skill`` of each skill, by seed), the skill's
-training scene is built with :data:`SEG_VARIATION` (0-6 random distractors, the table's and the
-floor's colour and the lighting, except in a third of the resets, which keep the training scenes'
-own look, and the camera jittered by up to 3 cm) and reset with a seed of its own
+training scene is built with :data:`SEG_VARIATION` (0-6 random distractors, each at even odds a
+copy of one of the benchmark's objects the scene lacks, under that object's name
+(:mod:`cbfocus.sim.tasks.lookalikes`); the table's and the floor's colour and the lighting, except
+in a third of the resets, which keep the training scenes' own look; the camera jittered by up to
+3 cm) and reset with a seed of its own
 (from :data:`SEG_SEED_BASE`, apart from the demonstrations', the evaluation splits' and the
 corrections' seeds). ``--frames`` of the demonstration's recorded states are restored into it: the
 robot and the skill's objects as demonstrated, the distractors placed again clear of the objects
@@ -34,8 +36,11 @@ SEG_SEED_BASE = 60000
 # a third of the resets keep the training scenes' own look (the textured table, the default floor
 # and light), which the policy's plain scenes have: with colours and light always varied, the
 # segmenter never saw that table, and found almost no apple, banana or push obstacle on it
+# half the distractors are copies of benchmark objects the scene lacks: with primitives only, each
+# object was seen only in its own skill's scene, and composition frames called the banana the
+# yellow tool and the apple the red cube
 SEG_VARIATION = dict(distractors=(0, 6), table_color=True, background_color=True, lighting=True, camera_jitter=0.03,
-                     default_look=1 / 3)
+                     default_look=1 / 3, lookalikes=0.5)
 
 
 def benchmark_vocabulary() -> list[str]:
@@ -73,6 +78,7 @@ def render_frames(env, h5_path, episode: dict, seed: int, n_frames: int, vocabul
     rng = np.random.default_rng(seed)
     steps = sorted(rng.choice(len(states), size=min(n_frames, len(states)), replace=False).tolist())
     ids = id_to_name(env)
+    lookalikes = sorted(normalize_name(d.name) for d in u._distractors if hasattr(d, "_cbf_reach"))
     rgbs, depths, labels, meta = [], [], [], []
     for t in steps:
         u.set_state_dict(states[t])
@@ -85,7 +91,7 @@ def render_frames(env, h5_path, episode: dict, seed: int, n_frames: int, vocabul
             labels.append(label_map(_np(data["segmentation"])[0, ..., 0], ids, vocabulary))
             meta.append({"env_id": env.spec.id, "source": Path(h5_path).name, "episode_id": int(episode["episode_id"]),
                          "seed": int(seed), "step": int(t), "camera": cam, "distractors": len(u._distractors),
-                         "default_look": bool(u._default_look)})
+                         "default_look": bool(u._default_look), "lookalikes": lookalikes})
     return np.stack(rgbs), np.stack(depths), np.stack(labels), meta
 
 

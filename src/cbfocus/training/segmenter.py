@@ -316,19 +316,22 @@ def release(run: str | os.PathLike, out: str | os.PathLike, store: FrameStore | 
     meta = {"type": CHECKPOINT_TYPE, "config": cfg.model_dump(mode="json"), "vocabulary": vocab,
             "train": doc["train"], "step": int(doc["step"]), "held_out": held,
             "parameters": int(sum(p.numel() for p in net.parameters())),
-            "default_look": default_look_share(store) if store is not None else None}
+            "default_look": frame_share(store, "default_look") if store is not None else None,
+            "lookalikes": frame_share(store, "lookalikes") if store is not None else None}
     (out / "config.json").write_text(json.dumps(meta, indent=1) + "\n")
     (out / "MODEL_CARD.md").write_text(model_card(meta, out))
     return meta
 
 
-def default_look_share(store: FrameStore) -> float | None:
-    """The share of ``store``'s frames whose reset kept the training scenes' own table, floor and
-    light (``SceneVariation.default_look``); None for a store made before its frames recorded it."""
-    looks = [m.get("default_look") for m in store.frames]
-    if not looks or any(v is None for v in looks):
+def frame_share(store: FrameStore, key: str) -> float | None:
+    """The share of ``store``'s frames whose record ``key`` is set: ``default_look``, the reset kept
+    the training scenes' own table, floor and light (``SceneVariation.default_look``);
+    ``lookalikes``, a distractor copied a benchmark object (``SceneVariation.lookalikes``). None
+    for a store made before its frames recorded it."""
+    values = [m.get(key) for m in store.frames]
+    if not values or any(v is None for v in values):
         return None
-    return float(np.mean(looks))
+    return float(np.mean([bool(v) for v in values]))
 
 
 def _look(share: float | None) -> str:
@@ -336,6 +339,13 @@ def _look(share: float | None) -> str:
         return "every scene variation on"
     return (f"every scene variation on, the training scenes' own table, floor and light kept in {share:.0%} of "
             "them")
+
+
+def _distractors(share: float | None) -> str:
+    if share is None:
+        return "0-6 distractors"
+    return (f"0-6 distractors, in {share:.0%} of the frames one or more of them a copy of a benchmark object the "
+            "scene lacks, under its name")
 
 
 def model_card(meta: dict, out: Path) -> str:
@@ -350,8 +360,9 @@ def model_card(meta: dict, out: Path) -> str:
         f"- Vocabulary (closed; any other name is refused): {', '.join(meta['vocabulary'])}.",
         f"- Trained {meta['step']:,} steps of {meta['train']['batch_size']} frames x "
         f"{meta['train']['prompts'] or 'all'} names "
-        f"on frames of the atomic skills' training scenes with {_look(meta.get('default_look'))} (0-6 distractors, "
-        "table and floor colour, lighting, camera jitter), labelled by the simulator's ids "
+        f"on frames of the atomic skills' training scenes with {_look(meta.get('default_look'))} "
+        f"({_distractors(meta.get('lookalikes'))}; table and floor colour, lighting, camera jitter), labelled by the "
+        "simulator's ids "
         "(`python -m cbfocus.sim segframes`). "
         "Never a composition scene, never an evaluation seed.",
         f"- Files: `segmenter.onnx` (served by `CBF_SEGMENTER=learned`), `model.safetensors` (the same weights and the "

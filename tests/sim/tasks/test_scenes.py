@@ -124,6 +124,42 @@ def test_default_look_keeps_the_training_scenes_table_floor_and_light():
         SceneVariation(default_look=1.5)
 
 
+def test_lookalike_distractors_are_benchmark_objects_labelled_by_their_own_names():
+    """``lookalikes``: distractors that copy benchmark objects the scene lacks, each labelled by
+    the simulator's ids under the name the segmenter is prompted with (the segmenter's frames)."""
+    from cbfocus.perception.segment import normalize_name
+    from cbfocus.sim.convert import id_to_name
+    from cbfocus.sim.segframes import SEG_VARIATION, benchmark_vocabulary, label_map
+    from cbfocus.sim.tasks.base import SceneVariation
+    from cbfocus.sim.tasks.lookalikes import lookalike_names
+
+    vocabulary = benchmark_vocabulary()
+
+    def distractors(**variation):
+        env = gym.make("CBF-PlaceAppleOnEllipse-v1", obs_mode="rgb+depth+segmentation",
+                       variation=SceneVariation(distractors=(6, 6), **variation).model_dump())
+        try:
+            obs, _ = env.reset(seed=1)
+            u = env.unwrapped
+            seg = obs["sensor_data"]["base_camera"]["segmentation"].cpu().numpy()[0, ..., 0]
+            labels = label_map(seg, id_to_name(env), vocabulary)
+            seen = {vocabulary[i - 1] for i in np.unique(labels) if i}
+            return [normalize_name(d.name) for d in u._distractors], set(u.objects), seen
+        finally:
+            env.close()
+
+    names, own, seen = distractors(lookalikes=1.0)
+    assert len(names) == 6 and len(set(names)) == 6                 # no object twice
+    assert set(names) <= set(lookalike_names()) and not set(names) & own
+    assert len(set(names) & seen) >= 4                               # labelled by their names in the camera
+    assert set(lookalike_names()) <= set(vocabulary) and "bin" not in lookalike_names()
+    primitives, _, _ = distractors()
+    assert primitives == [f"distractor {i}" for i in range(6)]      # off: random primitives, as before
+    assert 0 < SEG_VARIATION["lookalikes"] < 1
+    with pytest.raises(ValueError, match="lookalikes"):
+        SceneVariation(lookalikes=-0.1)
+
+
 def _idle(on_budget: str):
     """CubeOutAndIn with the arm held still from the reset: (steps run, terminated, last info, env
     budgets, episode limit, the sub-skills that spent their budget)."""

@@ -90,6 +90,9 @@ class SceneVariation(_Cfg):
     # the chance that a reset keeps the default look (the textured table, the floor and the light
     # as the training scenes have them) with the colour and light parts on; 0: never drawn
     default_look: float = Field(0.0, ge=0.0, le=1.0)
+    # the chance that a distractor is a copy of one of the benchmark's objects the scene lacks,
+    # under that object's name (cbfocus.sim.tasks.lookalikes); 0: never drawn
+    lookalikes: float = Field(0.0, ge=0.0, le=1.0)
 
     @property
     def active(self) -> bool:
@@ -263,10 +266,19 @@ class FocusTableEnv(BaseEnv):
             _paint(self.table_scene.table, [*colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(0, 0.4), rng.uniform(0.4, 0.95)), 1])
         if v.background_color and not self._default_look:
             _paint(self.table_scene.ground, [*colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(0, 0.6), rng.uniform(0.2, 0.9)), 1])
-        self._distractors = [self._build_distractor(i, rng) for i in range(rng.randint(v.distractors[0], v.distractors[1] + 1))] \
-            if v.distractors[1] > 0 else []
+        self._distractors = []
+        for i in range(rng.randint(v.distractors[0], v.distractors[1] + 1) if v.distractors[1] > 0 else 0):
+            self._distractors.append(self._build_distractor(i, rng))
 
     def _build_distractor(self, i: int, rng: np.random.RandomState):
+        if self.variation.lookalikes > 0 and rng.uniform() < self.variation.lookalikes:
+            from cbfocus.perception.segment import normalize_name
+            from cbfocus.sim.tasks.lookalikes import build_lookalike, lookalike_names
+
+            taken = set(self.objects) | {normalize_name(d.name) for d in self._distractors}
+            free = [n for n in lookalike_names() if n not in taken]
+            if free:
+                return build_lookalike(self.scene, free[rng.randint(len(free))])
         color = [*colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(0.3, 1.0), rng.uniform(0.3, 1.0)), 1]
         kind, s = rng.choice(["box", "sphere", "cylinder"]), rng.uniform(0.012, 0.025)
         b = self.scene.create_actor_builder()
@@ -318,11 +330,12 @@ class FocusTableEnv(BaseEnv):
         taken = [(a.pose.p[0, :2].clone(), self.keepout(k)) for k, a in self.objects.items()]
         (x0, x1), (y0, y1) = TABLE_REGION
         for d in self._distractors:
+            reach = getattr(d, "_cbf_reach", None)   # a lookalike's size; a primitive's is in the 3 cm
             for _ in range(100):
                 xy = torch.tensor([x0, y0]) + torch.rand(2) * torch.tensor([x1 - x0, y1 - y0])
-                if all(float(torch.linalg.norm(xy - t)) > r + clearance for t, r in taken):
+                if all(float(torch.linalg.norm(xy - t)) > r + clearance + (reach or 0.0) for t, r in taken):
                     break
-            taken.append((xy, 0.03))
+            taken.append((xy, 0.03 if reach is None else reach))
             set_xy(d, xy[None].expand(n, 2), d._cbf_rest_z, torch.rand(n) * np.pi)
 
     # ---- predicates, score, step limits --------------------------------------------------------
