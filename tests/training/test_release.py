@@ -111,6 +111,20 @@ def test_card_names_the_policy_a_fine_tuned_run_started_from(tmp_path):
     card = (release(run, tmp_path / "ship") / "MODEL_CARD.md").read_text()
     assert "its graph encoder (node encoder and GAT) and state normalizer kept frozen" in card
 
+def test_card_data_command_names_the_segmenter_of_the_frames(tmp_path):
+    """A store segmented by a learned segmenter: the card's data command carries its checkpoint."""
+    run, _ = _run(tmp_path)
+    base = {"demos_per_skill": 2, "frame_stride": 4, "episodes": 2, "frames": 100, "store_seeds": {"stack_cube": [0, 1]}}
+    (tmp_path / "oracle.json").write_text(json.dumps({**base, "segmenter": {"name": "oracle"}}))
+    (tmp_path / "learned.json").write_text(json.dumps({**base, "composition_layouts": 100, "segmenter": {
+        "name": "learned", "checkpoint": "checkpoints/segmenter", "weights": "d85ca6786fdeafcb"}}))
+    card = (release(run, tmp_path / "ship", dataset=tmp_path / "oracle.json") / "MODEL_CARD.md").read_text()
+    assert "`python -m cbfocus.sim dataset`: 2 scripted-expert" in card and "segmented by" not in card
+    card = (release(run, tmp_path / "ship", dataset=tmp_path / "learned.json") / "MODEL_CARD.md").read_text()
+    assert "`python -m cbfocus.sim dataset --composition-layouts 100 --segmenter-checkpoint checkpoints/segmenter`" in card
+    assert "their frames segmented by the learned segmenter (weights `d85ca6786fdeafcb`)" in card
+
+
 def test_release_cli_refuses_zero_steps(tmp_path, capsys):
     run, _ = _run(tmp_path)
     with pytest.raises(SystemExit) as exc:
