@@ -80,14 +80,16 @@ def test_composition_episode_with_the_shipped_checkpoint(tmp_path, monkeypatch):
 
 
 def test_composition_episode_with_the_learned_segmenter(tmp_path, monkeypatch):
-    """The same scene through the stack with CBF_SEGMENTER=learned (the shipped segmenter): the plan is
-    made from the objects it finds, every focused node from its masks (or node memory), and the
-    episode is scored by the env's predicates."""
+    """The same scene through the stack with CBF_SEGMENTER=learned (the shipped segmenter) and the
+    policy the README names for it (trained on its masks): the plan is made from the objects it
+    finds, every focused node from its masks (or node memory), and the episode is scored by the
+    env's predicates."""
     from services.common.settings import SHIPPED_SEGMENTER
 
+    policy = SHIPPED_CHECKPOINT.parent / "cbf-cpu-13skills-learned-masks"
     for k, v in zip(PORT_VARS, map(str, free_ports(len(PORT_VARS)))):
         monkeypatch.setenv(k, v)
-    monkeypatch.delenv("CBF_CHECKPOINT", raising=False)
+    monkeypatch.setenv("CBF_CHECKPOINT", str(policy))
     monkeypatch.delenv("CBF_POINTS_PER_NODE", raising=False)
     monkeypatch.delenv("CBF_SEGMENTER_CHECKPOINT", raising=False)   # the default: the shipped segmenter
     monkeypatch.setenv("CBF_SEGMENTER", "learned")
@@ -107,6 +109,11 @@ def test_composition_episode_with_the_learned_segmenter(tmp_path, monkeypatch):
     finally:
         st.stop()
     assert meta["segmenter"] == "learned" and meta["mode"] == "embedded"
+    trained = json.loads((policy / "config.json").read_text())
+    assert meta["checkpoint_id"] == trained["checkpoint_id"]
+    # its masks: those of the segmenter served here (weights, ONNX graph and config alike)
+    from cbfocus.perception.learned import LearnedSegmenter
+    assert trained["meta"]["segmenter"]["weights"] == LearnedSegmenter(SHIPPED_SEGMENTER).record()["weights"]
     # the learned segmenter found the scene's cubes and bin, and the plan is the scene's own
     assert rec["plan"] == rec["expected_plan"], rec["plan"]
     subs = rec["sub_skills"]
