@@ -111,6 +111,7 @@ def test_card_names_the_policy_a_fine_tuned_run_started_from(tmp_path):
     card = (release(run, tmp_path / "ship") / "MODEL_CARD.md").read_text()
     assert "its graph encoder (node encoder and GAT) and state normalizer kept frozen" in card
 
+
 def test_card_data_command_names_the_segmenter_of_the_frames(tmp_path):
     """A store segmented by a learned segmenter: the card's data command carries its checkpoint."""
     run, _ = _run(tmp_path)

@@ -78,7 +78,8 @@ def render_frames(env, h5_path, episode: dict, seed: int, n_frames: int, vocabul
     rng = np.random.default_rng(seed)
     steps = sorted(rng.choice(len(states), size=min(n_frames, len(states)), replace=False).tolist())
     ids = id_to_name(env)
-    lookalikes = sorted(normalize_name(d.name) for d in u._distractors if hasattr(d, "_cbf_reach"))
+    # the distractors that copy a benchmark object carry its name (a primitive is "distractor_<i>")
+    lookalikes = sorted(n for n in (normalize_name(d.name) for d in u._distractors) if n in vocabulary)
     rgbs, depths, labels, meta = [], [], [], []
     for t in steps:
         u.set_state_dict(states[t])

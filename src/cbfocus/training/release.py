@@ -161,14 +161,15 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
     if dataset:
         layouts = dataset.get("composition_layouts") or 0
         seg = dataset.get("segmenter") or {"name": "oracle"}
+        learned = seg.get("name") != "oracle"
         flags = (f" --composition-layouts {layouts}" if layouts else "") + \
-            (f" --segmenter-checkpoint {seg.get('checkpoint')}" if seg.get("name") != "oracle" else "")
+            (f" --segmenter-checkpoint {seg.get('checkpoint')}" if learned else "")
         lines += ["## Data", "", f"`python -m cbfocus.sim dataset{flags}`: "
                   f"{dataset['demos_per_skill']} scripted-expert demonstrations per skill in its plain training scene"
                   + (f", and {layouts} more of each tool skill in its composition layout (the cube where the family's "
                      "composition scene puts it, only the skill's own objects)" if layouts else "")
                   + (f", their frames segmented by the {seg['name']} segmenter (weights `{seg.get('weights')}`)"
-                     if seg.get("name") != "oracle" else "")
+                     if learned else "")
                   + f"; every {dataset['frame_stride']}th step rendered ({dataset['episodes']} episodes, "
                   f"{dataset['frames']} steps).", "",
                   "| skill | demonstrations | seeds |", "|---|---|---|"]

@@ -12,6 +12,7 @@ never trains on such a scene. The bin is left out: it is the size of a training 
 
 from __future__ import annotations
 
+import functools
 from typing import Callable
 
 from cbfocus.sim.tasks.base import BLUE, CUBE_HALF, GREEN, PURPLE, RED, YELLOW, build_flat_ellipse, cube
@@ -20,6 +21,7 @@ from cbfocus.sim.tasks.base import BLUE, CUBE_HALF, GREEN, PURPLE, RED, YELLOW, 
 _Builder = Callable[[object, str], object]
 
 
+@functools.cache
 def _table() -> dict[str, tuple[_Builder, float, float]]:
     from cbfocus.sim.tasks.sort_color import APPLE_R, BANANA_ARC, BANANA_R, ELLIPSE_A, ELLIPSE_B, build_apple, build_banana
     from cbfocus.sim.tasks.tools import OBSTACLE_HALF, TOOL_HALF_H, TOOL_LEN, build_l_tool, build_obstacle, build_stick
