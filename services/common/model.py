@@ -11,13 +11,13 @@ from services.common.settings import StackSettings
 log = logging.getLogger("cbfocus.services")
 
 
-def load_policy(s: StackSettings) -> tuple[FocusPolicy, bool]:
-    """(policy, fresh)."""
+def load_policy(s: StackSettings) -> FocusPolicy:
+    """The configured checkpoint's policy, or a seeded untrained one (its ``untrained`` set)."""
     path = s.policy_checkpoint()
     if path:
-        return FocusPolicy.from_checkpoint(path, backend=s.policy_backend, device=s.device), False
+        return FocusPolicy.from_checkpoint(path, backend=s.policy_backend, device=s.device)
     log.warning("=" * 72)
     log.warning("NO CHECKPOINT (CBF_CHECKPOINT=%s): using a freshly initialised, UNTRAINED %r policy. "
                 "Its actions are meaningless.", s.checkpoint or "unset, none shipped", s.policy_preset)
     log.warning("=" * 72)
-    return FocusPolicy.fresh(s.policy_preset, backend=s.policy_backend, device=s.device), True
+    return FocusPolicy.fresh(s.policy_preset, backend=s.policy_backend, device=s.device)

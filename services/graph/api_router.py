@@ -55,7 +55,7 @@ def make_app(settings: StackSettings):
 
     async def ready():
         redis_ok = await serving.redis.ping()
-        return True, {"checkpoint_id": serving.policy.checkpoint_id, "fresh": serving.fresh,
+        return True, {"checkpoint_id": serving.policy.checkpoint_id, "fresh": serving.policy.untrained,
                       "redis": "up" if redis_ok else "down", "degraded": not redis_ok}
 
     async def shutdown():

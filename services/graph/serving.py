@@ -42,9 +42,9 @@ def to_scene_graph(req: GraphRequest, state_dim: int, field: str = "graph") -> S
 
 class GraphServing:
     def __init__(self, settings: StackSettings, metrics: Metrics, policy=None) -> None:
-        """``policy``: share an already loaded (policy, fresh) pair (the embedded planner)."""
+        """``policy``: share an already loaded policy."""
         self.settings, self.metrics = settings, metrics
-        self.policy, self.fresh = policy or load_policy(settings)
+        self.policy = policy or load_policy(settings)
         self.redis = RedisStore(settings.redis())
         self.ttl = settings.cache_ttl_s
 

@@ -7,12 +7,14 @@ and the runner calls its stages (:class:`HttpStages`) in turn."""
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from typing import Any
 
 import httpx
 import numpy as np
+from pydantic import ValidationError
 
 from cbfocus import wire
 from cbfocus.graph.builder import FocusObject, infer_edges
@@ -20,13 +22,13 @@ from cbfocus.graph.scene_graph import Edge, Node, SceneGraph
 from cbfocus.planner.completion import CompletionContext, CompletionResult
 from cbfocus.relations.base import RelationBackend
 from cbfocus.runner import Encoded, Observation, PolicyInfo, PredictOptions
-from cbfocus.runner.stages import texts_digest
 from services.common.protocol import MSGPACK_TYPES, ServiceError
 from services.common.settings import StackSettings
 from services.relations.serving import check_goals
 
 MSGPACK = MSGPACK_TYPES[0]
 SERVICES = ("perception", "relations", "graph", "policy")
+log = logging.getLogger("cbfocus.services")
 
 
 class Downstream:
@@ -162,28 +164,34 @@ class PolicyMeta:
     changes. The graph features and the policy must come from one checkpoint: a graph service
     on other weights than the policy service is a 503 naming both ids."""
 
-    def __init__(self) -> None:
-        self._meta: dict | None = None
-        self._digest = ""
+    def __init__(self, segmenter: str = "oracle") -> None:
+        """``segmenter``: the stack's (``CBF_SEGMENTER``); a policy trained on another kind's
+        masks is logged as a warning when its metadata is read."""
+        self._meta: PolicyInfo | None = None
         self._lock = threading.Lock()
+        self.segmenter = segmenter
 
     def get(self, down: Downstream, rid: str | None = None) -> PolicyInfo:
         with self._lock:
             if self._meta is None:
-                self._meta = down.call("policy", "GET", "/metadata", request_id=rid)
-                self._digest = texts_digest(self._meta.get("skill_texts") or {})   # checked on every chunk
-            m = self._meta
-        return PolicyInfo(m["checkpoint_id"], m["state_dim"], m["action_dim"], m["n_obs_steps"], m["n_action_steps"],
-                          m.get("obs_stride") or m["n_action_steps"], m["points_per_node"], m["sampler"], m["steps"],
-                          m.get("skill_texts") or {}, m.get("action_smoothing", 1))
+                doc = down.call("policy", "GET", "/metadata", request_id=rid)
+                try:
+                    self._meta = PolicyInfo.model_validate(doc)
+                except ValidationError as exc:
+                    raise ServiceError(502, f"the policy service's /metadata is not a policy description: "
+                                            f"{exc.errors()[0]['msg']} ({'.'.join(map(str, exc.errors()[0]['loc']))})",
+                                       None) from None
+                if warning := self._meta.masks_warning(self.segmenter):
+                    log.warning(warning)
+            return self._meta
 
     def check_sampling(self, sampler: str | None, steps: int | None, digest: str = "", smoothing: int = 1) -> None:
         """A policy service restarted on the same weights with other default sampling or skill
         texts (a re-release keeps the weights' id): re-read its metadata."""
         with self._lock:
             m = self._meta
-            if m is not None and ((m["sampler"], m["steps"], m.get("action_smoothing", 1)) != (sampler, steps, smoothing)
-                                  or self._digest != digest):
+            if m is not None and ((m.sampler, m.denoise_steps, m.action_smoothing) != (sampler, steps, smoothing)
+                                  or m.texts_digest != digest):
                 self._meta = None
 
     def check(self, service: str, checkpoint_id: str | None, down: Downstream, rid: str | None) -> None:

@@ -12,10 +12,9 @@ from services.perception.serving import make_builder
 from services.relations.serving import make_backend
 
 
-def embedded_stages(settings: StackSettings, detector) -> tuple[LocalStages, bool]:
-    """(stages, fresh)."""
-    policy, fresh = load_policy(settings)
+def embedded_stages(settings: StackSettings, detector) -> LocalStages:
+    policy = load_policy(settings)
     seg = make_builder(settings).segmenter
     builder = GraphBuilder(seg, make_backend(settings), points_per_node=policy.cfg.points_per_node)
     policy.text_encoder  # noqa: B018 - load the text encoder now, not on the first request
-    return LocalStages(builder, policy, detector), fresh
+    return LocalStages(builder, policy, detector)

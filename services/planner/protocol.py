@@ -3,6 +3,7 @@ from __future__ import annotations
 from pydantic import BaseModel, ConfigDict, Field
 
 from cbfocus.planner.plan import Plan
+from cbfocus.policy.info import PolicyInfo
 from cbfocus.runner import SubGoalResult
 from services.common.protocol import NDArray
 from services.perception.protocol import CameraFrameIn, GripperIn
@@ -47,28 +48,20 @@ class ActRequest(_M):
     seed: int | None = Field(None, ge=0)
 
 
-class PlannerMetadata(_M):
+class PlannerMetadata(PolicyInfo):
+    """The served policy's :class:`~cbfocus.policy.info.PolicyInfo`, as the policy service
+    describes it, and what this planner adds."""
+
     mode: str                        # "http" or "embedded"
     decomposer: str
-    checkpoint_id: str               # the served policy's (sha256 prefix of its weights file)
-    n_obs_steps: int
-    n_action_steps: int
-    obs_stride: int
-    points_per_node: int
-    sampler: str                     # the served reverse diffusion (a request may ask for others)
-    denoise_steps: int
-    action_smoothing: int = 1        # the binomial filter's width along each chunk's joint targets (1: none)
-    sampling: str = ""               # the three above in words, as evaluations record them ("ddim 1 step(s)")
     return_to_start: bool = True     # the arm goes back to the episode's first joint positions between sub-goals
     # and opens the hand on the way back after a failed sub-goal (an older planner that does not
     # name it held the hand)
     release_after_failure: bool = False
     retry_failed: bool = False       # each failed sub-goal tried once more after the plan's last (not the paper's)
-    # the text each atomic skill was trained with: a sub-goal of one of these skills is conditioned
-    # on it (its own objects reach the policy as the focus); other sub-goals on their own text
-    skill_texts: dict[str, str] = Field(default_factory=dict)
-    conditioning: str = "sub-goal text"   # "skill text" when skill_texts is not empty
     segmenter: str = "oracle"        # where the object masks come from (CBF_SEGMENTER): oracle ids or a model
+    masks_warning: str = Field("", description=(
+        "set when the served segmenter is another kind than the one whose masks the policy was trained on"))
 
 
 class FocusNode(_M):

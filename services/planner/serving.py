@@ -21,7 +21,7 @@ from services.common.settings import StackSettings
 from services.common.store import RedisStore
 from services.graph.serving import graph_key
 from services.perception.protocol import tcp_of, to_camera_frames
-from services.planner.downstream import SERVICES, Downstream, HttpStages, PolicyMeta
+from services.planner.downstream import SERVICES, Downstream, HttpStages, PolicyMeta, log
 from services.planner.protocol import (
     ActRequest, ActResponse, EpisodeRequest, EpisodeResponse, EpisodeStatus, FocusEdge, FocusNode, ObservationIn,
     PlannerMetadata,
@@ -64,12 +64,14 @@ class PlannerServing:
         self.episodes = EpisodeStateStore(self.redis, settings.episode_ttl_s)
         self.decomposer, self.detector = make_backends(settings)
         self.executor = InferenceExecutor(settings.inference_workers, settings.inference_queue)
-        self.meta = PolicyMeta()
+        self.meta = PolicyMeta(settings.segmenter)
         self.down = Downstream(settings)
         self.local, self.relations = None, None
         if settings.planner_mode == "embedded":
             from services.planner.embedded import embedded_stages
-            self.local, _ = embedded_stages(settings, self.detector)
+            self.local = embedded_stages(settings, self.detector)
+            if warning := self.local.info().masks_warning(settings.segmenter):
+                log.warning(warning)
             self.urls = dict.fromkeys(SERVICES, "embedded")
         else:
             self.urls = dict(self.down.urls)
@@ -151,17 +153,11 @@ class PlannerServing:
     async def metadata(self, rid: str | None = None) -> PlannerMetadata:
         """What this planner serves: its mode, decomposer and the policy's checkpoint and shapes."""
         info = await self._run(lambda: self.runner(rid).stages.info())
-        return PlannerMetadata(mode=self.settings.planner_mode, decomposer=self.decomposer.name,
-                               checkpoint_id=info.checkpoint_id, n_obs_steps=info.n_obs_steps,
-                               n_action_steps=info.n_action_steps, obs_stride=info.obs_stride,
-                               points_per_node=info.points_per_node, sampler=info.sampler,
-                               denoise_steps=info.denoise_steps, action_smoothing=info.action_smoothing,
-                               sampling=info.sampling,
-                               return_to_start=self.settings.return_to_start,
-                               release_after_failure=self.settings.release_after_failure,
-                               retry_failed=self.settings.retry_failed,
-                               skill_texts=dict(info.skill_texts),
-                               conditioning=info.conditioning, segmenter=self.settings.segmenter)
+        s = self.settings
+        return PlannerMetadata(**info.model_dump(exclude={"sampling", "conditioning"}), mode=s.planner_mode,
+                               decomposer=self.decomposer.name, return_to_start=s.return_to_start,
+                               release_after_failure=s.release_after_failure, retry_failed=s.retry_failed,
+                               segmenter=s.segmenter, masks_warning=info.masks_warning(s.segmenter))
 
     async def close(self) -> None:
         self.down.close()

@@ -26,30 +26,6 @@ class PredictResponse(_M):
     sampler: str
     steps: int
     checkpoint_id: str
-    action_smoothing: int = 1        # the filter's width along the joint targets (Metadata.action_smoothing)
-    texts_digest: str = ""           # of the skill texts the planner conditions on (Metadata.skill_texts)
+    action_smoothing: int = 1        # the filter's width along the joint targets (PolicyInfo.action_smoothing)
+    texts_digest: str = ""           # of the skill texts the planner conditions on (PolicyInfo.skill_texts)
     timing_ms: dict[str, float] = {}
-
-
-class Metadata(_M):
-    checkpoint_id: str
-    fresh: bool
-    preset: str
-    backend: str
-    sampler: str
-    steps: int
-    prediction_type: str
-    state_dim: int
-    action_dim: int
-    graph_feature_dim: int
-    horizon: int
-    n_obs_steps: int
-    n_action_steps: int
-    max_nodes: int
-    points_per_node: int
-    obs_stride: int
-    text_encoder: str
-    action_smoothing: int = Field(1, description=(
-        "the width of the binomial filter run along each chunk's joint targets before it is answered (1: none)"))
-    skill_texts: dict[str, str] = Field(default_factory=dict, description=(
-        "the text each atomic skill was trained with; the planner conditions a sub-goal of that skill on it"))

@@ -3,31 +3,23 @@
 from __future__ import annotations
 
 from cbfocus.policy.policy import PolicyInputError
-from cbfocus.runner.stages import texts_digest
+from cbfocus.policy.info import PolicyInfo
 from services.common.model import load_policy
 from services.common.protocol import ServiceError, check_array
 from services.common.settings import StackSettings
-from services.policy.protocol import Metadata, PredictRequest, PredictResponse
+from services.policy.protocol import PredictRequest, PredictResponse
 
 
 class PolicyServing:
     def __init__(self, settings: StackSettings, policy=None) -> None:
         self.settings = settings
-        self.policy, self.fresh = policy or load_policy(settings)
-        self.texts_digest = texts_digest(self.policy.skill_texts)   # answered with every chunk: computed once
+        self.policy = policy or load_policy(settings)
+        self.info = self.policy.info()
+        self.texts_digest = self.info.texts_digest   # answered with every chunk: computed once
         self.policy.text_encoder  # noqa: B018 - load the text encoder now, not on the first request
 
-    def metadata(self) -> Metadata:
-        c = self.policy.cfg
-        return Metadata(checkpoint_id=self.policy.checkpoint_id, fresh=self.fresh, preset=c.preset,
-                        backend=self.policy.backend.name, sampler=c.diffusion.sampler,
-                        steps=c.diffusion.num_inference_steps, prediction_type=c.diffusion.prediction_type,
-                        state_dim=c.state_dim, action_dim=c.action_dim,
-                        graph_feature_dim=c.gat.out_dim, horizon=c.horizon, n_obs_steps=c.n_obs_steps,
-                        n_action_steps=c.n_action_steps, obs_stride=c.obs_stride, max_nodes=c.gat.max_nodes,
-                        points_per_node=c.points_per_node,
-                        text_encoder=c.text.encoder, action_smoothing=c.action_smoothing,
-                        skill_texts=self.policy.skill_texts)
+    def metadata(self) -> PolicyInfo:
+        return self.info
 
     def predict(self, req: PredictRequest) -> PredictResponse:
         c = self.policy.cfg

@@ -61,6 +61,8 @@ def test_composition_episode_with_the_shipped_checkpoint(tmp_path, monkeypatch):
     assert {n["name"] for n in swapped.focus} == {"gripper", "green cube", "red tool"}
     assert policy["fresh"] is False and policy["checkpoint_id"] == meta["checkpoint_id"] == shipped["checkpoint_id"]
     assert meta["mode"] == "http" and meta["conditioning"] == "skill text"
+    # the planner's description of the policy is the policy service's, field for field
+    assert {k: meta[k] for k in policy} == policy and policy["masks"] == "oracle" and meta["masks_warning"] == ""
     assert meta["skill_texts"] == shipped["meta"]["skill_texts"] and len(meta["skill_texts"]) == 13
     assert rec["plan"] == rec["expected_plan"] == [["take_out_of_bin", ["red cube", "bin"]],
                                                    ["put_into_bin", ["blue cube", "bin"]]]
@@ -111,6 +113,7 @@ def test_composition_episode_with_the_learned_segmenter(tmp_path, monkeypatch):
     assert meta["segmenter"] == "learned" and meta["mode"] == "embedded"
     trained = json.loads((policy / "config.json").read_text())
     assert meta["checkpoint_id"] == trained["checkpoint_id"]
+    assert meta["masks"] == f"learned {trained['meta']['segmenter']['weights']}" and meta["masks_warning"] == ""
     # its masks: those of the segmenter served here (weights, ONNX graph and config alike)
     from cbfocus.perception.learned import LearnedSegmenter
     assert trained["meta"]["segmenter"]["weights"] == LearnedSegmenter(SHIPPED_SEGMENTER).record()["weights"]

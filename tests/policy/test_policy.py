@@ -70,6 +70,14 @@ def test_checkpoint_roundtrip_and_errors(tmp_path, tiny):
     with pytest.raises(CheckpointError, match="version 99"):
         load_checkpoint(tmp_path / "ck")
     doc["version"] = 1
+    assert doc["type"] == "scene_graph"               # the checkpoint names its policy type
+    doc["type"] = "diffusion_policy"
+    (tmp_path / "ck" / "config.json").write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match="'diffusion_policy' policy"):
+        load_checkpoint(tmp_path / "ck")
+    del doc["type"]                                   # one written before types were named: a scene-graph policy
+    (tmp_path / "ck" / "config.json").write_text(json.dumps(doc))
+    assert load_checkpoint(tmp_path / "ck").checkpoint_id == cid
     doc["policy"]["unet"]["down_dims"] = [48, 96]
     (tmp_path / "ck" / "config.json").write_text(json.dumps(doc))
     with pytest.raises(CheckpointError, match="do not match"):

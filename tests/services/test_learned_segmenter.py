@@ -13,13 +13,18 @@ MP = {"Content-Type": "application/msgpack", "Accept": "application/msgpack"}
 
 
 @pytest.fixture(scope="module")
-def perception(segmenter_checkpoint, tmp_path_factory):
+def learned_stack(segmenter_checkpoint, tmp_path_factory):
     with running_stack(tmp_path_factory.mktemp("stack"), {
             "CBF_CHECKPOINT": "fresh", "CBF_POLICY_PRESET": "tiny", "CBF_TORCH_THREADS": "1",
             "CBF_SEGMENTER": "learned", "CBF_SEGMENTER_CHECKPOINT": str(segmenter_checkpoint),
             "HF_HUB_OFFLINE": "1"}) as st:
-        with httpx.Client(base_url=st.s.url("perception"), timeout=60) as c:
-            yield c
+        yield st
+
+
+@pytest.fixture(scope="module")
+def perception(learned_stack):
+    with httpx.Client(base_url=learned_stack.s.url("perception"), timeout=60) as c:
+        yield c
 
 
 @pytest.fixture(scope="module")
@@ -74,3 +79,11 @@ def test_the_scene_prompt_travels_and_unknown_scene_names_are_refused(perception
     assert r.json()["field"] == "scene"
     r = segment(perception, frame, ["bin"], scene=[""])
     assert r.status_code == 422 and "scene" in r.text, r.text
+
+
+def test_the_planner_says_the_policy_learned_other_masks(learned_stack):
+    """A policy trained on the simulator's ids, served beside the learned segmenter: the planner's
+    /metadata says so (and logs it), where a matching pair says nothing (tests/clients/test_shipped.py)."""
+    meta = httpx.get(learned_stack.s.url("planner") + "/metadata", timeout=60).json()
+    assert meta["segmenter"] == "learned" and meta["masks"] == "oracle"
+    assert "CBF_SEGMENTER=learned" in meta["masks_warning"] and meta["checkpoint_id"] in meta["masks_warning"]

@@ -2,7 +2,7 @@
 
 ``config.json``::
 
-    {"format": "cbfocus-policy", "version": 1, "library_version": "...",
+    {"format": "cbfocus-policy", "version": 1, "type": "scene_graph", "library_version": "...",
      "policy": {...PolicyConfig...}, "relations": [...], "roles": [...],
      "checkpoint_id": "<sha256 prefix of the weights file>", "meta": {...}}
 
@@ -37,6 +37,7 @@ from cbfocus.relations.vocab import RELATIONS
 
 FORMAT = "cbfocus-policy"
 VERSION = 1
+POLICY_TYPE = "scene_graph"   # the policy type this library builds (a checkpoint that names none is one)
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 
@@ -83,7 +84,7 @@ def save_checkpoint(path: str | os.PathLike, net: torch.nn.Module, config: Polic
     save_file(tensors, str(tmp / WEIGHTS_FILE))
     cid = _digest(tmp / WEIGHTS_FILE)
     doc = {
-        "format": FORMAT, "version": VERSION, "library_version": cbfocus.__version__,
+        "format": FORMAT, "version": VERSION, "type": POLICY_TYPE, "library_version": cbfocus.__version__,
         "policy": json.loads(config.model_dump_json()),
         "relations": [r.value for r in RELATIONS], "roles": [r.value for r in ROLES],
         "checkpoint_id": cid, "meta": meta or {},
@@ -122,6 +123,8 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
     if doc.get("version") != VERSION:
         raise CheckpointError(f"{cfg_file}: checkpoint version {doc.get('version')} is not supported "
                               f"(this library reads version {VERSION})")
+    if doc.get("type", POLICY_TYPE) != POLICY_TYPE:
+        raise CheckpointError(f"{cfg_file}: a {doc.get('type')!r} policy; this library builds {POLICY_TYPE!r} policies")
     if doc.get("relations") != [r.value for r in RELATIONS] or doc.get("roles") != [r.value for r in ROLES]:
         raise CheckpointError(f"{cfg_file}: relation or role vocabulary differs from this library's")
     try:

@@ -20,6 +20,7 @@ from cbfocus.models.text import TextEncoder, make_text_encoder
 from cbfocus.policy.backends import OnnxBackend, TorchBackend, checkpoint_onnx_dir, export_onnx
 from cbfocus.policy.checkpoint import CheckpointError, build_net, load_checkpoint
 from cbfocus.policy.diffusion import SchedulerCache
+from cbfocus.policy.info import ORACLE_MASKS, PolicyInfo, masks_of
 from cbfocus.policy.normalizer import PolicyNormalizer
 
 
@@ -74,16 +75,19 @@ def skill_texts_of(meta: dict) -> dict[str, str]:
 class FocusPolicy:
     def __init__(self, cfg: PolicyConfig, normalizer: PolicyNormalizer, backend, text_encoder: TextEncoder | None = None,
                  checkpoint_id: str = "untrained", feature_cache: int = 64,
-                 skill_texts: dict[str, str] | None = None) -> None:
+                 skill_texts: dict[str, str] | None = None, masks: str = ORACLE_MASKS, untrained: bool = False) -> None:
         """``text_encoder=None`` makes the configured one on first use (a graph-feature-only
         user never loads it). ``feature_cache``: GAT features kept by graph digest, so the
         previous frame of the observation history is not encoded again (0: off).
         ``skill_texts``: the text each atomic skill was trained with (the checkpoint's
-        ``meta["skill_texts"]``), which the episode runner conditions on."""
+        ``meta["skill_texts"]``), which the episode runner conditions on. ``masks``: the segmenter
+        whose masks the training frames had (:func:`~cbfocus.policy.info.masks_of`); ``untrained``:
+        seeded weights (:meth:`fresh`)."""
         self.cfg, self.normalizer, self.backend = cfg, normalizer, backend
         self._text_encoder = text_encoder
         self.checkpoint_id = checkpoint_id
         self.skill_texts = dict(skill_texts or {})
+        self.masks, self.untrained = masks, untrained
         # a per-skill action space: the sub-goal texts whose chunks are absolute joint positions
         missing = [k for k in cfg.absolute_skills if k not in self.skill_texts]
         if missing:
@@ -121,7 +125,7 @@ class FocusPolicy:
             raise ValueError(f"text encoder gives {text_encoder.dim}-d embeddings, "
                              f"the checkpoint expects {ck.config.text.embed_dim}")
         return cls(ck.config, ck.normalizer, be, text_encoder, ck.checkpoint_id,
-                   skill_texts=skill_texts_of(ck.meta))
+                   skill_texts=skill_texts_of(ck.meta), masks=masks_of(ck.meta))
 
     @classmethod
     def fresh(cls, preset_name: str = "cpu", backend: str = "torch", seed: int = 0, work_dir: str | None = None,
@@ -145,7 +149,12 @@ class FocusPolicy:
             be = OnnxBackend(d)
         else:
             be = TorchBackend(net, device)
-        return cls(cfg, norm, be, text_encoder, cid)
+        return cls(cfg, norm, be, text_encoder, cid, untrained=True)
+
+    def info(self) -> PolicyInfo:
+        """The policy as the policy service's ``/metadata`` describes it."""
+        return PolicyInfo.of(self.cfg, self.checkpoint_id, self.skill_texts, backend=self.backend.name,
+                             fresh=self.untrained, masks=self.masks)
 
     # ---- graph features (the graph service caches these per frame) ---------------------
     def graph_features(self, graphs: Sequence[SceneGraph]) -> np.ndarray:

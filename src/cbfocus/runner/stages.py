@@ -9,17 +9,15 @@ an implementation that calls the other services over HTTP.
 
 from __future__ import annotations
 
-import hashlib
-import json
 from dataclasses import dataclass, field
-from typing import Mapping, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from cbfocus.config import history_offsets
 from cbfocus.graph.builder import CameraFrame, FocusObject, GraphBuilder, infer_edges, perceive_scene
 from cbfocus.graph.scene_graph import Edge, Node, SceneGraph
 from cbfocus.planner.completion import CompletionContext, CompletionDetector, CompletionResult, default_detector
+from cbfocus.policy.info import PolicyInfo
 from cbfocus.relations.base import GripperState
 
 
@@ -36,68 +34,6 @@ class Observation:
     @property
     def rgb(self) -> np.ndarray | None:
         return self.frames[0].rgb if self.frames else None
-
-
-def texts_digest(skill_texts: Mapping[str, str]) -> str:
-    """A short digest of a policy's skill texts ("" for none): the planner compares it with the
-    policy's answers, so a policy re-released on the same weights with other texts is noticed."""
-    if not skill_texts:
-        return ""
-    doc = json.dumps(dict(sorted(skill_texts.items())), ensure_ascii=False, separators=(",", ":"))
-    return hashlib.sha256(doc.encode()).hexdigest()[:12]
-
-
-def sampling_label(sampler: str, steps: int, action_smoothing: int = 1) -> str:
-    """``"ddim 1 step(s)"``, with ``", joint targets smoothed over K actions"`` when they are."""
-    label = f"{sampler} {steps} step(s)"
-    return label + (f", joint targets smoothed over {action_smoothing} actions" if action_smoothing > 1 else "")
-
-
-@dataclass(frozen=True)
-class PolicyInfo:
-    """What the runner needs to know of the policy behind the stages."""
-
-    checkpoint_id: str
-    state_dim: int
-    action_dim: int
-    n_obs_steps: int
-    n_action_steps: int
-    obs_stride: int
-    points_per_node: int
-    sampler: str                   # the served reverse diffusion: sampler and step count
-    denoise_steps: int
-    # the text each atomic skill was trained with; a sub-goal of a skill found here is
-    # conditioned on it, whatever objects the sub-goal binds (the focus carries the binding)
-    skill_texts: Mapping[str, str] = field(default_factory=dict)
-    action_smoothing: int = 1      # the binomial filter's width along the chunk's joint targets (1: none)
-
-    @property
-    def sampling(self) -> str:
-        """How a chunk is made, in the words an evaluation records (``clients.evaluate``)."""
-        return sampling_label(self.sampler, self.denoise_steps, self.action_smoothing)
-
-    def history_offsets(self) -> tuple[int, ...]:
-        return history_offsets(self.n_obs_steps, self.obs_stride)   # the training sampler's
-
-    @property
-    def texts_digest(self) -> str:
-        return texts_digest(self.skill_texts)
-
-    @property
-    def conditioning(self) -> str:
-        """What the policy's text input is: ``"skill text"`` or ``"sub-goal text"``."""
-        return "skill text" if self.skill_texts else "sub-goal text"
-
-    def conditioning_text(self, sub_goal) -> str:
-        """The text the policy is conditioned on for ``sub_goal``: its atomic skill's training
-        text when the policy knows the skill, else the sub-goal's own text."""
-        return self.skill_texts.get(sub_goal.skill, sub_goal.text)
-
-    @classmethod
-    def of(cls, cfg, checkpoint_id: str, skill_texts: Mapping[str, str] | None = None) -> "PolicyInfo":
-        return cls(checkpoint_id, cfg.state_dim, cfg.action_dim, cfg.n_obs_steps, cfg.n_action_steps, cfg.obs_stride,
-                   cfg.points_per_node, cfg.diffusion.sampler, cfg.diffusion.num_inference_steps,
-                   dict(skill_texts or {}), cfg.action_smoothing)
 
 
 @dataclass
@@ -146,7 +82,7 @@ class LocalStages:
         self.detector = detector or default_detector()
 
     def info(self) -> PolicyInfo:
-        return PolicyInfo.of(self.policy.cfg, self.policy.checkpoint_id, self.policy.skill_texts)
+        return self.policy.info()
 
     def perceive(self, obs: Observation, objects: list[FocusObject] | None,
                  scene: list[str] | None = None) -> list[Node]:

@@ -118,7 +118,7 @@ class ReachStages:
         self.scene, self.policy, self.focus, self.rng, self.order = scene, policy, focus, rng, order
 
     def info(self) -> PolicyInfo:
-        return PolicyInfo.of(self.policy.cfg, self.policy.checkpoint_id, self.policy.skill_texts)
+        return self.policy.info()
 
     def perceive(self, obs: Observation, objects, scene=None) -> list[Node]:
         return self.scene.graph(self.focus, self.policy.cfg.points_per_node, self.rng, self.order).nodes

@@ -69,7 +69,7 @@ class FakePolicyService:
         assert (service, method, path) == ("policy", "GET", "/metadata")
         self.reads += 1
         return {"checkpoint_id": "abc", "state_dim": 9, "action_dim": 8, "n_obs_steps": 2, "n_action_steps": 8,
-                "obs_stride": 8, "points_per_node": 100, "sampler": "ddim", "steps": self.steps,
+                "obs_stride": 8, "points_per_node": 100, "sampler": "ddim", "denoise_steps": self.steps,
                 **({"skill_texts": self.skill_texts} if self.skill_texts is not None else {}),
                 **({"action_smoothing": self.smoothing} if self.smoothing is not None else {})}
 
@@ -106,7 +106,7 @@ def test_policy_metadata_follows_a_new_smoothing_of_the_chunks():
 def test_policy_metadata_follows_new_skill_texts_on_the_same_weights():
     """An older policy service names no skill texts: the sub-goal's own text. Re-released on the
     same weights with texts, its /predict answers their digest and the planner re-reads them."""
-    from cbfocus.runner.stages import texts_digest
+    from cbfocus.policy.info import texts_digest
     from services.planner.downstream import PolicyMeta
 
     down, meta = FakePolicyService(), PolicyMeta()
@@ -120,3 +120,32 @@ def test_policy_metadata_follows_new_skill_texts_on_the_same_weights():
     assert info.texts_digest == texts_digest(down.skill_texts) != ""
     meta.check_sampling("ddim", 1, info.texts_digest)
     assert down.reads == 2
+
+
+def test_policy_metadata_is_read_back_as_the_library_describes_a_policy(caplog):
+    """The planner reads /metadata into a PolicyInfo; a document that is none is a 502 naming the
+    field; a policy trained on another segmenter's masks than the stack's is logged once."""
+    import logging
+
+    from services.common.protocol import ServiceError
+    from services.planner.downstream import PolicyMeta
+
+    class Learned(FakePolicyService):
+        def call(self, *args, **kw):
+            return {**super().call(*args, **kw), "masks": "learned d85ca6786fdeafcb"}
+
+    down = Learned()
+    with caplog.at_level(logging.WARNING, logger="cbfocus.services"):
+        info = PolicyMeta("oracle").get(down)
+        PolicyMeta("learned").get(down)
+    assert info.masks == "learned d85ca6786fdeafcb" and info.checkpoint_id == "abc"
+    warnings = [r.getMessage() for r in caplog.records if "CBF_SEGMENTER" in r.getMessage()]
+    assert len(warnings) == 1 and "CBF_SEGMENTER=oracle" in warnings[0]
+
+    class Broken(FakePolicyService):
+        def call(self, *args, **kw):
+            return {k: v for k, v in super().call(*args, **kw).items() if k != "points_per_node"}
+
+    with pytest.raises(ServiceError) as err:
+        PolicyMeta().get(Broken())
+    assert err.value.status == 502 and "points_per_node" in err.value.message
