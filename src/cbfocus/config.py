@@ -43,8 +43,17 @@ class NodeConfig(_Cfg):
 
 
 class GATConfig(_Cfg):
-    """Two GAT layers: ``heads`` concatenated + ELU, then one head; mean pool."""
+    """Two GAT layers: ``heads`` concatenated + ELU, then one head; mean pool.
 
+    The paper's two ablations of the graph encoder are settings here, so that they train and
+    serve on the same harness: ``encoder="concat"`` (no GNN: the node features concatenated in
+    their slot order, the gripper first, then the sub-goal's objects, padded to ``max_nodes``,
+    through a two-layer MLP of the same widths) and ``relations=False`` (no edges: the relation
+    types never reach the attention, every pair of nodes is a plain context edge, as in the
+    published code, whose edges are built but never given to its GAT)."""
+
+    encoder: Literal["gat", "concat"] = "gat"
+    relations: bool = True        # False: the "no edges" ablation
     hidden_dim: int = 128
     heads: int = 4
     out_dim: int = 512
@@ -52,6 +61,12 @@ class GATConfig(_Cfg):
     negative_slope: float = 0.2
     context_edges: bool = True    # connect every node pair; pairs without relation get type "none"
     max_nodes: int = 8
+
+    @model_validator(mode="after")
+    def _check(self) -> "GATConfig":
+        if not self.relations and not self.context_edges and self.encoder == "gat":
+            raise ValueError("a GAT without relations needs context_edges: otherwise no node reads another")
+        return self
 
 
 class TextConfig(_Cfg):

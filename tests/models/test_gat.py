@@ -1,8 +1,9 @@
+import pytest
 import torch
 from torch_geometric.nn import GATConv
 
 from cbfocus.config import GATConfig
-from cbfocus.models.gat import DenseGATConv, GraphAttentionEncoder
+from cbfocus.models.gat import DenseGATConv, GraphAttentionEncoder, SlotConcatEncoder
 
 R = 6
 
@@ -98,3 +99,38 @@ def test_variable_node_counts_in_one_batch():
     assert out.shape == (3, 12) and torch.isfinite(out).all()
     single = enc(x[1:2, :3], torch.zeros(1, 3, 3, R), mask[1:2, :3])
     assert (single - out[1:2]).abs().max() < 1e-5
+
+
+def test_the_no_edges_ablation_never_reads_the_relations():
+    """``relations=False``: the same feature whatever relations hold, and the nodes still read
+    each other (context edges): moving one node changes another's share of the pooled feature."""
+    enc = _encoder(relations=False)
+    x, edges, mask = _graph()
+    e1 = edges.clone()
+    e1[0, 0, 1, 0] = 1
+    e1[0, 1, 2, 1] = 1
+    assert (enc(x, e1, mask) - enc(x, edges, mask)).abs().max() < 1e-6
+    assert (enc(x, edges, mask) - _encoder()(x, edges, mask)).abs().max() < 1e-6   # the GAT with no relations
+    with pytest.raises(ValueError, match="context_edges"):
+        GATConfig(relations=False, context_edges=False)
+
+
+def test_the_no_gnn_ablation_reads_the_slots_in_order():
+    """``encoder="concat"``: node features concatenated in slot order, so swapping two nodes
+    changes the feature (no permutation invariance), relations are ignored, and padding (its
+    content, its count up to max_nodes) does not matter."""
+    torch.manual_seed(1)
+    cfg = GATConfig(encoder="concat", hidden_dim=8, heads=4, out_dim=12, max_nodes=6)
+    enc = SlotConcatEncoder(16, cfg).eval()
+    x, edges, mask = _graph(n=4, nmax=6)
+    f = enc(x, edges, mask)
+    assert f.shape == (1, 12)
+    perm = torch.tensor([0, 2, 1, 3, 4, 5])
+    assert (enc(x[:, perm], edges, mask) - f).abs().max() > 1e-4
+    e1 = edges.clone()
+    e1[0, 0, 1, 0] = 1
+    assert (enc(x, e1, mask) - f).abs().max() < 1e-6
+    x2 = x.clone()
+    x2[0, 4:] = 100.0
+    assert (enc(x2, edges, mask) - f).abs().max() < 1e-6
+    assert (enc(x[:, :4], edges[:, :4, :4], mask[:, :4]) - f).abs().max() < 1e-6

@@ -333,3 +333,26 @@ def test_step_film_table_covers_every_timestep_the_samplers_use(tiny):
     ts = torch.tensor(sorted(used))
     with torch.no_grad():
         assert (table[ts] - net.unet.step_film(ts)).abs().max() < 1e-5
+
+
+@pytest.mark.parametrize("gat", [{"encoder": "concat"}, {"relations": False}], ids=["no-gnn", "no-edges"])
+def test_the_graph_encoder_ablations_export_and_reload(tmp_path, minilm, rng, gat):
+    """The paper's ablations of the graph encoder are checkpoints like any other: the config
+    rebuilds the network, and ONNX serves what torch does."""
+    torch.manual_seed(2)
+    cfg = preset("tiny")
+    cfg = cfg.model_copy(update={"gat": type(cfg.gat).model_validate({**cfg.gat.model_dump(), **gat})})
+    net = FocusPolicyNet(cfg).eval()
+    norm = PolicyNormalizer.fit(rng.normal(size=(100, 9)), rng.uniform(-2, 3, size=(100, 8)))
+    save_checkpoint(tmp_path / "ck", net, cfg, norm, {"step": 1})
+    ck = load_checkpoint(tmp_path / "ck")
+    assert ck.config.gat == cfg.gat
+    export_onnx(build_net(ck), ck.config, tmp_path / "onnx")
+    pt = FocusPolicy(cfg, norm, TorchBackend(net), minilm)
+    ox = FocusPolicy(ck.config, ck.normalizer, OnnxBackend(tmp_path / "onnx"), minilm)
+    for nodes in (3, 5):
+        hist = graphs(cfg, rng, nodes=nodes)
+        np.testing.assert_allclose(ox.graph_features(hist), pt.graph_features(hist), atol=1e-5)
+        a = pt.predict(hist, "stack the purple cube", steps=3, seed=2).actions
+        b = ox.predict(hist, "stack the purple cube", steps=3, seed=2).actions
+        assert np.abs(a - b).max() < ONNX_TOL

@@ -53,3 +53,25 @@ def test_a_fine_tune_can_keep_the_normalizer_of_the_policy_it_starts_from(tmp_pa
     assert kept.meta["init_from"]["kept_normalizer"] and not refit.meta["init_from"]["kept_normalizer"]
     with pytest.raises(SystemExit):
         main(["--store", str(tmp_path / "data"), "--out", str(tmp_path / "alone"), *base, "--keep-normalizer"])
+
+
+def test_the_graph_encoder_ablations_train_and_resume_only_as_they_began(tmp_path):
+    """``--graph-encoder concat`` (no GNN) and ``--no-relations`` (no edges) train checkpoints
+    that say so; a fine-tune keeps its start's graph encoder, and a state is resumed only with
+    the setting it was trained with."""
+    import pytest
+
+    make_dataset(str(tmp_path / "data"), 3, True, task_config())
+    base = ["--store", str(tmp_path / "data"), "--preset", "tiny", "--batch-size", "4"]
+    assert main([*base, "--steps", "2", "--out", str(tmp_path / "concat"), "--graph-encoder", "concat"]) == 0
+    assert main([*base, "--steps", "2", "--out", str(tmp_path / "plain"), "--no-relations"]) == 0
+    concat, plain = (load_checkpoint(tmp_path / n / "checkpoint").config.gat for n in ("concat", "plain"))
+    assert (concat.encoder, concat.relations) == ("concat", True)
+    assert (plain.encoder, plain.relations) == ("gat", False)
+    assert main([*base, "--steps", "2", "--out", str(tmp_path / "tuned"),
+                 "--init-from", str(tmp_path / "plain" / "checkpoint")]) == 0
+    assert load_checkpoint(tmp_path / "tuned" / "checkpoint").config.gat.relations is False
+    # a state trained without relations is not resumed with them
+    assert main([*base, "--steps", "4", "--stop-at", "1", "--out", str(tmp_path / "half"), "--no-relations"]) == 0
+    with pytest.raises(SystemExit):
+        main([*base, "--steps", "4", "--out", str(tmp_path / "half")])

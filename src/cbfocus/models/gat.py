@@ -91,9 +91,32 @@ class GraphAttentionEncoder(nn.Module):
 
     def forward(self, x: torch.Tensor, edges: torch.Tensor, node_mask: torch.Tensor) -> torch.Tensor:
         """x (B, N, D); edges (B, N, N, R) relation multi-hot [src, dst]; node_mask (B, N) bool."""
+        if not self.cfg.relations:   # the "no edges" ablation: every pair a plain context edge
+            edges = torch.zeros_like(edges)
         types, adj = self.edge_types(edges, node_mask)
         edge_attr = types @ self.edge_type_emb
         h = F.elu(self.gat1(x, edge_attr, adj))
         h = self.gat2(h, edge_attr, adj)
         m = node_mask.to(h.dtype)[..., None]
         return (h * m).sum(1) / m.sum(1).clamp(min=1.0)
+
+
+class SlotConcatEncoder(nn.Module):
+    """The "no GNN" ablation (``GATConfig.encoder = "concat"``): the node features in their slot
+    order (the gripper first, then the sub-goal's objects as it lists them), padding zeroed and
+    filled up to ``max_nodes`` slots, concatenated and mapped by a two-layer MLP of the GAT's
+    widths (``heads x hidden_dim``, then ``out_dim``). No message passing, no relations: the
+    edges are taken and ignored, so it serves through the same graph interface."""
+
+    def __init__(self, node_dim: int, cfg: GATConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.lin1 = nn.Linear(cfg.max_nodes * node_dim, cfg.hidden_dim * cfg.heads)
+        self.lin2 = nn.Linear(cfg.hidden_dim * cfg.heads, cfg.out_dim)
+
+    def forward(self, x: torch.Tensor, edges: torch.Tensor, node_mask: torch.Tensor) -> torch.Tensor:
+        """x (B, N, D) with N <= max_nodes; edges unused; node_mask (B, N) bool -> (B, out_dim)."""
+        B, N, D = x.shape
+        x = x * node_mask.to(x.dtype)[..., None]
+        x = torch.cat([x, x.new_zeros(B, self.cfg.max_nodes - N, D)], dim=1)
+        return self.lin2(F.elu(self.lin1(x.reshape(B, self.cfg.max_nodes * D))))

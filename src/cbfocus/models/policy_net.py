@@ -9,7 +9,7 @@ from torch import nn
 from cbfocus.config import PolicyConfig
 from cbfocus.graph.scene_graph import ROLES
 from cbfocus.graph.tensors import NUM_RELATIONS
-from cbfocus.models.gat import GraphAttentionEncoder
+from cbfocus.models.gat import GraphAttentionEncoder, SlotConcatEncoder
 from cbfocus.models.pointnet import NodeEncoder, mlp
 from cbfocus.models.unet import ConditionalUnet1D
 
@@ -19,7 +19,9 @@ class FocusPolicyNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.node_encoder = NodeEncoder(cfg.pointnet, cfg.node, cfg.state_dim, len(ROLES))
-        self.gat = GraphAttentionEncoder(self.node_encoder.out_dim, cfg.gat, NUM_RELATIONS)
+        # the graph encoder: the GAT, or the slot concatenation of the "no GNN" ablation
+        self.gat = (GraphAttentionEncoder(self.node_encoder.out_dim, cfg.gat, NUM_RELATIONS) if cfg.gat.encoder == "gat"
+                    else SlotConcatEncoder(self.node_encoder.out_dim, cfg.gat))
         self.text_proj = mlp([cfg.text.embed_dim, *cfg.text.proj_dims], final_act=False)
         self.unet = ConditionalUnet1D(cfg.action_dim, cfg.global_cond_dim, cfg.unet)
 

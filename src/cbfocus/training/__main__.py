@@ -49,6 +49,11 @@ def main(argv=None) -> int:
                          "condition)")
     ap.add_argument("--step-embed-dim", type=int, help="the diffusion step embedding's width, even (default: the "
                                                       "--init-from policy's, else the preset's)")
+    ap.add_argument("--graph-encoder", choices=["gat", "concat"],
+                    help="the graph encoder (default: the preset's GAT); concat: the no-GNN ablation, the node "
+                         "features concatenated in their slot order")
+    ap.add_argument("--no-relations", action="store_true",
+                    help="the no-edges ablation: the relation types never reach the GAT (as in the published code)")
     ap.add_argument("--fresh", action="store_true", help="discard an existing training state in --out")
     ap.add_argument("--init-from", help="a policy checkpoint to start the weights from (fine-tuning); "
                                         "the optimizer, schedule and normalizer start anew")
@@ -96,8 +101,17 @@ def main(argv=None) -> int:
             cfg = cfg.model_copy(update={"unet": type(cfg.unet).model_validate({**cfg.unet.model_dump(), **unet})})
         except ValueError as exc:   # a rank below 1, say
             ap.error(str(exc))
-    if store.max_nodes > cfg.gat.max_nodes:
-        cfg = cfg.model_copy(update={"gat": cfg.gat.model_copy(update={"max_nodes": store.max_nodes})})
+    gat = {"max_nodes": max(store.max_nodes, cfg.gat.max_nodes)}
+    if init_cfg is not None:   # a fine-tune keeps its network's graph encoder
+        gat.update(encoder=init_cfg.gat.encoder, relations=init_cfg.gat.relations)
+    if args.graph_encoder is not None:
+        gat["encoder"] = args.graph_encoder
+    if args.no_relations:
+        gat["relations"] = False
+    try:
+        cfg = cfg.model_copy(update={"gat": type(cfg.gat).model_validate({**cfg.gat.model_dump(), **gat})})
+    except ValueError as exc:
+        ap.error(str(exc))
     try:
         tc = TrainConfig(num_steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                          checkpoint_every=args.checkpoint_every, seed=args.seed, device=args.device,

@@ -34,7 +34,7 @@ from diffusers.training_utils import EMAModel
 from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
-from cbfocus.config import PolicyConfig, TrainConfig, UNetConfig
+from cbfocus.config import GATConfig, PolicyConfig, TrainConfig, UNetConfig
 from cbfocus.graph.tensors import NUM_RELATIONS, edges_from_bits
 from cbfocus.models.policy_net import Denoiser, FocusPolicyNet, check_history_growth, longer_history
 from cbfocus.models.text import TextEncoder
@@ -361,7 +361,8 @@ class Trainer:
         return {"action_space": self.cfg.action_space, "absolute_skills": list(self.cfg.absolute_skills),
                 "cond_rank": self.cfg.unet.cond_rank,
                 "step_embed_dim": self.cfg.unet.diffusion_step_embed_dim, "min_timestep": self.tcfg.min_timestep,
-                "balance_skills": self.tcfg.balance_skills}
+                "balance_skills": self.tcfg.balance_skills, "graph_encoder": self.cfg.gat.encoder,
+                "relations": self.cfg.gat.relations}
 
     def _check_saved_state(self) -> None:
         """Refuse to go on from a state made with another graph encoder setting, action space, FiLM
@@ -370,8 +371,9 @@ class Trainer:
         doc = self._saved_doc()
         if doc is None:
             return
-        unet = UNetConfig.model_fields
-        defaults = {"action_space": PolicyConfig.model_fields["action_space"].default, "absolute_skills": [],
+        unet, gat = UNetConfig.model_fields, GATConfig.model_fields
+        defaults = {"graph_encoder": gat["encoder"].default, "relations": gat["relations"].default,
+                    "action_space": PolicyConfig.model_fields["action_space"].default, "absolute_skills": [],
                     "cond_rank": unet["cond_rank"].default, "step_embed_dim": unet["diffusion_step_embed_dim"].default,
                     **{k: TrainConfig.model_fields[k].default for k in ("min_timestep", "balance_skills")}}
         differ = {k: (doc.get(k, defaults[k]), v) for k, v in self._recipe().items() if doc.get(k, defaults[k]) != v}
