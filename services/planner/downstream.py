@@ -118,7 +118,12 @@ class HttpStages:
             body["gripper"] = {"width": float(obs.gripper.width), "closing": bool(obs.gripper.closing),
                                **({"tcp_pose": obs.tcp_pose} if obs.tcp_pose is not None else
                                   {"position": np.asarray(obs.gripper.position, float).tolist()})}
-        seg = self.down.call("perception", "POST", "/segment", body, self.rid)
+        try:
+            seg = self.down.call("perception", "POST", "/segment", body, self.rid)
+        except ServiceError as exc:   # the observation's parts, as the planner's client named them
+            if exc.field and exc.field.split(".")[0] in ("frames", "gripper"):
+                exc.field = f"observation.{exc.field}"
+            raise
         return [Node(n["name"], n["role"], n["points"], n["mask_area"], n.get("color")) for n in seg["nodes"]]
 
     def relate(self, nodes: list[Node], obs: Observation) -> list[Edge]:

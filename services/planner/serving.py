@@ -96,7 +96,8 @@ class PlannerServing:
         except DecompositionError as exc:
             raise ServiceError(422, str(exc), "instruction") from None
         except (FocusError, SegmentationError) as exc:
-            raise ServiceError(422, str(exc), "observation") from None
+            field = getattr(exc, "field", None)
+            raise ServiceError(422, str(exc), f"observation.{field}" if field == "gripper" else "observation") from None
 
     # ---- episodes -----------------------------------------------------------------------
     async def create_episode(self, req: EpisodeRequest, rid: str | None = None) -> EpisodeResponse:

@@ -149,6 +149,19 @@ def test_unknown_object_name(planner):
     assert "purple cube" in body["error"]
 
 
+def test_a_gripper_position_alone_names_the_gripper(planner):
+    """A gripper given by its position alone, in frames that do not show the hand links: the
+    gripper node cannot be built, and the 422 names observation.gripper and what it needs."""
+    o = obs()
+    o["gripper"] = {"position": [0.0, 0.0, 0.25], "width": 0.08, "closing": False}
+    body = check(planner.post("/episodes", content=wire.packb({"instruction": INSTRUCTION, "observation": o}),
+                              headers=MP), 422, "observation.gripper")
+    assert body["field"] == "observation.gripper" and "tcp_pose" in body["error"], body
+    eid = planner.post("/episodes", json={"instruction": INSTRUCTION}).json()["episode_id"]
+    body = check(post_act(planner, eid, o, step=0), 422, "observation.gripper")
+    assert body["field"] == "observation.gripper" and "tcp_pose" in body["error"], body
+
+
 def test_unparseable_instruction_and_bad_steps(planner, good):
     check(planner.post("/episodes", json={"instruction": "dance"}), 422, "instruction")
     check(post_act(planner, good[0], obs(), step=-1), 422, "step")

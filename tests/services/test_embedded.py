@@ -32,6 +32,11 @@ def test_embedded_episode(tmp_path, monkeypatch):
                 scene.move("red cube", [0.0, -0.2, -0.005])
             if step == 16:
                 scene.move("blue cube", [-0.17, -0.12, 0.005])
+            if step == 0:   # a gripper by its position alone: refused, naming the field, and the episode goes on
+                o = observation(scene, cams, 48)
+                o["gripper"] = {"position": [0.0, 0.0, 0.25], "width": 0.08, "closing": False}
+                bad = c.post("/act", content=wire.packb({"episode_id": eid, "step": step, "observation": o}), headers=MP)
+                assert bad.status_code == 422 and bad.json()["field"] == "observation.gripper", bad.text
             d = wire.unpackb(c.post("/act", content=wire.packb({"episode_id": eid, "step": step,
                                                                  "observation": observation(scene, cams, 48)}),
                                     headers=MP).content)

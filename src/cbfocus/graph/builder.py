@@ -23,7 +23,12 @@ GRIPPER = "gripper"
 
 
 class FocusError(ValueError):
-    """The focused graph cannot be built (e.g. an object is not visible in any camera)."""
+    """The focused graph cannot be built (e.g. an object is not visible in any camera);
+    ``field``: the part of the observation at fault, where one is (``"gripper"``)."""
+
+    def __init__(self, message: str, field: str | None = None) -> None:
+        super().__init__(message)
+        self.field = field
 
 
 class FocusLost(FocusError):
@@ -170,7 +175,8 @@ class GraphBuilder:
         if len(cloud) >= 8:
             return cloud
         if tcp_pose is None:
-            raise FocusError("gripper points need hand-link segmentation or the TCP pose")
+            raise FocusError("the gripper node needs the TCP pose (gripper.tcp_pose) or the hand links in a frame's "
+                             "segmentation: a position alone does not say how the hand is turned", "gripper")
         return gripper_model_points(tcp_pose, width, n=self.points_per_node, seed=self.seed)
 
     @staticmethod
