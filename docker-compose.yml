@@ -1,6 +1,7 @@
 # The whole stack: redis + five services from one image. CPU by default; for a GPU add
 #   docker compose -f docker-compose.yml -f docker-compose.gpu.yml up
-# Bearer-token auth is on: set CBF_AUTH_TOKEN (see the README's config table).
+# Bearer-token auth is on, and compose refuses to start without a token: set CBF_AUTH_TOKEN to a
+# secret (see the README's config table).
 x-service: &service
   build: .
   image: compose-by-focus:0.1.0
@@ -9,7 +10,7 @@ x-service: &service
     - checkpoints:/checkpoints
   environment: &env
     CBF_HOST: 0.0.0.0
-    CBF_AUTH_TOKEN: ${CBF_AUTH_TOKEN:-change-me}
+    CBF_AUTH_TOKEN: ${CBF_AUTH_TOKEN:?set CBF_AUTH_TOKEN to a secret; every service asks for it as a bearer token}
     CBF_REDIS_URL: redis://redis:6379/0
     CBF_PERCEPTION_URL: http://perception:8001
     CBF_RELATIONS_URL: http://relations:8002

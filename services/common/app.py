@@ -4,6 +4,7 @@ bounded executor that keeps model calls off the event loop."""
 from __future__ import annotations
 
 import asyncio
+import hmac
 import logging
 import time
 import uuid
@@ -166,7 +167,8 @@ class RequestContext:
         t = time.perf_counter()
         method, url_path = scope["method"], scope["path"]
         token = self.settings.auth_token
-        if token and url_path not in OPEN_PATHS and headers.get("authorization") != f"Bearer {token}":
+        if token and url_path not in OPEN_PATHS and not hmac.compare_digest(
+                headers.get("authorization", "").encode(), f"Bearer {token}".encode()):   # constant time
             await _error(401, "missing or wrong bearer token", "Authorization", Request(scope))(scope, receive, send)
             self.metrics.requests.labels(url_path, method, "401").inc()
             return

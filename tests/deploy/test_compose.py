@@ -32,7 +32,8 @@ def test_compose_structure_matches_the_launcher():
         port = defaults.port(name)
         assert s["ports"] == [f"127.0.0.1:{port}:{port}"] and s["environment"]["PORT"] == str(port)
         assert s["environment"]["CBF_HOST"] == "0.0.0.0"
-        assert "${CBF_AUTH_TOKEN" in s["environment"]["CBF_AUTH_TOKEN"]  # auth on in compose
+        # auth on in compose, with no default token: compose refuses to start without one
+        assert re.fullmatch(r"\$\{CBF_AUTH_TOKEN:\?[^}]+\}", s["environment"]["CBF_AUTH_TOKEN"])
         assert any(v.endswith(":/checkpoints") for v in s["volumes"])
         assert s["image"] == svc["planner"]["image"]  # one image
     deps = svc["planner"]["depends_on"]
@@ -61,3 +62,6 @@ def test_docker_compose_config_accepts_the_files():
         r = subprocess.run(["docker-compose", *args, "config", "-q"], capture_output=True, text=True, timeout=60,
                            env={"CBF_AUTH_TOKEN": "t", "PATH": "/usr/bin:/bin"})
         assert r.returncode == 0, r.stderr
+        r = subprocess.run(["docker-compose", *args, "config", "-q"], capture_output=True, text=True, timeout=60,
+                           env={"PATH": "/usr/bin:/bin"})
+        assert r.returncode != 0 and "CBF_AUTH_TOKEN" in r.stderr, r.stderr

@@ -20,8 +20,9 @@ def test_bearer_token(tmp_path, monkeypatch):
         h = {"Content-Type": "application/json"}
         r = httpx.post(url + "/relations", content=body, headers=h)
         assert r.status_code == 401 and r.json()["field"] == "Authorization"
-        r = httpx.post(url + "/relations", content=body, headers={**h, "Authorization": "Bearer wrong"})
-        assert r.status_code == 401
+        for wrong in ("Bearer wrong", "Bearer s3cre", "Bearer s3cret2", "s3cret", "Bearer s3crét"):
+            r = httpx.post(url + "/relations", content=body, headers={**h, "Authorization": wrong.encode()})
+            assert r.status_code == 401, wrong
         r = httpx.post(url + "/relations", content=body, headers={**h, "Authorization": "Bearer s3cret"})
         assert r.status_code == 200 and r.json()["backend"] == "geometric"
         assert httpx.get(url + "/healthz").status_code == 200 and httpx.get(url + "/readyz").status_code == 200
