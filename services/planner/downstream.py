@@ -186,7 +186,7 @@ class PolicyMeta:
                     raise ServiceError(502, f"the policy service's /metadata is not a policy description: "
                                             f"{exc.errors()[0]['msg']} ({'.'.join(map(str, exc.errors()[0]['loc']))})",
                                        None) from None
-                if warning := self._meta.masks_warning(self.segmenter):
+                if warning := self._meta.segmenter_mismatch(self.segmenter):
                     log.warning(warning)
             return self._meta
 

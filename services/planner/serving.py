@@ -70,7 +70,7 @@ class PlannerServing:
         if settings.planner_mode == "embedded":
             from services.planner.embedded import embedded_stages
             self.local = embedded_stages(settings, self.detector)
-            if warning := self.local.info().masks_warning(settings.segmenter):
+            if warning := self.local.info().segmenter_mismatch(settings.segmenter):
                 log.warning(warning)
             self.urls = dict.fromkeys(SERVICES, "embedded")
         else:
@@ -158,7 +158,7 @@ class PlannerServing:
         return PlannerMetadata(**info.model_dump(exclude={"sampling", "conditioning"}), mode=s.planner_mode,
                                decomposer=self.decomposer.name, return_to_start=s.return_to_start,
                                release_after_failure=s.release_after_failure, retry_failed=s.retry_failed,
-                               segmenter=s.segmenter, masks_warning=info.masks_warning(s.segmenter))
+                               segmenter=s.segmenter, masks_warning=info.segmenter_mismatch(s.segmenter))
 
     async def close(self) -> None:
         self.down.close()

@@ -33,10 +33,10 @@ def test_the_masks_a_policy_was_trained_on():
     seg = {"name": "learned", "checkpoint": "checkpoints/segmenter", "weights": "d85ca6786fdeafcb"}
     assert masks_of({"segmenter": seg}) == "learned d85ca6786fdeafcb"
     info = PolicyInfo.of(preset("tiny"), "abc", masks=masks_of({"segmenter": seg}))
-    assert info.masks_warning("learned") == ""
-    warning = info.masks_warning("oracle")
+    assert info.segmenter_mismatch("learned") == ""
+    warning = info.segmenter_mismatch("oracle")
     assert "learned d85ca6786fdeafcb" in warning and "CBF_SEGMENTER=oracle" in warning and "abc" in warning
-    assert PolicyInfo.of(preset("tiny"), "abc").masks_warning("learned") != ""
+    assert PolicyInfo.of(preset("tiny"), "abc").segmenter_mismatch("learned") != ""
 
 
 def test_a_policy_describes_itself(minilm):
@@ -44,3 +44,13 @@ def test_a_policy_describes_itself(minilm):
     info = p.info()
     assert info.fresh is True and info.checkpoint_id == p.checkpoint_id and info.backend == "torch"
     assert info.masks == "oracle" and info.preset == "tiny" and info.points_per_node == p.cfg.points_per_node
+
+
+def test_the_planner_extends_the_description_without_shadowing_it():
+    """PlannerMetadata adds fields to PolicyInfo; none shadows one of its names (pydantic warns)."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-W", "error", "-c", "import services.planner.protocol"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]

@@ -112,7 +112,7 @@ class PolicyInfo(BaseModel):
         text when the policy knows the skill, else the sub-goal's own text."""
         return self.skill_texts.get(sub_goal.skill, sub_goal.text)
 
-    def masks_warning(self, segmenter: str) -> str:
+    def segmenter_mismatch(self, segmenter: str) -> str:
         """A warning when the stack's segmenter (``CBF_SEGMENTER``: oracle, learned, …) is another
         kind than the one whose masks this policy was trained on ("" when they agree). Only the
         kind is compared: the planner does not see a learned segmenter's weights."""
