@@ -4,7 +4,7 @@ export OMP_NUM_THREADS ?= 2
 export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 
-.PHONY: venv sim-setup demo demo-synthetic test bench bench-denoiser bench-train up dataset train release eval
+.PHONY: venv sim-setup demo demo-synthetic test fuzz bench bench-denoiser bench-train up dataset train release eval
 
 venv:
 	scripts/setup.sh $(VENV)
@@ -69,6 +69,11 @@ eval: venv sim-setup
 ## install + tests
 test: venv sim-setup
 	$(PY) -m pytest -q
+
+## schema fuzzing of every service of a real stack, JSON and msgpack (tests/fuzzing.py); the last line counts the answers
+FUZZ_EXAMPLES ?= 500
+fuzz: venv
+	$(PY) -m tests.fuzzing --examples $(FUZZ_EXAMPLES)
 
 ## the whole stack on loopback, in the foreground (Ctrl-C stops it)
 up: venv

@@ -116,7 +116,7 @@ def create_app(service: str, settings: StackSettings, router: APIRouter,
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError):
         err = exc.errors()[0] if exc.errors() else {}
-        field = ".".join(str(p) for p in err.get("loc", ())) or None
+        field = ".".join(str(p) for p in err.get("loc", ())) or "body"
         return _error(422, err.get("msg", "invalid request"), field, request)
 
     @app.exception_handler(StarletteHTTPException)

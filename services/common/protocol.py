@@ -101,7 +101,7 @@ def parse(model: type[M], data: Any) -> M:
         return model.model_validate(data)
     except ValidationError as exc:
         err = exc.errors()[0]
-        field = ".".join(str(p) for p in err.get("loc", ())) or None
+        field = ".".join(str(p) for p in err.get("loc", ())) or "body"   # no location: the body as a whole
         raise ServiceError(422, f"{err.get('msg', 'invalid value')}", field) from None
 
 
