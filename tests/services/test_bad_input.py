@@ -46,6 +46,47 @@ def test_malformed_msgpack(planner, good):
     check(planner.post("/act", content=bad_ext, headers=MP), 400, "body")
 
 
+def _ndarray_ext(dtype, shape, raw):
+    return msgpack.ExtType(42, msgpack.packb([dtype, shape, raw]))
+
+
+@pytest.mark.parametrize("name,payload,status,words", [
+    ("undefined ext type", lambda eid: {"episode_id": eid, "step": 8, "observation": msgpack.ExtType(7, b"boo")},
+     400, "ext type 7"),
+    ("shape beside the buffer", lambda eid: {"episode_id": eid, "step": 8, "observation": {
+        **obs(), "robot_state": _ndarray_ext("<f4", [9], b"\x00" * 12)}}, 400, "bytes"),
+    ("an object dtype", lambda eid: {"episode_id": eid, "step": 8, "observation": {
+        **obs(), "robot_state": _ndarray_ext("|O", [9], b"\x00" * 72)}}, 400, "dtype"),
+    ("a string dtype", lambda eid: {"episode_id": eid, "step": 8, "observation": {
+        **obs(), "robot_state": _ndarray_ext("<U4", [9], b"\x00" * 144)}}, 400, "dtype"),
+    ("a huge declared shape", lambda eid: {"episode_id": eid, "step": 8, "observation": {
+        **obs(), "robot_state": _ndarray_ext("<f4", [2**40, 2**40], b"")}}, 400, "elements"),
+    ("a negative dimension", lambda eid: {"episode_id": eid, "step": 8, "observation": {
+        **obs(), "robot_state": _ndarray_ext("<f4", [-9], b"")}}, 400, "shape"),
+])
+def test_wire_level_attacks(planner, good, name, payload, status, words):
+    """Payloads beyond the schema, at the wire: each a clear 4xx at once, and the planner goes on."""
+    r = planner.post("/act", content=msgpack.packb(payload(good[0]), default=_wire_default), headers=MP)
+    got = check(r, status, "body")
+    assert words.lower() in got["error"].lower(), (name, got)
+    assert planner.get("/readyz").status_code == 200
+
+
+def test_nesting_bombs(planner, good):
+    """An observation nested 100,000 arrays deep, in msgpack and in JSON: a 400, and the planner goes on."""
+    head = b"\x83" + b"".join(msgpack.packb(x) for x in ("episode_id", good[0], "step", 8, "observation"))
+    check(planner.post("/act", content=head + b"\x91" * 100_000 + b"\xc0", headers=MP), 400, "body")
+    bomb = ('{"episode_id": "%s", "step": 8, "observation": ' % good[0]) + "[" * 100_000 + "]" * 100_000 + "}"
+    check(planner.post("/act", content=bomb.encode(), headers={"Content-Type": "application/json"}), 400, "body")
+    assert planner.get("/readyz").status_code == 200
+
+
+def _wire_default(obj):
+    if isinstance(obj, np.ndarray):
+        return msgpack.ExtType(42, msgpack.packb([wire._dtype_str(obj), list(obj.shape), obj.tobytes()]))
+    raise TypeError(type(obj))
+
+
 def test_wrong_dtype_and_shape(planner, good):
     eid = good[0]
     check(post_act(planner, eid, obs(depth=np.zeros((48, 48), bool))), 422, "frames.0.depth")
