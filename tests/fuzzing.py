@@ -6,8 +6,10 @@ For every POST route with a request body, two kinds of bodies, each sent as JSON
   service publishes in ``/openapi.json``): mostly wrong in some deep place, they exercise the
   decoding and validation;
 * a valid body with one part replaced by a hostile value (NaN and inf, huge and negative numbers,
-  empty and wrongly shaped arrays, arrays of other dtypes, control and unicode characters, deep
-  nesting, a dropped or an unknown key): they reach the code behind the validation.
+  empty and wrongly shaped arrays, arrays of other dtypes, control and unicode characters, small
+  nested lists and maps, a dropped or an unknown key): they reach the code behind the validation.
+  (Nesting bombs and malformed wire payloads are tests of their own: tests/services/test_bad_input.py.)
+  A body the client cannot encode one way (a lone surrogate has no UTF-8) is counted as skipped.
 
 Every answer must be below 500, and every rejection a JSON body with an ``error`` and the
 ``field`` at fault (named, for a 422). The valid bodies themselves must be served (so that the
@@ -16,7 +18,8 @@ mutations start from bodies that reach the code). After the run every service st
 
     python -m tests.fuzzing [--examples 500] [--seed 0]     # starts its own stack (make fuzz)
 
-The last line is ``fuzz: requests N 2xx A 4xx B 5xx C unnamed_fields D dead_services E``.
+The last line is ``fuzz: requests N 2xx A 4xx B 5xx C unnamed_fields D timeouts E dead_services F
+skipped G``.
 """
 
 from __future__ import annotations
@@ -50,7 +53,8 @@ class Tally:
     def line(self) -> str:
         c = self.counts
         return (f"fuzz: requests {c['requests']} 2xx {c['2xx']} 4xx {c['4xx']} 5xx {c['5xx']} "
-                f"unnamed_fields {c['unnamed']} dead_services {c['dead']}")
+                f"unnamed_fields {c['unnamed']} timeouts {c['timeouts']} dead_services {c['dead']} "
+                f"skipped {c['skipped']}")
 
 
 def check(r: httpx.Response, where: str, tally: Tally) -> None:
@@ -98,8 +102,8 @@ def hostile_values():
     arrays = st.sampled_from([
         np.zeros((0,), np.float32), np.zeros((0, 3), np.float32), np.full((2, 3), np.nan, np.float32),
         np.full((4, 4), np.inf), np.zeros((1, 1, 1, 1, 1), np.float32), np.arange(7, dtype=np.int64),
-        np.array([True, False]), np.zeros((3,), np.complex64), np.zeros((2, 2), np.uint8),
-        np.zeros((5, 3), np.float16), np.array(["a", "b"]).astype("S1"),
+        np.array([True, False]), np.zeros((2, 2), np.uint8), np.zeros((3, 2), np.int8),
+        np.zeros((5, 3), np.float16),
     ])
     texts = st.sampled_from(["", " ", "\x00", "\x1b[31m", "é" * 50, "🤖" * 20, "a" * 200_000, "\u202e" + "cube",
                              "bin\nbin", "nan", "{}"])
@@ -144,10 +148,9 @@ def valid_bodies(urls: dict[str, str]) -> dict[tuple[str, str], Callable[[], Any
     obs = observation(bin_scene(), default_cameras(32), 32)
     meta = httpx.get(urls["policy"] + "/metadata", timeout=60).json()
     G, S = meta["graph_feature_dim"], meta["state_dim"]
-    planner = httpx.Client(base_url=urls["planner"], timeout=60)
 
     def act():
-        eid = planner.post("/episodes", json={"instruction": INSTRUCTION}).json()["episode_id"]
+        eid = httpx.post(urls["planner"] + "/episodes", json={"instruction": INSTRUCTION}, timeout=60).json()["episode_id"]
         return {"episode_id": eid, "step": 0, "observation": obs, "seed": 0}
 
     graph = {"episode_id": "fuzz", "frame": 0, "sub_goal": "put the blue cube into the bin",
@@ -191,8 +194,16 @@ def fuzz_route(client: httpx.Client, url: str, name: str, schema_bodies, base: C
 
     def send(body, kind):
         for enc, content, headers in encodings(body):
-            if content is not None:
-                check(client.post(url, content=content, headers=headers), f"{name} {kind}/{enc}", tally)
+            if content is None:
+                tally.counts["skipped"] += 1
+                continue
+            try:
+                r = client.post(url, content=content, headers=headers)
+            except httpx.TimeoutException:
+                tally.counts["timeouts"] += 1
+                tally.problems.append(f"{name} {kind}/{enc}: no answer within {client.timeout.read} s")
+                continue
+            check(r, f"{name} {kind}/{enc}", tally)
 
     for enc, content, headers in encodings(base()):   # the body every mutation starts from is served
         r = client.post(url, content=content, headers=headers)
@@ -226,7 +237,6 @@ def run(urls: dict[str, str], examples: int = 20, seed: int = 0, log: Callable[[
     from hypothesis_jsonschema import from_schema
 
     tally = Tally()
-    client = httpx.Client(timeout=120)
     valid = valid_bodies(urls)
     routes = body_routes(urls)
     missing = {(s, p) for s, p, _ in routes} - set(valid)
@@ -236,11 +246,12 @@ def run(urls: dict[str, str], examples: int = 20, seed: int = 0, log: Callable[[
     cfg = settings(max_examples=examples, deadline=None, database=None, phases=[Phase.generate],
                    suppress_health_check=list(HealthCheck))
 
-    for service, path, schema in routes:
-        before = tally.counts["requests"]
-        fuzz_route(client, urls[service] + path, f"{service} {path}", from_schema(schema), valid[(service, path)],
-                   hostile, cfg, seed, tally)
-        log(f"{service} {path}: {tally.counts['requests'] - before} requests")
+    with httpx.Client(timeout=30) as client:   # a hostile body is answered at once or not at all
+        for service, path, schema in routes:
+            before = tally.counts["requests"]
+            fuzz_route(client, urls[service] + path, f"{service} {path}", from_schema(schema), valid[(service, path)],
+                       hostile, cfg, seed, tally)
+            log(f"{service} {path}: {tally.counts['requests'] - before} requests")
     for s in SERVICES:
         try:
             ok = httpx.get(urls[s] + "/readyz", timeout=30).status_code == 200

@@ -170,7 +170,7 @@ class RequestContext:
         if token and url_path not in OPEN_PATHS and not hmac.compare_digest(
                 headers.get("authorization", "").encode(), f"Bearer {token}".encode()):   # constant time
             await _error(401, "missing or wrong bearer token", "Authorization", Request(scope))(scope, receive, send)
-            self.metrics.requests.labels(url_path, method, "401").inc()
+            self.metrics.requests.labels("unauthorized", method, "401").inc()   # not the raw path: no series a client can mint
             return
         status = {"code": 500, "started": False}
 

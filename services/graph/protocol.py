@@ -15,7 +15,7 @@ class NodeIn(_M):
     name: str = Field(min_length=1, max_length=128)
     role: Role
     points: NDArray = Field(description="(P, 3) float world points")
-    mask_area: int = Field(0, ge=0)
+    mask_area: int = Field(0, ge=0, le=2**31 - 1)
 
 
 class EdgeIn(_M):
@@ -32,7 +32,7 @@ class OverlayIn(_M):
 
 class GraphRequest(_M):
     episode_id: str = Field(min_length=1, max_length=128)
-    frame: int = Field(ge=0)
+    frame: int = Field(ge=0, le=2**63 - 1)
     sub_goal: str = Field("", max_length=1000)
     nodes: list[NodeIn] = Field(min_length=1, max_length=32)
     edges: list[EdgeIn] = Field(default_factory=list, max_length=1024)

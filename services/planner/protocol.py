@@ -41,11 +41,11 @@ class ObservationIn(_M):
 
 class ActRequest(_M):
     episode_id: str = Field(min_length=1, max_length=128)
-    step: int = Field(ge=0)
+    step: int = Field(ge=0, le=2**63 - 1)
     observation: ObservationIn
     sampler: str | None = None
     steps: int | None = Field(None, ge=1, le=1000)
-    seed: int | None = Field(None, ge=0)
+    seed: int | None = Field(None, ge=0, le=2**63 - 1)
 
 
 class PlannerMetadata(PolicyInfo):

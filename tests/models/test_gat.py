@@ -102,8 +102,8 @@ def test_variable_node_counts_in_one_batch():
 
 
 def test_the_no_edges_ablation_never_reads_the_relations():
-    """``relations=False``: the same feature whatever relations hold, and the nodes still read
-    each other (context edges): moving one node changes another's share of the pooled feature."""
+    """``relations=False``: the same feature whatever relations hold, and the same as the GAT's
+    on a graph without relations (every pair a context edge)."""
     enc = _encoder(relations=False)
     x, edges, mask = _graph()
     e1 = edges.clone()

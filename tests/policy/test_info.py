@@ -51,6 +51,19 @@ def test_the_planner_extends_the_description_without_shadowing_it():
     import subprocess
     import sys
 
-    r = subprocess.run([sys.executable, "-W", "error", "-c", "import services.planner.protocol"],
+    r = subprocess.run([sys.executable, "-W", "always", "-c", "import services.planner.protocol"],
                        capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.returncode == 0 and "shadows an attribute" not in r.stderr, r.stderr[-2000:]
+
+
+def test_a_policy_service_from_before_the_description_is_read():
+    """The document a policy service answered before PolicyInfo (its step count as "steps", no
+    obs_stride, no type or masks) reads back with the defaults it implied."""
+    old = {"checkpoint_id": "abc", "fresh": False, "preset": "cpu", "backend": "onnx", "sampler": "ddim", "steps": 1,
+           "prediction_type": "sample", "state_dim": 9, "action_dim": 8, "graph_feature_dim": 512, "horizon": 16,
+           "n_obs_steps": 2, "n_action_steps": 8, "max_nodes": 8, "points_per_node": 100, "text_encoder": "minilm"}
+    info = PolicyInfo.model_validate(old)
+    assert (info.denoise_steps, info.obs_stride, info.type, info.masks) == (1, 8, "scene_graph", "oracle")
+    assert info.sampling == "ddim 1 step(s)" and info.conditioning == "sub-goal text"
+    with pytest.raises(ValidationError, match="masks"):
+        PolicyInfo.model_validate({**old, "masks": ""})

@@ -23,6 +23,9 @@ def test_bearer_token(tmp_path, monkeypatch):
         for wrong in ("Bearer wrong", "Bearer s3cre", "Bearer s3cret2", "s3cret", "Bearer s3crét"):
             r = httpx.post(url + "/relations", content=body, headers={**h, "Authorization": wrong.encode()})
             assert r.status_code == 401, wrong
+        assert httpx.get(url + "/any-path-a-scanner-tries").status_code == 401
+        metrics = httpx.get(url + "/metrics").text   # refused requests mint no series of their own paths
+        assert 'route="unauthorized"' in metrics and "any-path-a-scanner-tries" not in metrics
         r = httpx.post(url + "/relations", content=body, headers={**h, "Authorization": "Bearer s3cret"})
         assert r.status_code == 200 and r.json()["backend"] == "geometric"
         assert httpx.get(url + "/healthz").status_code == 200 and httpx.get(url + "/readyz").status_code == 200

@@ -206,6 +206,11 @@ def test_a_gripper_position_alone_names_the_gripper(planner):
 def test_unparseable_instruction_and_bad_steps(planner, good):
     check(planner.post("/episodes", json={"instruction": "dance"}), 422, "instruction")
     check(post_act(planner, good[0], obs(), step=-1), 422, "step")
+    # integers past 64 bits (JSON has no bound) are refused before they reach msgpack or torch
+    for key in ("step", "seed"):
+        body = {"episode_id": good[0], "step": 8, "observation": obs(), key: 2**64}
+        r = planner.post("/act", content=wire.dumps_json(body), headers={"Content-Type": "application/json"})
+        check(r, 422, key)
     check(planner.post("/act", content=b"{}", headers={"Content-Type": "text/plain"}), 415, "body")
 
 

@@ -9,7 +9,7 @@ def test_no_5xx_and_every_rejection_names_its_field(stack):
     tally = run({s: stack.s.url(s) for s in SERVICES}, examples=8, seed=0)
     assert not tally.problems, tally.problems[:20]
     c = tally.counts
-    assert c["5xx"] == c["unnamed"] == c["dead"] == c["valid_refused"] == 0
+    assert c["5xx"] == c["unnamed"] == c["timeouts"] == c["dead"] == c["valid_refused"] == 0
     assert c["valid_2xx"] == 14 and c["4xx"] > 100, c    # 7 routes' valid bodies, twice each; most mutations refused
 
 

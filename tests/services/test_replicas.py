@@ -69,7 +69,8 @@ def test_planners_share_episodes_through_redis(tmp_path, monkeypatch):
                                   "observation": observation(scene, default_cameras(48), 48)})
         step = 0
         assert ca.post("/act", content=obs(), headers=MP).status_code == 200
-        a.stop("planner")
+        a.procs["planner"].kill()                                # SIGKILL: no graceful shutdown
+        a.procs["planner"].wait(timeout=30)
         scene.move("red cube", [0.0, -0.2, -0.005])
         step = 8
         d = wire.unpackb(cb.post("/act", content=obs(), headers=MP).content)

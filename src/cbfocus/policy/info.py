@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+from functools import cached_property
 from typing import Any, Mapping
 
-from pydantic import BaseModel, ConfigDict, Field, computed_field
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field, computed_field, model_validator
 
 from cbfocus.config import PolicyConfig, history_offsets
 
@@ -48,9 +49,10 @@ class PolicyInfo(BaseModel):
     """What a served policy is: its checkpoint, its shapes, how it samples, the texts it was
     trained with and the masks its training frames had."""
 
-    # fields added later are read with their defaults from a service that does not send them;
-    # the planner's extension (PlannerMetadata) is read back as a PolicyInfo too
-    model_config = ConfigDict(extra="ignore", frozen=True)
+    # fields added later are read with their defaults from a service that does not send them, and
+    # a policy service from before this description (its step count under "steps", perhaps no
+    # obs_stride) is read too; the planner's extension (PlannerMetadata) reads back as a PolicyInfo
+    model_config = ConfigDict(extra="ignore", frozen=True, populate_by_name=True)
 
     type: str = Field("scene_graph", description="the policy type (the checkpoint's config.json names it)")
     checkpoint_id: str = Field(description="the start of the sha256 of the checkpoint's weights file")
@@ -67,7 +69,7 @@ class PolicyInfo(BaseModel):
     max_nodes: int = 0
     points_per_node: int
     sampler: str = Field(description="the served reverse diffusion (a request may ask for another)")
-    denoise_steps: int
+    denoise_steps: int = Field(validation_alias=AliasChoices("denoise_steps", "steps"))
     prediction_type: str = "sample"
     text_encoder: str = "minilm"
     action_smoothing: int = Field(1, description=(
@@ -75,9 +77,16 @@ class PolicyInfo(BaseModel):
     skill_texts: dict[str, str] = Field(default_factory=dict, description=(
         "the text each atomic skill was trained with; a sub-goal of one of these skills is conditioned on it, "
         "whatever objects it binds (the focus carries the binding)"))
-    masks: str = Field(ORACLE_MASKS, description=(
+    masks: str = Field(ORACLE_MASKS, min_length=1, description=(
         "the segmenter whose masks the training frames had: 'oracle' (the simulator's ids) or a learned "
         "segmenter's name and weights id"))
+
+    @model_validator(mode="before")
+    @classmethod
+    def _stride_of_older_services(cls, data):
+        if isinstance(data, dict) and data.get("obs_stride") is None and "n_action_steps" in data:
+            data = {**data, "obs_stride": data["n_action_steps"]}   # the spacing before it was configurable
+        return data
 
     @classmethod
     def of(cls, cfg: PolicyConfig, checkpoint_id: str, skill_texts: Mapping[str, str] | None = None, *,
@@ -100,9 +109,9 @@ class PolicyInfo(BaseModel):
     def conditioning(self) -> str:
         return "skill text" if self.skill_texts else "sub-goal text"
 
-    @property
+    @cached_property
     def texts_digest(self) -> str:
-        return texts_digest(self.skill_texts)
+        return texts_digest(self.skill_texts)   # checked on every chunk: computed once
 
     def history_offsets(self) -> tuple[int, ...]:
         return history_offsets(self.n_obs_steps, self.obs_stride)   # the training sampler's
@@ -116,7 +125,7 @@ class PolicyInfo(BaseModel):
         """A warning when the stack's segmenter (``CBF_SEGMENTER``: oracle, learned, …) is another
         kind than the one whose masks this policy was trained on ("" when they agree). Only the
         kind is compared: the planner does not see a learned segmenter's weights."""
-        trained = self.masks.split()[0]
+        trained = (self.masks.split() or [ORACLE_MASKS])[0]
         if trained == segmenter:
             return ""
         return (f"the policy {self.checkpoint_id} was trained on masks from the {self.masks} segmenter, and the "
