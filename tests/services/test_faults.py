@@ -1,4 +1,5 @@
-"""Faults: Redis dies mid-episode (the episode finishes, degraded); the graph service dies
+"""Faults: Redis dies mid-episode (the episode finishes, degraded), or dies and comes back empty
+(the episode goes on from the planner's newer copy, which is written back); the graph service dies
 (/act answers 503 naming it; after a restart the episode goes on with no state lost)."""
 
 import httpx
@@ -32,6 +33,36 @@ def test_graph_service_killed_then_restarted(planner, stack):
     r = act(planner, eid, 8, scene)
     assert r.status_code == 200 and wire.unpackb(r.content)["sub_goal_index"] == 0
     assert planner.get(f"/episodes/{eid}").json()["last_step"] == 8
+
+
+def test_redis_restarted_empty_mid_episode(planner, stack):
+    """Redis killed (SIGKILL) and started again with nothing in it: once the planner sees it back
+    (its /readyz), the episode goes on from the state the planner wrote last, which is back in
+    Redis after the next step."""
+    eid = planner.post("/episodes", json={"instruction": INSTRUCTION}).json()["episode_id"]
+    scene = bin_scene()
+    assert act(planner, eid, 0, scene).status_code == 200
+    stack.procs["redis"].kill()
+    stack.procs["redis"].wait(timeout=30)
+    scene.move("red cube", [0.0, -0.2, -0.005])
+    r = act(planner, eid, 8, scene)
+    assert r.status_code == 200 and wire.unpackb(r.content)["sub_goal_index"] == 1
+    stack.start_redis()                                  # the same port, an empty store
+    import time
+
+    import redis
+    client = redis.Redis.from_url(stack.s.redis())
+    for _ in range(200):   # the planner tries Redis again within a few seconds; its /readyz pings it
+        if planner.get("/readyz").json()["status"] == "ready":
+            break
+        time.sleep(0.1)
+    assert planner.get("/readyz").json()["status"] == "ready" and client.dbsize() == 0
+    scene.move("blue cube", [-0.17, -0.12, 0.005])
+    d = wire.unpackb(act(planner, eid, 16, scene).content)
+    assert d["episode_done"]
+    status = planner.get(f"/episodes/{eid}").json()
+    assert status["score"] == 1.0 and status["last_step"] == 16 and status["state_backend"] == "redis"
+    assert any(k.decode().endswith(eid) for k in client.keys("*")), client.keys("*")   # written back
 
 
 def test_redis_killed_mid_episode(planner, stack):
