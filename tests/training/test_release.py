@@ -327,3 +327,13 @@ def test_card_says_what_a_fine_tune_kept_and_which_layouts_its_data_holds(tmp_pa
     (tmp_path / "dataset.json").write_text(json.dumps(manifest))
     card = (release(run, tmp_path / "plain", dataset=tmp_path / "dataset.json") / "MODEL_CARD.md").read_text()
     assert "composition layout" not in card and "`python -m cbfocus.sim dataset`:" in card
+
+
+def test_card_command_names_the_graph_encoder_ablations():
+    train = {"num_steps": 1500, "batch_size": 64}
+    cfg = preset("cpu")
+    ablate = lambda **kw: cfg.model_copy(update={"gat": type(cfg.gat).model_validate({**cfg.gat.model_dump(), **kw})})  # noqa: E731
+    assert training_command({"store": "data/skills.zarr", "train": train}, ablate(encoder="concat"), "runs/x") \
+        .endswith("--graph-encoder concat")
+    assert training_command({"store": "data/skills.zarr", "train": train}, ablate(relations=False), "runs/x") \
+        .endswith("--no-relations")

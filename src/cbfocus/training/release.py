@@ -88,8 +88,8 @@ def training_command(meta: dict, cfg, run: Path | str) -> str:
     """The ``python -m cbfocus.training`` command of a run, made from its recorded settings: every
     flag that differs from the command's defaults (the learning rate, the warm-up, the seed, the
     precision, the device, the checkpoint and log intervals, the timesteps drawn, balanced skills,
-    the weights it started from, a frozen encoder, a history, action space or FiLM conditioning
-    other than the preset's), so that the card's command reproduces the run. A run of the defaults
+    the weights it started from, a frozen encoder, a history, action space, FiLM conditioning or
+    graph encoder other than the preset's), so that the card's command reproduces the run. A run of the defaults
     on the default store reads as the ``make train`` it is."""
     from cbfocus.config import TrainConfig, preset
 
@@ -122,6 +122,10 @@ def training_command(meta: dict, cfg, run: Path | str) -> str:
         extra.append(f"--cond-rank {cfg.unet.cond_rank}")
     if cfg.unet.diffusion_step_embed_dim != base_unet.diffusion_step_embed_dim:
         extra.append(f"--step-embed-dim {cfg.unet.diffusion_step_embed_dim}")
+    if cfg.gat.encoder != preset(cfg.preset).gat.encoder:   # the paper's ablations of the graph encoder
+        extra.append(f"--graph-encoder {cfg.gat.encoder}")
+    if not cfg.gat.relations:
+        extra.append("--no-relations")
     line = f"python -m cbfocus.training {' '.join(flags + extra)}"
     if extra or meta.get("store") != "data/skills.zarr" or str(run) != "runs/cbf-cpu" or cfg.preset != "cpu":
         return line
