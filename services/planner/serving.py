@@ -96,8 +96,9 @@ class PlannerServing:
         except DecompositionError as exc:
             raise ServiceError(422, str(exc), "instruction") from None
         except (FocusError, SegmentationError) as exc:
-            field = getattr(exc, "field", None)
-            raise ServiceError(422, str(exc), f"observation.{field}" if field == "gripper" else "observation") from None
+            # a focus error's field is a part of the observation; a segmentation error's is not
+            field = exc.field if isinstance(exc, FocusError) else None
+            raise ServiceError(422, str(exc), f"observation.{field}" if field else "observation") from None
 
     # ---- episodes -----------------------------------------------------------------------
     async def create_episode(self, req: EpisodeRequest, rid: str | None = None) -> EpisodeResponse:

@@ -15,7 +15,6 @@ class PolicyServing:
         self.settings = settings
         self.policy = policy or load_policy(settings)
         self.info = self.policy.info()
-        self.texts_digest = self.info.texts_digest   # answered with every chunk: computed once
         self.policy.text_encoder  # noqa: B018 - load the text encoder now, not on the first request
 
     def metadata(self) -> PolicyInfo:
@@ -36,4 +35,4 @@ class PolicyServing:
         return PredictResponse(actions=chunk.actions, executable=chunk.executable, sampler=chunk.sampler,
                                steps=chunk.steps, checkpoint_id=self.policy.checkpoint_id,
                                action_smoothing=c.action_smoothing,
-                               texts_digest=self.texts_digest, timing_ms=chunk.timings_ms)
+                               texts_digest=self.info.texts_digest, timing_ms=chunk.timings_ms)

@@ -88,6 +88,7 @@ class FocusPolicy:
         self.checkpoint_id = checkpoint_id
         self.skill_texts = dict(skill_texts or {})
         self.masks, self.untrained = masks, untrained
+        self._info: PolicyInfo | None = None
         # a per-skill action space: the sub-goal texts whose chunks are absolute joint positions
         missing = [k for k in cfg.absolute_skills if k not in self.skill_texts]
         if missing:
@@ -152,9 +153,12 @@ class FocusPolicy:
         return cls(cfg, norm, be, text_encoder, cid, untrained=True)
 
     def info(self) -> PolicyInfo:
-        """The policy as the policy service's ``/metadata`` describes it."""
-        return PolicyInfo.of(self.cfg, self.checkpoint_id, self.skill_texts, backend=self.backend.name,
-                             fresh=self.untrained, masks=self.masks)
+        """The policy as the policy service's ``/metadata`` describes it; made once (the episode
+        runner asks for it on every step)."""
+        if self._info is None:
+            self._info = PolicyInfo.of(self.cfg, self.checkpoint_id, self.skill_texts, backend=self.backend.name,
+                                       fresh=self.untrained, masks=self.masks)
+        return self._info
 
     # ---- graph features (the graph service caches these per frame) ---------------------
     def graph_features(self, graphs: Sequence[SceneGraph]) -> np.ndarray:
