@@ -83,7 +83,8 @@ REAL_SCENE, REAL_SEED = "CBF-CubeOutAndIn-v1", 20000
 def real_frames(n: int, every: int = 8) -> tuple[str, list[dict]]:
     """The instruction and ``n + 2`` ``/act`` observations of one expert episode of the real
     scene, ``every`` control steps apart (a chunk, as the sim client sends them)."""
-    from cbfocus.sim.episodes import expert_actions, make_env, step_physics
+    from cbfocus.sim.episodes import expert_actions, step_physics
+    from cbfocus.sim.env import make_env
     from clients.sim import observation as sim_observation
 
     actions, _ = expert_actions(REAL_SCENE, REAL_SEED)

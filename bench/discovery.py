@@ -34,8 +34,8 @@ from cbfocus.perception.segment import OracleSegmenter, SegmentationError
 from cbfocus.planner.decompose import DecompositionError, RuleBasedDecomposer
 from cbfocus.planner.skills import SKILLS
 from cbfocus.relations.geometric import GeometricRelations
-from cbfocus.sim.convert import camera_frames, gripper_state
-from cbfocus.sim.episodes import make_env
+from cbfocus.sim.env import camera_frames, gripper_state
+from cbfocus.sim.env import make_env
 from cbfocus.sim.registry import COMPOSITIONS
 
 OUT = Path(__file__).parent / "results" / "discovery"

@@ -29,8 +29,9 @@ import numpy as np
 
 from cbfocus.perception.learned import LearnedSegmenter
 from cbfocus.perception.segment import ColorSegmenter, OracleSegmenter, SegmentationError, normalize_name
-from cbfocus.sim.convert import camera_frames
-from cbfocus.sim.episodes import expert_actions, make_env, step_physics
+from cbfocus.sim.env import camera_frames
+from cbfocus.sim.episodes import expert_actions, step_physics
+from cbfocus.sim.env import make_env
 from cbfocus.sim.registry import COMPOSITIONS
 from cbfocus.sim.tasks.base import SceneVariation
 

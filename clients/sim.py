@@ -30,7 +30,7 @@ from clients.client import FocusClient, FocusClientError
 
 def observation(env, obs: dict) -> dict:
     """A ManiSkill ``rgb+depth+segmentation`` observation as an ``/act`` observation."""
-    from cbfocus.sim.convert import camera_frames, gripper_state, robot_state
+    from cbfocus.sim.env import camera_frames, gripper_state, robot_state
 
     frames = [{"depth": f.depth.astype(np.int32), "rgb": f.rgb, "intrinsics": f.camera.intrinsics,
                "extrinsics": f.camera.cam2world, "segmentation": f.extras["segmentation"],
@@ -54,7 +54,8 @@ def run_episode(client: FocusClient, env_id: str, seed: int, max_steps: int | No
     ``sample_seed * 1,000,000 + step``), so the episode replays exactly on the same machine.
     ``execute``: run only the first K actions of each chunk before asking again (the history the
     policy sees keeps its spacing: the runner picks frames by step)."""
-    from cbfocus.sim.episodes import Chunk, agreement, drive, expert_actions, make_env
+    from cbfocus.sim.episodes import Chunk, agreement, drive, expert_actions
+    from cbfocus.sim.env import make_env
 
     if sample_seed is not None and "seed" in act_kwargs:
         raise ValueError("give sample_seed or a fixed request seed, not both")

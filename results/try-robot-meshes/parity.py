@@ -13,7 +13,8 @@ import numpy as np
 
 from cbfocus.graph.builder import NodeMemory
 from cbfocus.sim.convert import default_builder, skill_graph
-from cbfocus.sim.episodes import expert_actions, make_env, step_physics
+from cbfocus.sim.episodes import expert_actions, step_physics
+from cbfocus.sim.env import make_env
 from cbfocus.sim.registry import COMPOSITIONS
 
 VISUALS = ("original", "decimated")

@@ -20,7 +20,7 @@ SWAPPED_SEED = EVAL_SEED_BASE + 4   # a ToolsUsage seed whose plan pulls the gre
 
 def first_chunk_of(client, env_id: str, seed: int):
     from clients.sim import observation
-    from cbfocus.sim.episodes import make_env
+    from cbfocus.sim.env import make_env
 
     env = make_env(env_id)
     try:

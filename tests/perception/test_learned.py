@@ -4,7 +4,8 @@ for absent objects, and scene discovery for planning."""
 import pytest
 
 from cbfocus.perception.learned import LearnedSegmenter
-from cbfocus.perception.segment import SegmentationError, make_segmenter
+from cbfocus.perception.factory import make_segmenter
+from cbfocus.perception.segment import SegmentationError
 from cbfocus.training.segframes import FrameStore
 
 

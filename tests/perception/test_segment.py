@@ -3,8 +3,9 @@ import onnx
 import pytest
 from onnx import TensorProto, helper
 
+from cbfocus.perception.factory import make_segmenter
 from cbfocus.perception.segment import (
-    ColorSegmenter, OnnxSamSegmenter, OracleSegmenter, SegmentationError, make_segmenter,
+    ColorSegmenter, OnnxSamSegmenter, OracleSegmenter, SegmentationError,
 )
 
 

@@ -3,7 +3,8 @@ import pytest
 
 from cbfocus.graph.scene_graph import Edge, Node, Role, SceneGraph
 from cbfocus.planner.decompose import DecompositionError, RuleBasedDecomposer
-from cbfocus.planner.skills import FAMILIES, SKILLS
+from cbfocus.benchmark import FAMILIES
+from cbfocus.planner.skills import SKILLS
 
 
 def scene(names, edges=(), centroids=None):

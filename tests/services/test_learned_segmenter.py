@@ -31,7 +31,7 @@ def perception(learned_stack):
 def frame(segmenter_frames):
     """A real observation of the put_into_bin training scene, as the sim client sends it."""
     from clients.sim import observation
-    from cbfocus.sim.episodes import make_env
+    from cbfocus.sim.env import make_env
 
     env = make_env("CBF-PutIntoBin-v1")
     try:

@@ -112,7 +112,7 @@ def test_learned_masks_are_the_ones_the_stack_serves(demos, tmp_path):
     from cbfocus.runner.episode import EpisodeRunner, plan_objects
     from cbfocus.runner.stages import LocalStages
     from cbfocus.sim.convert import convert_env, recorded_states, skill_scene
-    from cbfocus.sim.episodes import observation
+    from cbfocus.sim.env import observation
 
     ckpt = Path(__file__).resolve().parents[2] / "checkpoints" / "segmenter"
     policy = FocusPolicy.fresh("tiny")

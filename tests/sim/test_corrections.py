@@ -13,7 +13,7 @@ from cbfocus.policy.policy import FocusPolicy
 from cbfocus.runner import EpisodeRunner, LocalStages
 from cbfocus.sim.convert import convert_demos, default_builder, recorded_states
 from cbfocus.sim.corrections import CORRECTION_SEED_BASE, StateRecorder, TrajectoryWriter, correction_episode
-from cbfocus.sim.episodes import make_env
+from cbfocus.sim.env import make_env
 from cbfocus.sim.registry import TRAINING
 from cbfocus.training.dataset import EpisodeStore, SequenceSampler
 

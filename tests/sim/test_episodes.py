@@ -15,7 +15,8 @@ from cbfocus.planner.decompose import RuleBasedDecomposer
 from cbfocus.policy.policy import FocusPolicy
 from cbfocus.runner import EpisodeRunner, LocalStages
 from cbfocus.sim.convert import default_builder
-from cbfocus.sim.episodes import ExpertChunks, expert_actions, make_env, run_episode
+from cbfocus.sim.episodes import ExpertChunks, expert_actions, run_episode
+from cbfocus.sim.env import make_env
 from cbfocus.sim.registry import COMPOSITIONS
 from tests.stack import stack  # noqa: F401
 

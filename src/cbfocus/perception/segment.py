@@ -297,16 +297,3 @@ class OnnxSamSegmenter:
                 m = cv2.resize(m, (W, H), interpolation=cv2.INTER_LINEAR)
             out[name] = m > self.mask_threshold
         return out
-
-
-def _learned(**kwargs: Any) -> Segmenter:
-    from cbfocus.perception.learned import LearnedSegmenter
-
-    return LearnedSegmenter(**kwargs)
-
-
-def make_segmenter(kind: str, **kwargs: Any) -> Segmenter:
-    kinds = {"oracle": OracleSegmenter, "color": ColorSegmenter, "onnx": OnnxSamSegmenter, "learned": _learned}
-    if kind not in kinds:
-        raise SegmentationError(f"unknown segmenter {kind!r}; choose one of {sorted(kinds)}")
-    return kinds[kind](**kwargs)

@@ -99,7 +99,7 @@ class RuleBasedDecomposer:
             edges = {(e.src.lower(), e.relation.value, e.dst.lower()) for e in scene.edges} if scene else set()
             if scene is not None:  # rules look nodes up by lower-case name
                 scene = SceneGraph([Node(n.name.lower(), n.role, n.points, n.mask_area, n.color) for n in scene.nodes])
-        for rule in (self._atomic, self._cube_in_out, self._sort, self._stacking, self._obstacles, self._tools):
+        for rule in (self._atomic, self._cube_out_in, self._sort, self._stacking, self._obstacles, self._tools):
             goals = rule(text, objs, edges, scene)
             if goals:
                 return Plan(instruction=instruction, sub_goals=goals, decomposer=self.name)
@@ -125,7 +125,7 @@ class RuleBasedDecomposer:
         return []
 
     # 1. "put the blue cube into the bin so that only the blue cube remains inside"
-    def _cube_in_out(self, text, objs, edges, scene):
+    def _cube_out_in(self, text, objs, edges, scene):
         m = re.search(r"put the (\w+ cube) (?:into|in) the (\w+)(?: so that only the (\w+ cube) remains inside)?", text)
         if not m:
             return None

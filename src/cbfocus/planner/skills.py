@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass
 from typing import Callable
 
+from cbfocus.benchmark import FAMILIES
 from cbfocus.graph.scene_graph import Role
 from cbfocus.planner.predicates import (
     AllOf, DisplacedPredicate, HandEmptyPredicate, Predicate, RegionPredicate, StillPredicate, WithinPredicate, rel,
@@ -93,15 +94,16 @@ class AtomicSkill:
 
 
 def _s(name, family, description, roles, predicate):
+    assert family in FAMILIES, family
     return AtomicSkill(name, family, description, tuple(roles), predicate, budget_from_length(EXPERT_MEDIAN_STEPS[name]))
 
 
 SKILLS: dict[str, AtomicSkill] = {s.name: s for s in [
     # 1. cube out and in
-    _s("take_out_of_bin", "cube_in_out", "remove the {obj} from the {bin}",
+    _s("take_out_of_bin", "cube_out_in", "remove the {obj} from the {bin}",
        [("obj", Role.OBJECT), ("bin", Role.TARGET)],
        lambda obj, bin: AllOf(of=[rel(obj, "inside", bin, negate=True), _released(obj)])),
-    _s("put_into_bin", "cube_in_out", "put the {obj} into the {bin}",
+    _s("put_into_bin", "cube_out_in", "put the {obj} into the {bin}",
        [("obj", Role.OBJECT), ("bin", Role.TARGET)],
        lambda obj, bin: AllOf(of=[rel(obj, "inside", bin), _released(obj)])),
     # 2. sort by colour
@@ -111,30 +113,30 @@ SKILLS: dict[str, AtomicSkill] = {s.name: s for s in [
                                        _released(obj)]))      # the env: the centre within the ellipse
       for kind in ("apple", "banana", "cube")],
     # 3. blocks stacking game
-    _s("push_stack_to_center", "stacking", "push the stacked {obj} and {top} together to the center",
+    _s("push_stack_to_center", "blocks_stacking", "push the stacked {obj} and {top} together to the center",
        [("obj", Role.OBJECT), ("top", Role.OBJECT)],
        lambda obj, top: AllOf(of=[RegionPredicate(node=obj, center=TABLE_CENTER, radius=0.05), rel(top, "on", obj)])),
-    _s("lift_cube_to_center", "stacking", "lift the {obj} over the {obstacle} and move it to the center",
+    _s("lift_cube_to_center", "blocks_stacking", "lift the {obj} over the {obstacle} and move it to the center",
        [("obj", Role.OBJECT), ("obstacle", Role.OBSTACLE)],
        lambda obj, obstacle: AllOf(of=[RegionPredicate(node=obj, center=TABLE_CENTER, radius=0.05), _released(obj),
                                        StillPredicate(node=obstacle, tolerance=STILL)])),   # the env's "avoiding"
-    _s("stack_cube", "stacking", "stack the {obj} on the {target}",
+    _s("stack_cube", "blocks_stacking", "stack the {obj} on the {target}",
        [("obj", Role.OBJECT), ("target", Role.TARGET)],
        lambda obj, target: AllOf(of=[rel(obj, "on", target), _released(obj)])),
     # 4. tools usage
-    _s("pull_cube_with_tool", "tools", "pull back the {obj} with the {tool}",
+    _s("pull_cube_with_tool", "tools_usage", "pull back the {obj} with the {tool}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL)],
        lambda obj, tool: AllOf(of=[_stroke(obj, TOWARDS_ROBOT), _let_go(tool)])),
-    _s("push_cube_with_stick", "tools", "push away the {obj} with the {tool}",
+    _s("push_cube_with_stick", "tools_usage", "push away the {obj} with the {tool}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL)],
        lambda obj, tool: AllOf(of=[_stroke(obj, AWAY_FROM_ROBOT), _let_go(tool)])),
     # 5. obstacle avoidance
-    _s("pull_around_obstacle_left", "obstacles", "pull back the {obj} with the {tool} around the left of the {obstacle}",
+    _s("pull_around_obstacle_left", "obstacle_avoidance", "pull back the {obj} with the {tool} around the left of the {obstacle}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)], _around(TOWARDS_ROBOT, LEFT)),
-    _s("pull_around_obstacle_right", "obstacles", "pull back the {obj} with the {tool} around the right of the {obstacle}",
+    _s("pull_around_obstacle_right", "obstacle_avoidance",
+       "pull back the {obj} with the {tool} around the right of the {obstacle}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)], _around(TOWARDS_ROBOT, RIGHT)),
-    _s("push_past_obstacle", "obstacles", "push away the {obj} with the {tool} avoiding the {obstacle}",
+    _s("push_past_obstacle", "obstacle_avoidance", "push away the {obj} with the {tool} avoiding the {obstacle}",
        [("obj", Role.OBJECT), ("tool", Role.TOOL), ("obstacle", Role.OBSTACLE)], _around(AWAY_FROM_ROBOT, LEFT)),
 ]}
 
-FAMILIES = ("cube_in_out", "sort_by_color", "stacking", "tools", "obstacles")

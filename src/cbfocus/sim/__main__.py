@@ -45,7 +45,8 @@ def _setup(args) -> int:
 
 
 def _list(args) -> int:
-    from cbfocus.planner.skills import FAMILIES, SKILLS
+    from cbfocus.benchmark import FAMILIES
+    from cbfocus.planner.skills import SKILLS
     from cbfocus.sim.registry import COMPOSITIONS, TRAINING, env_class
 
     for fam in FAMILIES:

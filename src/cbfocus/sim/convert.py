@@ -8,50 +8,12 @@ from pathlib import Path
 
 import numpy as np
 
-from cbfocus.graph.builder import CameraFrame, FocusObject, GraphBuilder, NodeMemory, describe
+from cbfocus.graph.builder import FocusObject, GraphBuilder, NodeMemory, describe
 from cbfocus.graph.scene_graph import FrameMeta, Role, SceneGraph
-from cbfocus.perception.camera import Camera
 from cbfocus.perception.segment import OracleSegmenter
 from cbfocus.planner.skills import SKILLS
-from cbfocus.relations.base import GripperState
 from cbfocus.relations.geometric import GeometricRelations
-
-
-def _np(x) -> np.ndarray:
-    return x.cpu().numpy() if hasattr(x, "cpu") else np.asarray(x)
-
-
-def id_to_name(env) -> dict[int, str]:
-    return {int(k): v.name for k, v in env.unwrapped.segmentation_id_map.items()}
-
-
-def camera_frames(env, obs: dict) -> list[CameraFrame]:
-    """One frame per camera of an ``rgb+depth+segmentation`` observation (first env)."""
-    ids = id_to_name(env)
-    out = []
-    for name, data in obs["sensor_data"].items():
-        p = obs["sensor_param"][name]
-        w2c = np.eye(4)
-        w2c[:3, :4] = _np(p["extrinsic_cv"])[0]
-        cam = Camera(_np(p["intrinsic_cv"])[0], np.linalg.inv(w2c), name=name)
-        depth = _np(data["depth"])[0, ..., 0]                  # millimetres, int16
-        out.append(CameraFrame(depth.astype(np.int32), cam, _np(data["rgb"])[0].astype(np.uint8),
-                               {"segmentation": _np(data["segmentation"])[0, ..., 0].astype(np.int32),
-                                "id_to_name": ids}))
-    return out
-
-
-def gripper_state(env) -> tuple[GripperState, np.ndarray]:
-    u = env.unwrapped
-    tcp = _np(u.agent.tcp.pose.to_transformation_matrix())[0]
-    qpos = _np(u.agent.robot.get_qpos())[0]
-    width = float(qpos[-2:].sum())  # the two finger joints
-    # fingers short of fully open (0.08) are taken as closing: the state has no command
-    return GripperState(tcp[:3, 3], width, width < 0.075), tcp
-
-
-def robot_state(env) -> np.ndarray:
-    return _np(env.unwrapped.agent.robot.get_qpos())[0].astype(np.float32)
+from cbfocus.sim.env import camera_frames, gripper_state, make_env, robot_state
 
 
 def default_builder(points_per_node: int = 100, segmenter_checkpoint: str | Path | None = None) -> GraphBuilder:
@@ -218,8 +180,6 @@ def restore_episode(env, h5_path: str | Path, episode: dict, skill: str, builder
 
 def convert_env(env_info: dict, render: bool = False):
     """The env a recorded file's episodes are converted (or replayed) in: its own kwargs, with the camera on."""
-    from cbfocus.sim.episodes import make_env
-
     return make_env(env_info["env_id"], {**env_info.get("env_kwargs", {}), "obs_mode": "rgb+depth+segmentation"}, render)
 
 

@@ -160,7 +160,7 @@ def correction_episode(env: StateRecorder, runner, skill: str, seed: int, chunks
     Returns ``{"outcome": "kept" | "policy done" | "holding" | "expert failed" | "error: ...",
     "handover": step}``."""
     from cbfocus.runner.stages import PredictOptions
-    from cbfocus.sim.episodes import observation
+    from cbfocus.sim.env import observation
     from cbfocus.sim.experts import finish, takeover
 
     obs, _ = env.reset(seed=seed)
@@ -197,7 +197,7 @@ def _worker(skill: str, out: str, checkpoint: str, seeds: list[int], need: int, 
     from cbfocus.runner.episode import EpisodeRunner
     from cbfocus.runner.stages import LocalStages
     from cbfocus.sim.convert import default_builder
-    from cbfocus.sim.episodes import make_env
+    from cbfocus.sim.env import make_env
 
     policy = FocusPolicy.from_checkpoint(checkpoint)
     runner = EpisodeRunner(LocalStages(default_builder(policy.cfg.points_per_node), policy), RuleBasedDecomposer(),

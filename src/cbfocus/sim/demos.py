@@ -18,10 +18,10 @@ import time
 from pathlib import Path
 
 from cbfocus.planner.skills import SKILLS
-from cbfocus.sim.registry import LAYOUTS
+from cbfocus.benchmark import LAYOUTS
 from cbfocus.sim.registry import TRAINING as SKILL_ENVS
 
-TOOL_SKILLS = tuple(s for s in SKILL_ENVS if SKILLS[s].family in ("tools", "obstacles"))
+TOOL_SKILLS = tuple(s for s in SKILL_ENVS if SKILLS[s].family in ("tools_usage", "obstacle_avoidance"))
 
 
 def recorded_seeds(out: Path, skill: str) -> set[int]:

@@ -17,37 +17,8 @@ from typing import Any, Callable
 import numpy as np
 
 from cbfocus.planner.skills import SKILLS
-from cbfocus.runner.stages import Observation, PredictOptions
-
-
-def observation(env, obs: dict) -> Observation:
-    """A ManiSkill ``rgb+depth+segmentation`` observation as the runner's observation."""
-    from cbfocus.sim.convert import camera_frames, gripper_state, robot_state
-
-    gripper, tcp = gripper_state(env)
-    return Observation(camera_frames(env, obs), robot_state(env), gripper, tcp)
-
-
-# SAPIEN frees its render engine, and with it the lookup tables it builds for the first picture
-# (15-30 s of lavapipe work on this machine), once the last env holding it is collected. An
-# episode per env would pay that every time: the last env made is kept (closed or not), so the
-# next one in this process starts in about half a second.
-_LAST_ENV: list = []
-
-
-def make_env(env_id: str, env_kwargs: dict | None = None, render: bool = False):
-    """A benchmark scene with the cameras on (``obs_mode`` rgb+depth+segmentation unless given)."""
-    import gymnasium as gym
-
-    import cbfocus.sim.tasks  # noqa: F401  (registers the scenes)
-
-    kw = dict(env_kwargs or {})
-    kw.setdefault("obs_mode", "rgb+depth+segmentation")
-    if render:
-        kw["render_mode"] = "rgb_array"
-    env = gym.make(env_id, **kw)
-    _LAST_ENV[:] = [env]   # the previous one goes only now, after the new one holds the engine
-    return env
+from cbfocus.runner.stages import PredictOptions
+from cbfocus.sim.env import make_env, observation, to_numpy
 
 
 def step_limit(env) -> int:
@@ -256,15 +227,13 @@ def _robot_view(obs: dict, focus: dict | None, scale: int = 4) -> np.ndarray:
     (projected centroids) and edges drawn in."""
     import cv2
 
-    from cbfocus.sim.convert import _np as arr
-
     name = next(iter(obs["sensor_data"]))
-    rgb = arr(obs["sensor_data"][name]["rgb"])[0][..., :3].astype(np.uint8)
+    rgb = to_numpy(obs["sensor_data"][name]["rgb"])[0][..., :3].astype(np.uint8)
     img = np.ascontiguousarray(cv2.resize(rgb, (rgb.shape[1] * scale, rgb.shape[0] * scale), interpolation=cv2.INTER_NEAREST))
     if not focus:
         return img
-    K = arr(obs["sensor_param"][name]["intrinsic_cv"])[0]
-    E = arr(obs["sensor_param"][name]["extrinsic_cv"])[0]
+    K = to_numpy(obs["sensor_param"][name]["intrinsic_cv"])[0]
+    E = to_numpy(obs["sensor_param"][name]["extrinsic_cv"])[0]
     uv = {}
     for n in focus.get("nodes", []):
         if n.get("centroid") is None:

@@ -23,7 +23,8 @@ from mani_skill.examples.motionplanning.panda.motionplanner import PandaArmMotio
 from cbfocus.sim.tasks.cube_bin import BIN_WALL, CUBE_HALF
 from cbfocus.sim.tasks.sort_color import REST_Z, SORT
 from cbfocus.sim.tasks.stacking import CENTER
-from cbfocus.sim.tasks.tools import GRIP_AT, HOOK_LEN, TOOL_HALF_H, TOOL_HALF_W, TOOL_LEN
+from cbfocus.sim.tasks.shapes import HOOK_LEN, TOOL_HALF_H, TOOL_HALF_W, TOOL_LEN
+from cbfocus.sim.tasks.tools import GRIP_AT
 
 FINGER_DEPTH = 0.025
 LIFT = 0.12
@@ -322,7 +323,7 @@ def takeover(env, skill: str):
     that grasp; with the hand closed on nothing, open it, rise 5 cm and run the plain expert.
     None where no expert starts from here (a tool skill with the hand closed: the tool may be held
     anywhere along its handle)."""
-    from cbfocus.sim.convert import gripper_state   # the data set's reading of the fingers
+    from cbfocus.sim.env import gripper_state   # the data set's reading of the fingers
 
     plain = SKILL_EXPERTS[skill]
     if not gripper_state(env)[0].closing or skill == "push_stack_to_center":

@@ -11,7 +11,8 @@ import numpy as np
 
 from cbfocus.graph.render import _png, overlay_image
 from cbfocus.perception.segment import OracleSegmenter
-from cbfocus.sim.convert import camera_frames, load_trajectories, replay_episode, skill_graph
+from cbfocus.sim.convert import load_trajectories, replay_episode, skill_graph
+from cbfocus.sim.env import camera_frames
 
 
 def graph_overlay(env, obs, graph, scale: int = 4) -> np.ndarray:

@@ -26,22 +26,13 @@ TRAINING: dict[str, str] = {
     "push_past_obstacle": "CBF-PushPastObstacle-v1",
 }
 COMPOSITIONS: dict[str, str] = {
-    "CBF-CubeOutAndIn-v1": "cube_in_out",
+    "CBF-CubeOutAndIn-v1": "cube_out_in",
     "CBF-SortByColor-v1": "sort_by_color",
-    "CBF-StackingGame-v1": "stacking",
-    "CBF-ToolsUsage-v1": "tools",
-    "CBF-ObstacleAvoidance-v1": "obstacles",
-    "CBF-ObstacleAvoidanceBricks-v1": "obstacles",   # held out: an obstacle shape no training scene has
+    "CBF-StackingGame-v1": "blocks_stacking",
+    "CBF-ToolsUsage-v1": "tools_usage",
+    "CBF-ObstacleAvoidance-v1": "obstacle_avoidance",
+    "CBF-ObstacleAvoidanceBricks-v1": "obstacle_avoidance",   # held out: an obstacle shape no training scene has
 }
-# named scene variations (cbfocus.sim.tasks.base.SceneVariation.named): each scene's own default,
-# none, or the compositions' variation with 4-6 distractors
-VARIATIONS = ("scene", "plain", "clutter")
-# where an atomic tool scene draws its cube (cbfocus.sim.tasks.tools): as in its training scene, or
-# where its family's composition scene puts it
-LAYOUTS = ("training", "composition")
-# the paper's composition success of its scene-graph policy, per family of the results table
-PAPER_COMPOSITION: dict[str, float] = {"cube_out_in": 0.78, "sort_by_color": 0.79, "blocks_stacking": 0.93,
-                                       "tools_usage": 0.88, "obstacle_avoidance": 0.90}
 
 
 def env_class(env_id: str):

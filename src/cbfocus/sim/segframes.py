@@ -70,7 +70,8 @@ def render_frames(env, h5_path, episode: dict, seed: int, n_frames: int, vocabul
     the variation on) after a reset with ``seed``; returns rgb, depth (mm), labels and per-frame meta."""
     import torch
 
-    from cbfocus.sim.convert import _np, id_to_name, recorded_states
+    from cbfocus.sim.convert import recorded_states
+    from cbfocus.sim.env import id_to_name, to_numpy
 
     _, states = recorded_states(h5_path, int(episode["episode_id"]))
     env.reset(seed=seed)
@@ -87,9 +88,9 @@ def render_frames(env, h5_path, episode: dict, seed: int, n_frames: int, vocabul
         u._place_distractors(1)   # clear of the objects where the demonstration has them now
         obs = u.get_obs()
         for cam, data in obs["sensor_data"].items():
-            rgbs.append(_np(data["rgb"])[0].astype(np.uint8))
-            depths.append(np.clip(_np(data["depth"])[0, ..., 0], 0, 65535).astype(np.uint16))
-            labels.append(label_map(_np(data["segmentation"])[0, ..., 0], ids, vocabulary))
+            rgbs.append(to_numpy(data["rgb"])[0].astype(np.uint8))
+            depths.append(np.clip(to_numpy(data["depth"])[0, ..., 0], 0, 65535).astype(np.uint16))
+            labels.append(label_map(to_numpy(data["segmentation"])[0, ..., 0], ids, vocabulary))
             meta.append({"env_id": env.spec.id, "source": Path(h5_path).name, "episode_id": int(episode["episode_id"]),
                          "seed": int(seed), "step": int(t), "camera": cam, "distractors": len(u._distractors),
                          "default_look": bool(u._default_look), "lookalikes": lookalikes})
@@ -101,7 +102,7 @@ _ENVS: dict = {}
 
 def _job(job):
     h5, episode, env_info, seed, n_frames, vocabulary = job
-    from cbfocus.sim.episodes import make_env
+    from cbfocus.sim.env import make_env
     from cbfocus.sim.tasks.base import SceneVariation
 
     key = env_info["env_id"]

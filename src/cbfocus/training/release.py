@@ -30,7 +30,7 @@ from pathlib import Path
 
 import torch
 
-from cbfocus.sim.registry import PAPER_COMPOSITION
+from cbfocus.benchmark import PAPER_COMPOSITION
 
 DATASET_FILE = "dataset.json"   # in a checkpoint folder: the manifest of the data set it was trained on
 

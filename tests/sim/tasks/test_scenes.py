@@ -128,7 +128,7 @@ def test_lookalike_distractors_are_benchmark_objects_labelled_by_their_own_names
     """``lookalikes``: distractors that copy benchmark objects the scene lacks, each labelled by
     the simulator's ids under the name the segmenter is prompted with (the segmenter's frames)."""
     from cbfocus.perception.segment import normalize_name
-    from cbfocus.sim.convert import id_to_name
+    from cbfocus.sim.env import id_to_name
     from cbfocus.sim.segframes import SEG_VARIATION, benchmark_vocabulary, label_map
     from cbfocus.sim.tasks.base import SceneVariation
     from cbfocus.sim.tasks.lookalikes import lookalike_names

@@ -8,7 +8,8 @@ import pytest
 import cbfocus.sim.tasks  # noqa: F401
 from cbfocus.sim.convert import skill_graph
 from cbfocus.sim.registry import bindings
-from cbfocus.sim.tasks.sort_color import ELLIPSE_A, ELLIPSE_B, REST_Z, SORT
+from cbfocus.sim.tasks.shapes import ELLIPSE_A, ELLIPSE_B
+from cbfocus.sim.tasks.sort_color import REST_Z, SORT
 from tests.helpers import put
 
 

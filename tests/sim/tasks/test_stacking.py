@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import cbfocus.sim.tasks  # noqa: F401
-from cbfocus.sim.tasks.base import CUBE_HALF
+from cbfocus.sim.tasks.shapes import CUBE_HALF
 from tests.helpers import put
 
 

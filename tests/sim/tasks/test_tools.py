@@ -14,8 +14,9 @@ from cbfocus.graph.scene_graph import SceneGraph
 from cbfocus.planner.predicates import DisplacedPredicate, StillPredicate
 from cbfocus.planner.skills import LATERAL, LEFT, RIGHT, SKILLS, STILL
 from cbfocus.relations.vocab import Relation
-from cbfocus.sim.convert import gripper_state, skill_graph
-from cbfocus.sim.tasks.base import CUBE_HALF
+from cbfocus.sim.convert import skill_graph
+from cbfocus.sim.env import gripper_state
+from cbfocus.sim.tasks.shapes import CUBE_HALF
 from cbfocus.sim.tasks.tools import DISPLACEMENT, OBSTACLE_SKILLS, SIDEWAYS
 from tests.helpers import shift
 

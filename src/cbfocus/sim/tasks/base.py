@@ -32,9 +32,6 @@ start pose there) and :data:`AFTER_LAST_SUB_SKILL` after the last.
 from __future__ import annotations
 
 import colorsys
-import os
-import tempfile
-from pathlib import Path
 
 import numpy as np
 import sapien
@@ -43,17 +40,17 @@ import torch
 from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import sapien_utils
-from mani_skill.utils.building import actors
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs import Pose
 from pydantic import Field
 
 from cbfocus.config import _Cfg
 from cbfocus.planner.skills import SKILLS
-from cbfocus.sim.registry import VARIATIONS
+from cbfocus.benchmark import VARIATIONS
 from cbfocus.sim.robot import FocusPanda
+from cbfocus.sim.tasks.lookalikes import build_lookalike, lookalike_names
+from cbfocus.sim.tasks.shapes import paint
 
-CUBE_HALF = 0.02
 CAMERA_EYE, CAMERA_TARGET = (0.35, 0.0, 0.45), (-0.05, 0.0, 0.0)
 # what a spent sub-skill budget does (FocusTableEnv's on_budget): go on with the next sub-skill, or
 # end the episode
@@ -67,14 +64,6 @@ BETWEEN_SUB_SKILLS = 110
 AFTER_LAST_SUB_SKILL = 20
 # the region where objects may be placed (world frame; the robot base is at x = -0.615)
 TABLE_REGION = ((-0.22, 0.22), (-0.3, 0.3))
-
-
-def rgba(r: int, g: int, b: int) -> np.ndarray:
-    return np.array([r, g, b, 255]) / 255
-
-
-RED, GREEN, BLUE = rgba(220, 30, 30), rgba(30, 170, 60), rgba(30, 60, 220)
-YELLOW, PURPLE, BROWN = rgba(235, 200, 30), rgba(140, 50, 200), rgba(140, 90, 40)
 
 
 class SceneVariation(_Cfg):
@@ -114,60 +103,6 @@ class SceneVariation(_Cfg):
         if name not in VARIATIONS:
             raise ValueError(f"variation must be one of {VARIATIONS}, got {name!r}")
         return {"scene": None, "plain": cls(), "clutter": cls.clutter()}[name]
-
-
-def _paint(actor, color) -> None:
-    """Set the base colour of every render part of ``actor`` (drops its texture)."""
-    for obj in actor._objs:
-        for comp in obj.components:
-            if isinstance(comp, sapien.render.RenderBodyComponent):
-                for shape in comp.render_shapes:
-                    for part in shape.parts:
-                        part.material.base_color_texture = None
-                        part.material.set_base_color(list(color))
-
-
-def disc_mesh() -> str:
-    """A unit cylinder (radius 1, height 1, axis z) as an OBJ, scaled into ellipses."""
-    from cbfocus.sim.setup import cache_dir
-
-    path = Path(cache_dir()) / "meshes" / "unit_disc.obj"
-    if not path.is_file():
-        import trimesh
-
-        path.parent.mkdir(parents=True, exist_ok=True)
-        # a file of this call's own: workers that start together on a fresh cache each write a
-        # whole file, and the last rename wins (the files are the same)
-        fd, name = tempfile.mkstemp(prefix="unit_disc.", suffix=".tmp.obj", dir=path.parent)
-        os.close(fd)
-        trimesh.creation.cylinder(radius=1.0, height=1.0, sections=48).export(name)
-        os.chmod(name, 0o644)   # mkstemp's file is the owner's only; the cache is shared
-        Path(name).replace(path)
-    return str(path)
-
-
-def build_flat_ellipse(scene, name: str, color, a: float, b: float, thickness: float = 0.002):
-    """A flat, visual-only ellipse on the table (semi-axes ``a`` along x, ``b`` along y)."""
-    bld = scene.create_actor_builder()
-    bld.add_visual_from_file(disc_mesh(), sapien.Pose([0, 0, thickness / 2]), scale=(a, b, thickness),
-                             material=sapien.render.RenderMaterial(base_color=list(color)))
-    bld.initial_pose = sapien.Pose([0, 0, 0])
-    return bld.build_kinematic(name=name)
-
-
-def build_boxes(scene, name: str, parts, color, initial_z: float = 1.0, kinematic: bool = False,
-                density: float | None = None):
-    """An actor of boxes ``(pose, half sizes)``, each with the same collision and visual shape."""
-    b = scene.create_actor_builder()
-    mat = sapien.render.RenderMaterial(base_color=list(color))
-    for pose, half in parts:
-        if density is None:
-            b.add_box_collision(pose, half)
-        else:
-            b.add_box_collision(pose, half, density=density)
-        b.add_box_visual(pose, half, material=mat)
-    b.initial_pose = sapien.Pose([0, 0, initial_z])
-    return b.build_kinematic(name=name) if kinematic else b.build(name=name)
 
 
 def set_xy(actor, xy: torch.Tensor, z: float, yaw: torch.Tensor | None = None) -> None:
@@ -263,9 +198,9 @@ class FocusTableEnv(BaseEnv):
         # drawn only where asked for, so that every other variation's stream stays as it was
         self._default_look = v.default_look > 0 and rng.uniform() < v.default_look
         if v.table_color and not self._default_look:
-            _paint(self.table_scene.table, [*colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(0, 0.4), rng.uniform(0.4, 0.95)), 1])
+            paint(self.table_scene.table, [*colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(0, 0.4), rng.uniform(0.4, 0.95)), 1])
         if v.background_color and not self._default_look:
-            _paint(self.table_scene.ground, [*colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(0, 0.6), rng.uniform(0.2, 0.9)), 1])
+            paint(self.table_scene.ground, [*colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(0, 0.6), rng.uniform(0.2, 0.9)), 1])
         self._distractors = []
         for i in range(rng.randint(v.distractors[0], v.distractors[1] + 1) if v.distractors[1] > 0 else 0):
             self._distractors.append(self._build_distractor(i, rng))
@@ -273,7 +208,6 @@ class FocusTableEnv(BaseEnv):
     def _build_distractor(self, i: int, rng: np.random.RandomState):
         if self.variation.lookalikes > 0 and rng.uniform() < self.variation.lookalikes:
             from cbfocus.perception.segment import normalize_name
-            from cbfocus.sim.tasks.lookalikes import build_lookalike, lookalike_names
 
             taken = set(self.objects) | {normalize_name(d.name) for d in self._distractors}
             free = [n for n in lookalike_names() if n not in taken]
@@ -419,5 +353,3 @@ def episode_limit(skills) -> int:
             + AFTER_LAST_SUB_SKILL)
 
 
-def cube(scene, name: str, color, half: float = CUBE_HALF):
-    return actors.build_cube(scene, half, color=color, name=name, initial_pose=sapien.Pose(p=[0, 0, half + 1.0]))

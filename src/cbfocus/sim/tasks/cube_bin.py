@@ -24,8 +24,8 @@ import torch
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Pose
 
-from cbfocus.sim.tasks.base import (BLUE, BROWN, CUBE_HALF, RED, FocusTableEnv, SceneVariation, build_boxes, cube,
-                                    episode_limit, set_xy)
+from cbfocus.sim.tasks.base import FocusTableEnv, SceneVariation, episode_limit, set_xy
+from cbfocus.sim.tasks.shapes import BLUE, BROWN, CUBE_HALF, RED, build_boxes, cube
 
 BIN_INNER_HALF = 0.08   # inner half side of the square bin (room for the open fingers)
 BIN_WALL = 0.005        # wall half thickness
@@ -34,7 +34,7 @@ __all__ = ["BIN_HEIGHT", "BIN_INNER_HALF", "BIN_WALL", "CUBE_HALF", "CubeBinEnv"
 
 
 class CubeBinEnv(FocusTableEnv):
-    family = "cube_in_out"
+    family = "cube_out_in"
     skills = ("take_out_of_bin", "put_into_bin")
     bindings = {"take_out_of_bin": {"obj": "red cube", "bin": "bin"},
                 "put_into_bin": {"obj": "blue cube", "bin": "bin"}}

@@ -15,7 +15,9 @@ from __future__ import annotations
 import functools
 from typing import Callable
 
-from cbfocus.sim.tasks.base import BLUE, CUBE_HALF, GREEN, PURPLE, RED, YELLOW, build_flat_ellipse, cube
+from cbfocus.sim.tasks.shapes import (APPLE_R, BANANA_ARC, BANANA_R, BLUE, CUBE_HALF, ELLIPSE_A, ELLIPSE_B, GREEN,
+                                      OBSTACLE_HALF, PURPLE, RED, TOOL_HALF_H, TOOL_LEN, YELLOW, build_apple,
+                                      build_banana, build_flat_ellipse, build_l_tool, build_obstacle, build_stick, cube)
 
 # name -> (build(scene, actor name), resting height of its origin, reach from its origin in the table plane)
 _Builder = Callable[[object, str], object]
@@ -23,9 +25,6 @@ _Builder = Callable[[object, str], object]
 
 @functools.cache
 def _table() -> dict[str, tuple[_Builder, float, float]]:
-    from cbfocus.sim.tasks.sort_color import APPLE_R, BANANA_ARC, BANANA_R, ELLIPSE_A, ELLIPSE_B, build_apple, build_banana
-    from cbfocus.sim.tasks.tools import OBSTACLE_HALF, TOOL_HALF_H, TOOL_LEN, build_l_tool, build_obstacle, build_stick
-
     def ellipse(color):
         return lambda scene, name: build_flat_ellipse(scene, name, color, ELLIPSE_A, ELLIPSE_B)
 

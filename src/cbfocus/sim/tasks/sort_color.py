@@ -19,59 +19,20 @@ Composition scene ``CBF-SortByColor-v1``: the three objects and three ellipses, 
 from __future__ import annotations
 
 import numpy as np
-import sapien
 import torch
 
 from mani_skill.utils.registration import register_env
 
-from cbfocus.sim.tasks.base import (CUBE_HALF, GREEN, RED, YELLOW, FocusTableEnv, SceneVariation, build_flat_ellipse,
-                                    cube, episode_limit, rgba, set_xy, spread)
+from cbfocus.sim.tasks.base import FocusTableEnv, SceneVariation, episode_limit, set_xy, spread
+from cbfocus.sim.tasks.shapes import (APPLE_R, BANANA_R, CUBE_HALF, ELLIPSE_A, ELLIPSE_B, GREEN, RED, YELLOW, build_apple,
+                                      build_banana, build_flat_ellipse, cube)
 
-ELLIPSE_A, ELLIPSE_B = 0.06, 0.04
-APPLE_R = 0.025
-BANANA_R, BANANA_ARC, BANANA_SEGMENTS = 0.013, 0.08, 4   # capsule radius, arc radius, segments over 90 degrees
-STEM = rgba(90, 60, 20)
 
 # skill -> (object name, ellipse name)
 SORT = {"place_apple_on_ellipse": ("apple", "red ellipse"),
         "place_banana_on_ellipse": ("banana", "yellow ellipse"),
         "place_cube_on_ellipse": ("green cube", "green ellipse")}
 REST_Z = {"apple": APPLE_R, "banana": BANANA_R, "green cube": CUBE_HALF}
-
-
-def banana_points() -> np.ndarray:
-    """Centre line of the banana in its own frame: the middle at the origin, tangent +x, bending to +y."""
-    th = np.linspace(-np.pi / 4, np.pi / 4, BANANA_SEGMENTS + 1)
-    return np.stack([BANANA_ARC * np.sin(th), BANANA_ARC * (1 - np.cos(th)), np.zeros_like(th)], 1)
-
-
-def build_apple(scene):
-    b = scene.create_actor_builder()
-    b.add_sphere_collision(radius=APPLE_R)
-    # a flat base (invisible, inside the sphere but for its bottom 1 mm), as real apples have:
-    # a lone sphere would roll away after release, since PhysX has no rolling friction
-    b.add_box_collision(sapien.Pose([0, 0, -APPLE_R + 0.003]), [0.01, 0.01, 0.003])
-    b.add_sphere_visual(radius=APPLE_R, material=sapien.render.RenderMaterial(base_color=list(RED)))
-    # the stem is visual only, so that it never props the hand open
-    b.add_capsule_visual(sapien.Pose([0, 0, APPLE_R + 0.004], [0.7071068, 0, -0.7071068, 0]), radius=0.003,
-                         half_length=0.005, material=sapien.render.RenderMaterial(base_color=list(STEM)))
-    b.initial_pose = sapien.Pose([0, 0, APPLE_R + 1.0])
-    return b.build(name="apple")
-
-
-def build_banana(scene):
-    b = scene.create_actor_builder()
-    mat = sapien.render.RenderMaterial(base_color=list(YELLOW))
-    pts = banana_points()
-    for p0, p1 in zip(pts[:-1], pts[1:]):
-        mid, d = (p0 + p1) / 2, p1 - p0
-        yaw = np.arctan2(d[1], d[0])
-        pose = sapien.Pose(mid, [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])   # capsules lie along their x axis
-        half = float(np.linalg.norm(d)) / 2
-        b.add_capsule_collision(pose, radius=BANANA_R, half_length=half)
-        b.add_capsule_visual(pose, radius=BANANA_R, half_length=half, material=mat)
-    b.initial_pose = sapien.Pose([0, 0, BANANA_R + 1.0])
-    return b.build(name="banana")
 
 
 class SortColorEnv(FocusTableEnv):

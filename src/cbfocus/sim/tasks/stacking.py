@@ -30,8 +30,8 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
-from cbfocus.sim.tasks.base import (CUBE_HALF, GREEN, PURPLE, RED, FocusTableEnv, SceneVariation, build_flat_ellipse,
-                                    cube, episode_limit, rgba, set_xy)
+from cbfocus.sim.tasks.base import FocusTableEnv, SceneVariation, episode_limit, set_xy
+from cbfocus.sim.tasks.shapes import CUBE_HALF, GREEN, PURPLE, RED, build_flat_ellipse, cube, rgba
 
 CENTER_RADIUS = 0.05
 CENTER = (0.0, 0.0)
@@ -47,7 +47,7 @@ def _polar(n: int, r0: float, r1: float, spread: float) -> torch.Tensor:
 
 
 class StackingEnv(FocusTableEnv):
-    family = "stacking"
+    family = "blocks_stacking"
     case = "blocked"        # "blocked", "stacked" or "random" (the composition: drawn per episode)
     skills = ("push_stack_to_center", "lift_cube_to_center", "stack_cube")
     bindings = {"push_stack_to_center": {"obj": "red cube", "top": "green cube"},

@@ -52,32 +52,24 @@ training scene shows.
 
 from __future__ import annotations
 
-import sapien
 import torch
 
 from mani_skill.utils.registration import register_env
 
 from cbfocus.planner.skills import DISPLACEMENT, LATERAL, STILL
-from cbfocus.sim.registry import LAYOUTS   # "training" (y in [-0.08, 0.08] m) or "composition"
-from cbfocus.sim.tasks.base import (BLUE, CUBE_HALF, GREEN, RED, YELLOW, FocusTableEnv, SceneVariation, build_boxes,
-                                    cube, episode_limit, rgba, set_xy)
+from cbfocus.benchmark import LAYOUTS   # "training" (y in [-0.08, 0.08] m) or "composition"
+from cbfocus.sim.tasks.base import FocusTableEnv, SceneVariation, episode_limit, set_xy
+from cbfocus.sim.tasks.shapes import (BLUE, CUBE_HALF, GREEN, RED, TOOL_HALF_H, YELLOW, build_l_tool, build_obstacle,
+                                      build_stick, cube)
 
-TOOL_LEN, TOOL_HALF_W, TOOL_HALF_H = 0.2, 0.0125, 0.0125     # handle (and stick) length, half width, half height
-HOOK_LEN = 0.07                                              # how far the hook sticks out sideways
 GRIP_AT = 0.08                                               # where the hand holds a tool, from its back end
 PULL_SKILLS = ("pull_cube_with_tool", "pull_around_obstacle_left", "pull_around_obstacle_right")
 PUSH_SKILLS = ("push_cube_with_stick", "push_past_obstacle")
 OBSTACLE_SKILLS = ("pull_around_obstacle_left", "pull_around_obstacle_right", "push_past_obstacle")
 # the side each family-5 stroke moves its cube to, along y (+1: left, as seen from the robot)
 SIDEWAYS = {"pull_around_obstacle_left": 1.0, "pull_around_obstacle_right": -1.0, "push_past_obstacle": 1.0}
-OBSTACLE_HALF = (0.015, 0.04, 0.02)      # a block lying across the path
-BRICK_HALF = 0.012                       # the held-out shape: three bricks in a row
 PULL_OBSTACLE_BEHIND = 0.22              # how far behind the pulled cube the block lies
 PUSH_OBSTACLE_AHEAD = 0.09               # how far in front of the pushed cube
-# the blocks' colours: the pull obstacle charcoal, the push obstacle ivory, so that a segmenter
-# told their names can tell the two apart in the composition scenes, which hold both; both grey
-# enough to carry no colour word (cbfocus.perception.segment.color_name)
-OBSTACLE_COLORS = {"pull_obstacle": rgba(60, 60, 65), "push_obstacle": rgba(225, 220, 205)}
 
 
 def tool_bindings(skills, reverse: bool = False) -> dict[str, dict[str, str]]:
@@ -93,34 +85,12 @@ def tool_bindings(skills, reverse: bool = False) -> dict[str, dict[str, str]]:
     return out
 
 
-def build_obstacle(scene, name: str, bricks: bool):
-    """A loose block (it moves when hit, which the predicates check), or three bricks in a row."""
-    if bricks:
-        h = BRICK_HALF
-        parts = [(sapien.Pose([0, y, h]), [h, h, h]) for y in (-OBSTACLE_HALF[1] + h, 0.0, OBSTACLE_HALF[1] - h)]
-    else:
-        parts = [(sapien.Pose([0, 0, OBSTACLE_HALF[2]]), list(OBSTACLE_HALF))]
-    return build_boxes(scene, name, parts, OBSTACLE_COLORS[name], density=2000)
-
-
-HANDLE = (sapien.Pose([TOOL_LEN / 2, 0, 0]), [TOOL_LEN / 2, TOOL_HALF_W, TOOL_HALF_H])
-HOOK = (sapien.Pose([TOOL_LEN - TOOL_HALF_W, TOOL_HALF_W + HOOK_LEN / 2, 0]), [TOOL_HALF_W, HOOK_LEN / 2, TOOL_HALF_H])
-
-
-def build_l_tool(scene, name: str, color):
-    return build_boxes(scene, name, [HANDLE, HOOK], color, initial_z=TOOL_HALF_H + 1.0)
-
-
-def build_stick(scene, name: str, color):
-    return build_boxes(scene, name, [HANDLE], color, initial_z=TOOL_HALF_H + 1.0)
-
-
 def _u(n: int, lo: float, hi: float) -> torch.Tensor:
     return lo + torch.rand(n) * (hi - lo)
 
 
 class ToolsEnv(FocusTableEnv):
-    family = "tools"
+    family = "tools_usage"
     skills = ("pull_cube_with_tool", "push_cube_with_stick")
     case = "fixed"          # "fixed" or "random" (the composition may swap the cubes' roles per episode)
     pull_side = "left"      # family 5: the side a pull passes its block on; "random" draws it per episode
@@ -238,7 +208,7 @@ class ToolsUsageEnv(ToolsEnv):
 
 
 class ObstacleEnv(ToolsEnv):
-    family = "obstacles"
+    family = "obstacle_avoidance"
 
     def episode_skills(self) -> list[str]:
         if len(self.skills) == 1:
