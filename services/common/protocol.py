@@ -13,7 +13,7 @@ from typing import Any, Iterable, TypeVar
 import numpy as np
 from fastapi import Request
 from fastapi.responses import Response
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel, ConfigDict, ValidationError
 from pydantic.functional_validators import PlainValidator
 from pydantic.json_schema import WithJsonSchema
 from typing_extensions import Annotated
@@ -23,6 +23,12 @@ from cbfocus import wire
 MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
 JSON_TYPE = "application/json"
 M = TypeVar("M", bound=BaseModel)
+
+
+class StrictModel(BaseModel):
+    """A request or response body of the stack: unknown fields are refused (a 422 naming them), arrays allowed."""
+
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
 
 
 class ServiceError(Exception):
@@ -59,6 +65,16 @@ def check_array(a: np.ndarray, field: str, *, dtypes: Iterable[str] | None = Non
     if finite and np.issubdtype(a.dtype, np.floating) and not np.isfinite(a).all():
         raise ServiceError(422, "contains NaN or inf", field)
     return a
+
+
+def check_goals(goals: dict, names) -> dict[str, np.ndarray]:
+    """Straight-line goals: each names one of ``names`` and is 3 finite numbers (else a 422)."""
+    out = {}
+    for k, v in goals.items():
+        if k not in names or len(v) != 3 or not np.isfinite(v).all():
+            raise ServiceError(422, f"goal for {k!r} must name an object and be 3 finite numbers", f"goals.{k}")
+        out[k] = np.asarray(v, np.float32)
+    return out
 
 
 _KIND_CODES = {"float": "f", "int": "i", "uint": "u", "bool": "b"}   # numpy's dtype.kind of each

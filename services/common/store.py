@@ -3,12 +3,20 @@ bypassed (reads miss, writes are dropped) and a reconnect is tried every few sec
 
 from __future__ import annotations
 
+import hashlib
 import time
 
 import redis.asyncio as aioredis
 from redis.exceptions import RedisError
 
 RETRY_AFTER_S = 2.0
+
+
+def graph_key(episode_id: str, frame: int, sub_goal: str, digest: str) -> str:
+    """Where a focused graph is kept in Redis: its episode, frame, sub-goal and content digest (the graph
+    service writes it, the planner hands the key on)."""
+    sg = hashlib.sha256(sub_goal.encode()).hexdigest()[:8]
+    return f"{episode_id}:{frame}:{sg}:{digest[:16]}"
 
 
 class RedisStore:

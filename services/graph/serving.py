@@ -3,7 +3,6 @@ with the GAT, cache graphs and features in Redis (bypassed while Redis is down).
 
 from __future__ import annotations
 
-import hashlib
 
 import numpy as np
 
@@ -16,13 +15,8 @@ from services.common.app import Metrics
 from services.common.model import load_policy
 from services.common.protocol import ServiceError, check_array
 from services.common.settings import StackSettings
-from services.common.store import RedisStore
+from services.common.store import RedisStore, graph_key
 from services.graph.protocol import EncodeResponse, GraphRequest, GraphResponse
-
-
-def graph_key(episode_id: str, frame: int, sub_goal: str, digest: str) -> str:
-    sg = hashlib.sha256(sub_goal.encode()).hexdigest()[:8]
-    return f"{episode_id}:{frame}:{sg}:{digest[:16]}"
 
 
 def to_scene_graph(req: GraphRequest, state_dim: int, field: str = "graph") -> SceneGraph:

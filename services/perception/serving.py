@@ -5,28 +5,15 @@ from __future__ import annotations
 import logging
 
 from cbfocus.graph.builder import FocusError, GraphBuilder, Perception, perceive_scene
-from cbfocus.perception.segment import SegmentationError, make_segmenter
-from cbfocus.relations.geometric import GeometricRelations
+from cbfocus.perception.segment import SegmentationError
 from services.common.protocol import ServiceError
-from services.common.settings import SHIPPED_SEGMENTER, StackSettings
-from services.perception.protocol import (
-    NodeOut, SegmentRequest, SegmentResponse, tcp_of, to_camera_frames, to_focus_objects,
-)
+from services.common.backends import make_builder
+from services.common.settings import StackSettings
+from services.common.observation import tcp_of, to_camera_frames
+from services.perception.protocol import NodeOut, SegmentRequest, SegmentResponse, to_focus_objects
 
 
 log = logging.getLogger("cbfocus.services")
-
-
-def make_builder(s: StackSettings) -> GraphBuilder:
-    if s.segmenter == "oracle":
-        log.warning("CBF_SEGMENTER=oracle: object masks come from the simulator's segmentation ids, which no real "
-                    "camera has; a robot needs CBF_SEGMENTER=learned (or color, onnx)")
-    kw = {}
-    if s.segmenter == "onnx":
-        kw = {"encoder_path": s.sam_encoder or "", "decoder_path": s.sam_decoder or ""}
-    elif s.segmenter == "learned":
-        kw = {"checkpoint": s.segmenter_checkpoint or str(SHIPPED_SEGMENTER)}
-    return GraphBuilder(make_segmenter(s.segmenter, **kw), GeometricRelations(), points_per_node=s.points_per_node)
 
 
 def perceive(builder: GraphBuilder, req: SegmentRequest) -> Perception:

@@ -22,9 +22,8 @@ from cbfocus.graph.scene_graph import Edge, Node, SceneGraph
 from cbfocus.planner.completion import CompletionContext, CompletionResult
 from cbfocus.relations.base import RelationBackend
 from cbfocus.runner import Encoded, Observation, PolicyInfo, PredictOptions
-from services.common.protocol import MSGPACK_TYPES, ServiceError
+from services.common.protocol import MSGPACK_TYPES, ServiceError, check_goals
 from services.common.settings import StackSettings
-from services.relations.serving import check_goals
 
 MSGPACK = MSGPACK_TYPES[0]
 SERVICES = ("perception", "relations", "graph", "policy")

@@ -8,8 +8,7 @@ from cbfocus.graph.builder import GraphBuilder
 from cbfocus.runner import LocalStages
 from services.common.model import load_policy
 from services.common.settings import StackSettings
-from services.perception.serving import make_builder
-from services.relations.serving import make_backend
+from services.common.backends import make_backend, make_builder
 
 
 def embedded_stages(settings: StackSettings, detector) -> LocalStages:

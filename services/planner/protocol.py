@@ -1,19 +1,15 @@
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from cbfocus.planner.plan import Plan
 from cbfocus.policy.info import PolicyInfo
 from cbfocus.runner import SubGoalResult
-from services.common.protocol import NDArray
-from services.perception.protocol import CameraFrameIn, GripperIn
+from services.common.protocol import NDArray, StrictModel
+from services.common.observation import CameraFrameIn, GripperIn
 
 
-class _M(BaseModel):
-    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
-
-
-class EpisodeRequest(_M):
+class EpisodeRequest(StrictModel):
     instruction: str = Field(min_length=1, max_length=2000)
     episode_id: str | None = Field(None, min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.\-]+$")
     observation: "ObservationIn | None" = Field(None, description=(
@@ -25,21 +21,21 @@ class EpisodeRequest(_M):
         "sub-goal starts; unset: the planner's setting (CBF_RETURN_TO_START)"))
 
 
-class EpisodeResponse(_M):
+class EpisodeResponse(StrictModel):
     episode_id: str
     plan: Plan
     scene: dict | None = Field(None, description=(
         "the scene the plan was made from: {objects: [{name, color, centroid}], edges: [[src, relation, dst]]}"))
 
 
-class ObservationIn(_M):
+class ObservationIn(StrictModel):
     frames: list[CameraFrameIn] = Field(min_length=1, max_length=8)
     robot_state: NDArray = Field(description="(S,) joint state")
     gripper: GripperIn
     goals: dict[str, list[float]] = Field(default_factory=dict, description="object -> straight-line goal, for 'blocking'")
 
 
-class ActRequest(_M):
+class ActRequest(StrictModel):
     episode_id: str = Field(min_length=1, max_length=128)
     step: int = Field(ge=0, le=2**63 - 1)
     observation: ObservationIn
@@ -64,7 +60,7 @@ class PlannerMetadata(PolicyInfo):
         "set when the served segmenter is another kind than the one whose masks the policy was trained on"))
 
 
-class FocusNode(_M):
+class FocusNode(StrictModel):
     name: str
     role: str
     centroid: list[float] | None     # world frame, metres; None when the node has no points
@@ -73,13 +69,13 @@ class FocusNode(_M):
     from_memory: bool = False        # no camera showed it in this frame: node memory carried its points
 
 
-class FocusEdge(_M):
+class FocusEdge(StrictModel):
     src: str
     relation: str
     dst: str
 
 
-class ActResponse(_M):
+class ActResponse(StrictModel):
     episode_id: str
     step: int
     actions: NDArray                 # (n_action_steps, action_dim); (0, action_dim) once the episode is done
@@ -97,7 +93,7 @@ class ActResponse(_M):
     timing_ms: dict[str, float] = {}
 
 
-class EpisodeStatus(_M):
+class EpisodeStatus(StrictModel):
     episode_id: str
     instruction: str
     plan: Plan

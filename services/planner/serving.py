@@ -19,15 +19,15 @@ from services.common.app import InferenceExecutor, Metrics
 from services.common.protocol import ServiceError, check_array
 from services.common.settings import StackSettings
 from services.common.store import RedisStore
-from services.graph.serving import graph_key
-from services.perception.protocol import tcp_of, to_camera_frames
+from services.common.observation import tcp_of, to_camera_frames
 from services.planner.downstream import SERVICES, Downstream, HttpStages, PolicyMeta, log
 from services.planner.protocol import (
     ActRequest, ActResponse, EpisodeRequest, EpisodeResponse, EpisodeStatus, FocusEdge, FocusNode, ObservationIn,
     PlannerMetadata,
 )
 from services.planner.state import EpisodeStateStore
-from services.relations.serving import make_backend
+from services.common.backends import make_backend
+from services.common.store import graph_key
 
 def make_backends(s: StackSettings):
     """(decomposer, completion detector) from the settings."""

@@ -2,16 +2,12 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from services.common.protocol import NDArray
-
-
-class _M(BaseModel):
-    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
+from services.common.protocol import NDArray, StrictModel
 
 
-class PredictRequest(_M):
+class PredictRequest(StrictModel):
     features: NDArray = Field(description="(t, G) graph features of the last t <= T_o frames, oldest first")
     states: NDArray = Field(description="(t, S) robot states of the same frames")
     text: str = Field(min_length=1, max_length=1000, description="sub-goal text")
@@ -20,7 +16,7 @@ class PredictRequest(_M):
     seed: int | None = Field(None, ge=0, le=2**63 - 1)
 
 
-class PredictResponse(_M):
+class PredictResponse(StrictModel):
     actions: NDArray
     executable: NDArray
     sampler: str

@@ -6,28 +6,11 @@ import numpy as np
 
 from cbfocus.graph.builder import infer_edges
 from cbfocus.graph.scene_graph import Node, Role
-from cbfocus.relations.base import GripperState, RelationBackend
-from cbfocus.relations.geometric import GeometricRelations
-from services.common.protocol import ServiceError, check_array
+from cbfocus.relations.base import GripperState
+from services.common.backends import make_backend
+from services.common.protocol import ServiceError, check_array, check_goals
 from services.common.settings import StackSettings
 from services.relations.protocol import EdgeOut, RelationsRequest, RelationsResponse
-
-
-def make_backend(s: StackSettings) -> RelationBackend:
-    if s.relations_backend == "vlm":
-        from services.relations.vlm import VLMRelations
-        return VLMRelations(s.vlm_base_url or "", s.vlm_model or "", s.vlm_api_key, s.vlm_timeout_s, GeometricRelations())
-    return GeometricRelations()
-
-
-def check_goals(goals: dict, names) -> dict[str, np.ndarray]:
-    """Straight-line goals: each names one of ``names`` and is 3 finite numbers (else a 422)."""
-    out = {}
-    for k, v in goals.items():
-        if k not in names or len(v) != 3 or not np.isfinite(v).all():
-            raise ServiceError(422, f"goal for {k!r} must name an object and be 3 finite numbers", f"goals.{k}")
-        out[k] = np.asarray(v, np.float32)
-    return out
 
 
 class RelationsServing:

@@ -16,7 +16,7 @@ from cbfocus.relations.base import ObjectCloud, RelationQuery
 from cbfocus.relations.geometric import GeometricRelations
 from services.common.openai_compat import ChatJSON
 from services.planner.llm import LLMCompletion, LLMDecomposer
-from services.relations.vlm import VLMRelations
+from services.common.vlm import VLMRelations
 from tests.stack import free_ports
 
 
