@@ -136,6 +136,9 @@ class RetryConfig(_Cfg):
 
 
 class PolicyConfig(_Cfg):
+    # the policy type (cbfocus.policies): which network this config builds and which observation
+    # the stack serves it; a checkpoint or training state from before types read as "scene_graph"
+    type: str = Field("scene_graph", pattern=r"^[a-z][a-z0-9_]{0,63}$")
     preset: str = "cpu"
     state_dim: int = 9               # 7 arm joints + 2 finger joints
     action_dim: int = 8              # 7 joint targets + gripper

@@ -73,7 +73,7 @@ def test_checkpoint_roundtrip_and_errors(tmp_path, tiny):
     assert doc["type"] == "scene_graph"               # the checkpoint names its policy type
     doc["type"] = "diffusion_policy"
     (tmp_path / "ck" / "config.json").write_text(json.dumps(doc))
-    with pytest.raises(CheckpointError, match="'diffusion_policy' policy"):
+    with pytest.raises(CheckpointError, match="unknown policy type 'diffusion_policy'"):
         load_checkpoint(tmp_path / "ck")
     del doc["type"]                                   # one written before types were named: a scene-graph policy
     (tmp_path / "ck" / "config.json").write_text(json.dumps(doc))

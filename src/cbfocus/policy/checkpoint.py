@@ -32,12 +32,13 @@ from safetensors.torch import save_file
 import cbfocus
 from cbfocus.config import PolicyConfig
 from cbfocus.graph.scene_graph import ROLES
+from cbfocus.policies.registry import UnknownPolicyType, build_policy_net, get_policy_type
 from cbfocus.policy.normalizer import PolicyNormalizer
 from cbfocus.relations.vocab import RELATIONS
 
 FORMAT = "cbfocus-policy"
 VERSION = 1
-POLICY_TYPE = "scene_graph"   # the policy type this library builds (a checkpoint that names none is one)
+DEFAULT_TYPE = "scene_graph"   # the policy type of a checkpoint that names none (one from before types)
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 
@@ -84,7 +85,7 @@ def save_checkpoint(path: str | os.PathLike, net: torch.nn.Module, config: Polic
     save_file(tensors, str(tmp / WEIGHTS_FILE))
     cid = _digest(tmp / WEIGHTS_FILE)
     doc = {
-        "format": FORMAT, "version": VERSION, "type": POLICY_TYPE, "library_version": cbfocus.__version__,
+        "format": FORMAT, "version": VERSION, "type": config.type, "library_version": cbfocus.__version__,
         "policy": json.loads(config.model_dump_json()),
         "relations": [r.value for r in RELATIONS], "roles": [r.value for r in ROLES],
         "checkpoint_id": cid, "meta": meta or {},
@@ -123,12 +124,19 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
     if doc.get("version") != VERSION:
         raise CheckpointError(f"{cfg_file}: checkpoint version {doc.get('version')} is not supported "
                               f"(this library reads version {VERSION})")
-    if doc.get("type", POLICY_TYPE) != POLICY_TYPE:
-        raise CheckpointError(f"{cfg_file}: a {doc.get('type')!r} policy; this library builds {POLICY_TYPE!r} policies")
+    kind = doc.get("type", DEFAULT_TYPE)
+    try:
+        get_policy_type(kind)
+    except UnknownPolicyType as exc:
+        raise CheckpointError(f"{cfg_file}: {exc}") from None
     if doc.get("relations") != [r.value for r in RELATIONS] or doc.get("roles") != [r.value for r in ROLES]:
         raise CheckpointError(f"{cfg_file}: relation or role vocabulary differs from this library's")
     try:
-        config = PolicyConfig.model_validate(doc["policy"])
+        policy = doc["policy"]
+        if isinstance(policy, dict) and policy.get("type", kind) != kind:
+            raise CheckpointError(f"{cfg_file}: the policy config's type {policy['type']!r} is not the "
+                                  f"checkpoint's {kind!r}")
+        config = PolicyConfig.model_validate({**policy, "type": kind} if isinstance(policy, dict) else policy)
     except (KeyError, ValidationError) as exc:
         raise CheckpointError(f"{cfg_file}: invalid policy config: {exc}") from None
     try:
@@ -149,9 +157,8 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
 
 
 def build_net(ckpt: Checkpoint):
-    from cbfocus.models.policy_net import FocusPolicyNet
-
-    net = FocusPolicyNet(ckpt.config)
+    """The checkpoint's network (its policy type's, :mod:`cbfocus.policies`), its weights loaded."""
+    net = build_policy_net(ckpt.config)
     try:
         missing, unexpected = net.load_state_dict(ckpt.state_dict, strict=False)
     except RuntimeError as exc:  # shape mismatches

@@ -55,6 +55,8 @@ class PolicyInfo(BaseModel):
     model_config = ConfigDict(extra="ignore", frozen=True, populate_by_name=True)
 
     type: str = Field("scene_graph", description="the policy type (the checkpoint's config.json names it)")
+    observation: str = Field("graph", description=(
+        "what the stack serves this policy type each frame: 'graph' (the focused scene graph), 'rgb' or 'points'"))
     checkpoint_id: str = Field(description="the start of the sha256 of the checkpoint's weights file")
     fresh: bool = Field(False, description="untrained, seeded weights: no checkpoint was given")
     preset: str = "cpu"
@@ -91,7 +93,10 @@ class PolicyInfo(BaseModel):
     @classmethod
     def of(cls, cfg: PolicyConfig, checkpoint_id: str, skill_texts: Mapping[str, str] | None = None, *,
            backend: str = "torch", fresh: bool = False, masks: str = ORACLE_MASKS) -> "PolicyInfo":
-        return cls(checkpoint_id=checkpoint_id, fresh=fresh, preset=cfg.preset, backend=backend,
+        from cbfocus.policies.registry import get_policy_type
+
+        return cls(type=cfg.type, observation=get_policy_type(cfg.type).observation, checkpoint_id=checkpoint_id,
+                   fresh=fresh, preset=cfg.preset, backend=backend,
                    state_dim=cfg.state_dim, action_dim=cfg.action_dim, graph_feature_dim=cfg.gat.out_dim,
                    horizon=cfg.horizon, n_obs_steps=cfg.n_obs_steps, n_action_steps=cfg.n_action_steps,
                    obs_stride=cfg.obs_stride, max_nodes=cfg.gat.max_nodes, points_per_node=cfg.points_per_node,

@@ -17,6 +17,7 @@ from cbfocus.graph.scene_graph import SceneGraph
 from cbfocus.graph.tensors import graph_arrays
 from cbfocus.lru import LRU
 from cbfocus.models.text import TextEncoder, make_text_encoder
+from cbfocus.policies.registry import build_policy_net, get_policy_type
 from cbfocus.policy.backends import OnnxBackend, TorchBackend, checkpoint_onnx_dir, export_onnx
 from cbfocus.policy.checkpoint import CheckpointError, build_net, load_checkpoint
 from cbfocus.policy.diffusion import SchedulerCache
@@ -35,6 +36,16 @@ class ActionChunk:
     sampler: str
     steps: int
     timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def check_graph_observation(cfg: PolicyConfig) -> None:
+    """Raise :class:`CheckpointError` unless ``cfg``'s policy type is served the focused scene
+    graph, the observation this class stacks (types of other observations need their own
+    processor and are refused here rather than fed graphs)."""
+    obs = get_policy_type(cfg.type).observation
+    if obs != "graph":
+        raise CheckpointError(f"a {cfg.type!r} policy is served {obs!r} observations; this policy class stacks "
+                              f"focused scene graphs, so serve it with its own type's processor")
 
 
 def smooth_joint_targets(actions: np.ndarray, width: int) -> np.ndarray:
@@ -116,6 +127,7 @@ class FocusPolicy:
         the cache folder ``$CBF_CACHE/onnx/<checkpoint_id>/`` (see
         :func:`~cbfocus.policy.backends.checkpoint_onnx_dir`); the checkpoint folder is only read."""
         ck = load_checkpoint(path)
+        check_graph_observation(ck.config)
         if backend == "torch":
             be = TorchBackend(build_net(ck), device)
         elif backend == "onnx":
@@ -136,12 +148,11 @@ class FocusPolicy:
         import tempfile
 
         from cbfocus.config import preset
-        from cbfocus.models.policy_net import FocusPolicyNet
         from cbfocus.policy.normalizer import RangeNormalizer
 
         cfg = preset(preset_name)
         torch.manual_seed(seed)
-        net = FocusPolicyNet(cfg).eval()
+        net = build_policy_net(cfg).eval()
         ones = lambda n: RangeNormalizer(-np.ones(n, np.float32), np.ones(n, np.float32))  # noqa: E731
         norm = PolicyNormalizer(ones(cfg.state_dim), ones(cfg.action_dim))
         cid = f"fresh-{preset_name}-seed{seed}"

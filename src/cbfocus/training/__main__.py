@@ -13,6 +13,7 @@ import argparse
 
 from cbfocus.config import PRESETS, TrainConfig, preset
 from cbfocus.models.text import make_text_encoder
+from cbfocus.policies.registry import UnknownPolicyType, get_policy_type
 from cbfocus.policy.checkpoint import CheckpointError
 from cbfocus.training.dataset import EpisodeStore
 from cbfocus.training.trainer import Trainer
@@ -54,6 +55,8 @@ def main(argv=None) -> int:
                          "features concatenated in their slot order")
     ap.add_argument("--no-relations", action="store_true",
                     help="the no-edges ablation: the relation types never reach the GAT (as in the published code)")
+    ap.add_argument("--policy-type", help="the policy type to train (cbfocus.policies; default: scene_graph, or "
+                                          "--init-from's type); another package's types come through CBF_POLICY_TYPES")
     ap.add_argument("--fresh", action="store_true", help="discard an existing training state in --out")
     ap.add_argument("--init-from", help="a policy checkpoint to start the weights from (fine-tuning); "
                                         "the optimizer, schedule and normalizer start anew")
@@ -78,6 +81,15 @@ def main(argv=None) -> int:
             init_cfg = load_checkpoint(args.init_from).config
         except (CheckpointError, OSError) as exc:
             ap.error(str(exc))
+    kind = args.policy_type or (init_cfg.type if init_cfg is not None else None)
+    if kind is not None:
+        try:
+            get_policy_type(kind)
+        except UnknownPolicyType as exc:
+            ap.error(str(exc))
+        if init_cfg is not None and init_cfg.type != kind:
+            ap.error(f"--init-from is a {init_cfg.type!r} policy, not a {kind!r} one")
+        overrides["type"] = kind
     if args.action_space is not None:
         overrides["action_space"] = args.action_space
     elif init_cfg is not None:

@@ -37,6 +37,7 @@ from tqdm.auto import tqdm
 from cbfocus.config import GATConfig, PolicyConfig, TrainConfig, UNetConfig
 from cbfocus.graph.tensors import NUM_RELATIONS, edges_from_bits
 from cbfocus.models.policy_net import Denoiser, FocusPolicyNet, check_history_growth, longer_history
+from cbfocus.policies.registry import build_policy_net
 from cbfocus.models.text import TextEncoder
 from cbfocus.policy.checkpoint import save_checkpoint
 from cbfocus.policy.diffusion import training_scheduler
@@ -263,7 +264,7 @@ class Trainer:
         self.texts = store.texts
         self.text_table = torch.as_tensor(text_encoder.encode(self.texts), dtype=torch.float32, device=self.device)
         torch.manual_seed(tcfg.seed)
-        self.net = FocusPolicyNet(cfg).to(self.device)
+        self.net = build_policy_net(cfg).to(self.device)
         if init is not None:
             weights = init.state_dict
             if init.config.n_obs_steps != cfg.n_obs_steps:
@@ -411,7 +412,7 @@ class Trainer:
 
     def save_policy(self, name: str = "checkpoint") -> Path:
         """The EMA weights as a policy checkpoint."""
-        ema_net = FocusPolicyNet(self.cfg)
+        ema_net = build_policy_net(self.cfg)
         ema_net.load_state_dict(self.net.state_dict())
         self.ema.copy_to(ema_net.parameters())
         path = self.out / name
