@@ -18,6 +18,7 @@ COPY scripts scripts
 COPY src src
 COPY services services
 COPY clients clients
+COPY harness harness
 # the shipped checkpoint, served by default (CBF_CHECKPOINT overrides it; "fresh" asks for the untrained stand-in)
 COPY checkpoints checkpoints
 RUN PYTHON=python3 scripts/setup.sh /opt/venv

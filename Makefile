@@ -40,7 +40,7 @@ TRAIN_CMD = $(PY) -m cbfocus.training --store $(DATA)/skills.zarr --out $(RUN) -
 demo: venv sim-setup
 	@rm -rf outputs/demo/episodes.jsonl.gz outputs/demo/episodes.jsonl outputs/demo/episodes outputs/demo/videos; mkdir -p outputs/demo
 	$(STACK_ENV) $(PY) -m services.launch --log outputs/demo/stack.log -- \
-	  $(PY) -m clients.evaluate --scenes $(DEMO_SCENE) --seeds $(DEMO_SEEDS) --workers 1 --video $(DEMO_SEEDS) \
+	  $(PY) -m harness.evaluate --scenes $(DEMO_SCENE) --seeds $(DEMO_SEEDS) --workers 1 --video $(DEMO_SEEDS) \
 	    --verbose --checkpoint $(CKPT) --out outputs/demo
 
 ## the synthetic reach task: focused vs unfocused policies trained and compared (about 4 min)
@@ -64,7 +64,7 @@ release: venv
 eval: venv sim-setup
 	@mkdir -p results
 	$(STACK_ENV) $(PY) -m services.launch --log results/stack.log -- \
-	  $(PY) -m clients.evaluate --suite table --split test --seeds $(SEEDS) --workers 2 --checkpoint $(CKPT) --out results
+	  $(PY) -m harness.evaluate --suite table --split test --seeds $(SEEDS) --workers 2 --checkpoint $(CKPT) --out results
 
 ## install + tests
 test: venv sim-setup

@@ -85,7 +85,7 @@ def real_frames(n: int, every: int = 8) -> tuple[str, list[dict]]:
     scene, ``every`` control steps apart (a chunk, as the sim client sends them)."""
     from cbfocus.sim.episodes import expert_actions, step_physics
     from cbfocus.sim.env import make_env
-    from clients.sim import observation as sim_observation
+    from harness.sim import observation as sim_observation
 
     actions, _ = expert_actions(REAL_SCENE, REAL_SEED)
     env = make_env(REAL_SCENE)

@@ -1,7 +1,7 @@
 """Start redis-server and every service as processes on loopback, in the foreground, and keep them up.
 
     python -m services.launch            # or: make up
-    python -m services.launch --log stack.log -- python -m clients.sim --env CBF-CubeOutAndIn-v1
+    python -m services.launch --log stack.log -- python -m harness.sim --env CBF-CubeOutAndIn-v1
 
 With a command after ``--``, the launcher starts the stack, runs the command once every service is
 ready, and stops the stack when it ends, exiting with its code (``docker compose run``'s shape);

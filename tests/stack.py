@@ -28,10 +28,12 @@ def free_ports(n):
 @contextlib.contextmanager
 def running_stack(log_dir, env: dict[str, str]):
     """Every service on free loopback ports with ``env`` set (restored afterwards), as `make up` starts them."""
-    saved = dict(os.environ)
+    # only the variables set here are put back afterwards: a library imported meanwhile may set its
+    # own (SAPIEN points SAPIEN_VULKAN_LIBRARY_PATH at its Vulkan loader on import), and they stay
+    changes = {**dict(zip(PORT_VARS, map(str, free_ports(len(PORT_VARS))))), **env}
+    saved = {k: os.environ.get(k) for k in changes}
     log = open(log_dir / "stack.log", "w")
-    os.environ.update(dict(zip(PORT_VARS, map(str, free_ports(len(PORT_VARS))))))
-    os.environ.update(env)
+    os.environ.update(changes)
     st = Stack(StackSettings(), log=log)
     try:
         st.start()
@@ -39,8 +41,11 @@ def running_stack(log_dir, env: dict[str, str]):
     finally:
         st.stop()
         log.close()
-        os.environ.clear()
-        os.environ.update(saved)
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 @pytest.fixture(scope="module")

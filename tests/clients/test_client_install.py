@@ -38,6 +38,7 @@ def test_wheel_holds_only_the_clients_and_the_wire_module(wheel):
     code = sorted(n for n in names if ".dist-info/" not in n)
     clients = sorted(f"clients/{p.name}" for p in (ROOT / "clients").glob("*.py"))
     assert code == sorted(clients + ["cbfocus/__init__.py", "cbfocus/wire.py"])
+    assert not any(n.startswith("harness/") for n in names)   # the evaluation harness needs the simulator
     # the wire module is the library's own file, not a copy
     assert zipfile.ZipFile(wheel).read("cbfocus/wire.py") == (ROOT / "src" / "cbfocus" / "wire.py").read_bytes()
 
@@ -49,12 +50,11 @@ def test_wheel_requires_only_httpx_msgpack_numpy(wheel):
     reqs = msg.get_all("Requires-Dist") or []
     base = sorted(r.split(">")[0].split("<")[0].split("=")[0].strip() for r in reqs if "extra ==" not in r)
     assert base == ["httpx", "msgpack", "numpy"]
-    sim = [r for r in reqs if "extra ==" in r and "sim" in r]
-    assert any(r.startswith("mani-skill") for r in sim), reqs
+    assert not any("extra ==" in r for r in reqs), reqs   # the simulator comes with the harness, in the main package
     assert msg["Name"] == "compose-by-focus-client"
 
 
-BLOCKED = ("torch", "torchvision", "fastapi", "starlette", "pydantic", "pydantic_core", "uvicorn", "services",
+BLOCKED = ("torch", "torchvision", "fastapi", "starlette", "pydantic", "pydantic_core", "uvicorn", "services", "harness",
            "cv2", "gymnasium", "mani_skill", "sapien")
 
 IMPORT_CHECK = r"""
@@ -78,7 +78,7 @@ class Block:
 
 sys.meta_path.insert(0, Block)
 import numpy as np
-import clients, clients.__main__, clients.broker, clients.client, clients.compare, clients.records, clients.sim
+import clients, clients.__main__, clients.broker, clients.client
 from clients import ActionChunkBroker, AsyncFocusClient, FocusClient
 from cbfocus import wire
 

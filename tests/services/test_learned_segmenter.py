@@ -30,7 +30,7 @@ def perception(learned_stack):
 @pytest.fixture(scope="module")
 def frame(segmenter_frames):
     """A real observation of the put_into_bin training scene, as the sim client sends it."""
-    from clients.sim import observation
+    from harness.sim import observation
     from cbfocus.sim.env import make_env
 
     env = make_env("CBF-PutIntoBin-v1")

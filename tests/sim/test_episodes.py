@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from clients import FocusClient
-from clients.sim import observation as http_observation
-from clients.sim import run_episode as run_http
+from harness.sim import observation as http_observation
+from harness.sim import run_episode as run_http
 from cbfocus.config import ReturnToStartConfig
 from cbfocus.planner.decompose import RuleBasedDecomposer
 from cbfocus.policy.policy import FocusPolicy

@@ -295,7 +295,7 @@ def test_card_command_carries_the_timesteps_and_the_skill_balance():
 def test_the_checkpoint_carries_its_data_sets_manifest(tmp_path, capsys):
     """The release copies the data set's manifest (the demonstrations' seeds) into the checkpoint,
     which an evaluation checks its seeds against; without one it says the evaluation will need it."""
-    from clients.evaluate import seed_manifests
+    from harness.evaluate import seed_manifests
 
     run, _ = _run(tmp_path)
     manifest = {"seeds": {"put_into_bin": [0, 1, 3]}, "store_seeds": {"put_into_bin": [0, 1, 3]}, "frame_stride": 4,

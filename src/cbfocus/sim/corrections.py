@@ -49,7 +49,7 @@ import numpy as np
 from cbfocus.sim.registry import TRAINING as SKILL_ENVS
 
 CORRECTION_SEED_BASE = 40000
-SEED_STRIDE = 1_000_000   # a chunk's noise seed: episode seed * SEED_STRIDE + step (as clients.sim)
+SEED_STRIDE = 1_000_000   # a chunk's noise seed: episode seed * SEED_STRIDE + step (as harness.sim)
 
 
 def handover_chunks(rng: np.random.Generator, skill: str, chunk: int) -> int:

@@ -1,6 +1,6 @@
 """Closed-loop episodes of the benchmark: a scene driven chunk by chunk by an action source, the
 library's :class:`~cbfocus.runner.EpisodeRunner` in this process (:func:`run_episode`) or the
-planner over HTTP (``clients.sim``), scored by the env's own predicates.
+planner over HTTP (``harness.sim``), scored by the env's own predicates.
 
 The camera renders only when a new chunk is asked for: between requests the physics steps
 without observations. :class:`ExpertChunks` is a **stand-in for a trained policy**: it serves

@@ -202,7 +202,7 @@ def evaluation_section(results: dict | None) -> list[str]:
     if not results:
         return [EVALUATION_HEAD, "", "Not evaluated yet.", ""]
     sg = results["scene_graph"]
-    lines = [f"{EVALUATION_HEAD} (closed loop over HTTP, `python -m clients.evaluate`)", "",
+    lines = [f"{EVALUATION_HEAD} (closed loop over HTTP, `python -m harness.evaluate`)", "",
              f"{sg['seeds']} seeds per scene"
              + (f" of the {sg['split']} split (seeds {sg['seed_range'][0]}–{sg['seed_range'][1]})"
                 if sg.get("split") and sg.get("seed_range") else "")

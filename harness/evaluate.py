@@ -1,8 +1,8 @@
 """Closed-loop evaluation over HTTP: N seeds of benchmark scenes against the planner's ``/act``,
 through the simulated robot client, as a real robot would drive the stack.
 
-    python -m clients.evaluate --url http://127.0.0.1:8000 --suite table --seeds 50 --workers 2 --out results/
-    python -m clients.evaluate --scenes CBF-CubeOutAndIn-v1 --seeds 10 --video 2 --out outputs/eval
+    python -m harness.evaluate --url http://127.0.0.1:8000 --suite table --seeds 50 --workers 2 --out results/
+    python -m harness.evaluate --scenes CBF-CubeOutAndIn-v1 --seeds 10 --video 2 --out outputs/eval
 
 Suites: ``table`` (every atomic skill in its training scene, then every composition scene, held-out
 bricks included), ``single``, ``composition``, or ``--scenes`` by id. Seeds come from a split:
@@ -14,7 +14,7 @@ evaluation with no manifest at all unless ``--no-seed-check``. ``--on-budget``: 
 sub-skill budget does, ``next`` (the paper's scoring: the next sub-skill gets its budget, the
 episode ends after the last) or ``end`` (the rule before: the episode ends there). Episodes run in ``--workers`` processes,
 each with its own client and scene. Per episode one JSON line in ``<out>/episodes.jsonl.gz``
-(clients.records: appended to ``<out>/episodes.jsonl`` as each episode ends, compacted at the end
+(harness.records: appended to ``<out>/episodes.jsonl`` as each episode ends, compacted at the end
 of the run), with the served checkpoint's id, sampling, text conditioning and whether the arm
 returned to its start pose between sub-goals (the planner's ``/metadata``); an interrupted run
 resumes, losing at most the episode being written and skipping the episodes already there of the
@@ -43,7 +43,8 @@ from typing import Any
 
 import httpx
 
-from clients import records as episode_records
+from cbfocus.benchmark import HELD_OUT, PAPER_COMPOSITION as PAPER, VARIATIONS
+from harness import records as episode_records
 
 EVAL_SEED_BASE = 10_000   # the test split
 # where each split's seeds start: tries are chosen on "val"; a shipped checkpoint is scored once on "test"
@@ -55,9 +56,6 @@ BUDGET_RULES = {"next": "a spent budget moves on to the next sub-skill",
 # a checkpoint folder's manifest of the data set it was trained on (cbfocus.training.release)
 CHECKPOINT_DATASET = "dataset.json"
 DEFAULT_DATASET = "data/dataset.json"   # make dataset's manifest
-FAMILY_KEYS = {"cube_in_out": "cube_out_in", "sort_by_color": "sort_by_color", "stacking": "blocks_stacking",
-               "tools": "tools_usage", "obstacles": "obstacle_avoidance"}
-HELD_OUT = ("CBF-ObstacleAvoidanceBricks-v1",)
 # the planner's loop settings besides the return to the start pose, as /metadata names them (an
 # episode is recorded with those that were on), with the words summaries use for them
 LOOP_SETTINGS = {"release_after_failure": ", the hand opened on the way back after a failed one",
@@ -86,7 +84,7 @@ def suite(name: str) -> list[tuple[str, str, str]]:
     """(env id, kind, family key) of a suite's scenes."""
     from cbfocus.sim.registry import scenes
 
-    rows = [(e, k, FAMILY_KEYS[f]) for e, k, f in scenes()]
+    rows = scenes()
     if name == "single":
         return [r for r in rows if r[1] == "training"]
     if name == "composition":
@@ -177,7 +175,7 @@ def _episode(job: tuple[str, int, str | None, int | None, str | None, str | None
     import httpx
 
     from clients.client import FocusClientError
-    from clients.sim import run_episode
+    from harness.sim import run_episode
 
     env_id, seed, video, max_steps, checkpoint_id, sampling, conditioning, execute, returns, on_budget, segmenter, \
         variation, loop = job
@@ -365,8 +363,6 @@ def markdown(summary: dict) -> str:
              + BUDGET_RULES.get(sg.get("on_budget", "end"), "") + ".", ""]
     if summary.get("episodes_per_hour"):
         lines += [f"Throughput: {summary['episodes_per_hour']} episodes per hour.", ""]
-    from cbfocus.sim.registry import PAPER_COMPOSITION as PAPER
-
     lines += ["| family | single (mean over its atomic skills) | composition | paper (composition) |", "|---|---|---|---|"]
     for fam in PAPER:
         s, c = sg["single"].get(fam), sg["composition"].get(fam)
@@ -388,8 +384,6 @@ def plot(summary: dict, path: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
-
-    from cbfocus.sim.registry import PAPER_COMPOSITION as PAPER
 
     sg = summary["scene_graph"]
     fams = list(PAPER)
@@ -419,9 +413,7 @@ def write(summary: dict, out: str | Path) -> None:
 
 
 def main(argv=None) -> int:
-    from cbfocus.sim.registry import VARIATIONS   # the scenes' side: not imported with the light client
-
-    ap = argparse.ArgumentParser(prog="python -m clients.evaluate", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m harness.evaluate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--url", default="http://127.0.0.1:8000")
     ap.add_argument("--token", default=None)
@@ -455,7 +447,7 @@ def main(argv=None) -> int:
     from cbfocus.sim.registry import scenes as all_scenes
 
     if args.scenes:
-        known = {e: (e, k, FAMILY_KEYS[f]) for e, k, f in all_scenes()}
+        known = {e: (e, k, f) for e, k, f in all_scenes()}
         bad = [s for s in args.scenes if s not in known]
         if bad:
             print(f"error: unknown scenes {bad}", file=sys.stderr)

@@ -3,7 +3,7 @@
     <run>/episodes.jsonl.gz    every finished episode of the run (written whole, at the end of a run)
     <run>/episodes.jsonl       the journal of a run under way: one line appended and flushed per episode
 
-``python -m clients.evaluate`` appends each finished episode to the journal (its parent process
+``python -m harness.evaluate`` appends each finished episode to the journal (its parent process
 only, so there is one writer) and compacts the journal into the ``.gz`` when the run ends. A run
 killed at any moment loses at most the episode being written: its torn last line is ignored on
 reading and cut off before the next append. Reading takes the ``.gz`` and then the journal; a
@@ -11,7 +11,7 @@ later record of the same (env_id, seed) replaces an earlier one. The older layou
 ``<run>/episodes/<env_id>.<seed>.json`` per episode, is still read (first, so that anything newer
 wins), and compacting folds it into the ``.gz`` and removes its files.
 
-    python -m clients.records DIR [DIR ...]    compact each run folder (an older one converted)
+    python -m harness.records DIR [DIR ...]    compact each run folder (an older one converted)
 
 Standard library only: the client distribution carries it.
 """

@@ -5,8 +5,8 @@ steps, and the record holds the scene's score and the planner's view of the same
 import json
 
 from clients import FocusClient
-from clients.sim import main as sim_main
-from clients.sim import observation, run_episode
+from harness.sim import main as sim_main
+from harness.sim import observation, run_episode
 
 
 def test_observation_is_what_act_takes():

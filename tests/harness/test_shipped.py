@@ -8,8 +8,8 @@ import httpx
 import pytest
 
 from clients import FocusClient
-from clients.evaluate import EVAL_SEED_BASE
-from clients.sim import run_episode
+from harness.evaluate import EVAL_SEED_BASE
+from harness.sim import run_episode
 from services.common.settings import SHIPPED_CHECKPOINT, StackSettings
 from services.launch import Stack
 from tests.stack import PORT_VARS, free_ports
@@ -19,7 +19,7 @@ SWAPPED_SEED = EVAL_SEED_BASE + 4   # a ToolsUsage seed whose plan pulls the gre
 
 
 def first_chunk_of(client, env_id: str, seed: int):
-    from clients.sim import observation
+    from harness.sim import observation
     from cbfocus.sim.env import make_env
 
     env = make_env(env_id)

@@ -6,9 +6,10 @@ import json
 
 import pytest
 
-from clients import FocusClient, records
 from cbfocus.planner.skills import SKILLS
-from clients.evaluate import (
+from clients import FocusClient
+from harness import records
+from harness.evaluate import (
     EVAL_SEED_BASE, SPLITS, check_disjoint, eval_seeds, main, markdown, seed_manifests, split_of, suite, summarize,
 )
 
@@ -32,7 +33,7 @@ def test_the_seed_check_refuses_without_a_manifest(tmp_path, capsys, monkeypatch
     """No demonstrations' manifest, no evaluation: a missing data set is refused (exit 2, before
     any request), unless --no-seed-check; a checkpoint's own dataset.json counts; a --dataset
     named but not there is refused even then."""
-    import clients.evaluate as ev
+    import harness.evaluate as ev
 
     monkeypatch.setattr(ev, "DEFAULT_DATASET", str(tmp_path / "data" / "dataset.json"))   # no data set here
     with pytest.raises(ValueError, match="no-seed-check"):
@@ -165,7 +166,7 @@ def _run_inline(monkeypatch, episode):
 def test_resume_skips_the_recorded_episodes_and_reruns_the_torn_one(tmp_path, monkeypatch):
     """A run killed while it wrote an episode: the episodes recorded before are not run again,
     the torn one is, and the run ends compacted."""
-    import clients.evaluate as ev
+    import harness.evaluate as ev
 
     out = tmp_path / "eval"
     settings = {"checkpoint_id": "ck", "sampling": "ddim 1 step(s)", "conditioning": "skill text", "max_steps": 8,
@@ -197,7 +198,7 @@ def test_resume_reruns_episodes_scored_otherwise(tmp_path, monkeypatch):
     under the old fixed limit of 1,000 steps run again, as does one of two sub-goals whose hand opened
     on the way back after a failed one or one that retried a sub-goal. The hand opened after a
     failure changes nothing in an episode of one sub-goal: that one is reused."""
-    import clients.evaluate as ev
+    import harness.evaluate as ev
     from cbfocus.sim.tasks.base import episode_limit
 
     out = tmp_path / "eval"
@@ -237,7 +238,7 @@ def test_resume_reruns_episodes_scored_otherwise(tmp_path, monkeypatch):
 _ORPHAN = """
 import multiprocessing as mp, os, sys, time
 from concurrent.futures import ProcessPoolExecutor
-from clients.evaluate import _init_worker
+from harness.evaluate import _init_worker
 pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=_init_worker,
                            initargs=("http://127.0.0.1:9", None, 1, False, os.getpid()))
 pool.submit(time.sleep, 0).result()      # the worker is up and initialised
@@ -284,7 +285,7 @@ def test_same_loop_ignores_the_release_where_no_sub_goal_follows():
     """The hand opened after a failed sub-goal acts only where another sub-goal follows: an episode
     of one sub-goal without retries ran the same with it and without; one of two, or one that
     retries, did not."""
-    import clients.evaluate as ev
+    import harness.evaluate as ev
 
     one, release = {"sub_skills": {"put_into_bin": False}}, {"release_after_failure": True}
     assert ev.same_loop(one, release) and ev.same_loop({**one, **release}, {})

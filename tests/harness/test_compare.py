@@ -1,12 +1,12 @@
-"""Two evaluations compared episode by episode on their shared seeds (clients.compare)."""
+"""Two evaluations compared episode by episode on their shared seeds (harness.compare)."""
 
 import json
 
 import numpy as np
 import pytest
 
-from clients import records
-from clients.compare import compare, main
+from harness import records
+from harness.compare import compare, main
 
 SCENES = [("CBF-PutIntoBin-v1", "training", "cube_out_in"), ("CBF-StackCube-v1", "training", "blocks_stacking"),
           ("CBF-CubeOutAndIn-v1", "composition", "cube_out_in"),
@@ -14,7 +14,7 @@ SCENES = [("CBF-PutIntoBin-v1", "training", "cube_out_in"), ("CBF-StackCube-v1",
 
 
 def _run(path, scores, sampling="ddim 1 step(s)", old_layout=False, extra=None):
-    """An evaluation folder as clients.evaluate writes it (episodes.jsonl.gz, or with ``old_layout``
+    """An evaluation folder as harness.evaluate writes it (episodes.jsonl.gz, or with ``old_layout``
     one episodes/<env_id>.<seed>.json per episode, as it did before): scores[(env_id, seed)] -> score."""
     path.mkdir(parents=True)
     for (env, seed), s in scores.items():

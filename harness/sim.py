@@ -1,6 +1,6 @@
 """The simulated robot client: drive a benchmark scene (ManiSkill3) over HTTP.
 
-    python -m clients.sim --url http://127.0.0.1:8000 --env CBF-CubeOutAndIn-v1 --seeds 0 1 2 [--video out/]
+    python -m harness.sim --url http://127.0.0.1:8000 --env CBF-CubeOutAndIn-v1 --seeds 0 1 2 [--video out/]
 
 Per episode: reset the scene with the seed, start a planner episode with the scene's
 instruction and its first observation (the planner plans from that scene), then request a

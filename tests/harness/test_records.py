@@ -1,4 +1,4 @@
-"""A run's episode records in one file (clients.records): appended to a journal as episodes end,
+"""A run's episode records in one file (harness.records): appended to a journal as episodes end,
 compacted into episodes.jsonl.gz, read back with a later record of an episode replacing an earlier
 one; a torn last line is not a record; an older run's episodes/*.json are read and converted."""
 
@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from clients import records
+from harness import records
 
 
 def _rec(env="CBF-PutIntoBin-v1", seed=10000, **kw):

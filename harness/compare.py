@@ -1,9 +1,9 @@
 """Two closed-loop evaluations on the same seeds, compared episode by episode.
 
-    python -m clients.compare results/ results/try-ddim-steps/ddim4 [--min-seed 10010] [--max-seed N] [--out compare.md]
+    python -m harness.compare results/ results/try-ddim-steps/ddim4 [--min-seed 10010] [--max-seed N] [--out compare.md]
 
-Each folder is a ``python -m clients.evaluate`` output (``episodes.jsonl.gz`` and ``summary.json``;
-an older one's ``episodes/*.json`` are read too, see clients.records).
+Each folder is a ``python -m harness.evaluate`` output (``episodes.jsonl.gz`` and ``summary.json``;
+an older one's ``episodes/*.json`` are read too, see harness.records).
 Only the (scene, seed) episodes both hold are compared. Since the two runs share the seeds, each
 episode starts from the same scene, and the difference of the two scores seed by seed is far less
 noisy than the difference of two independent means. Per scene: both means, their difference and
@@ -30,8 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from clients import records
-from clients.evaluate import HELD_OUT, LOOP_SETTINGS, loop_words
+from harness import records
+from cbfocus.benchmark import HELD_OUT
+from harness.evaluate import LOOP_SETTINGS, loop_words
 
 GROUPS = ("single", "composition", "held_out")
 
@@ -163,7 +164,7 @@ def last_line(c: dict) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m clients.compare", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m harness.compare", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("a", help="the reference evaluation's folder")
     ap.add_argument("b", help="the evaluation compared with it")

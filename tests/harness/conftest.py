@@ -1,0 +1,1 @@
+from tests.stack import free_ports, planner, stack  # noqa: F401
