@@ -163,6 +163,8 @@ def valid_bodies(urls: dict[str, str]) -> dict[tuple[str, str], Callable[[], Any
         ("planner", "/act"): act,
         ("perception", "/segment"): lambda: {"frames": obs["frames"], "objects": [{"name": "blue cube"}],
                                              "gripper": obs["gripper"]},
+        ("perception", "/scene_points"): lambda: {"frames": obs["frames"], "points": 64, "lo": [-0.45, -0.5, 0.004],
+                                                  "hi": [0.45, 0.5, 0.6]},
         ("relations", "/relations"): lambda: {"objects": [{"name": "cube", "points": np.zeros((4, 3), np.float32)},
                                                           {"name": "bin", "points": np.ones((4, 3), np.float32)}]},
         ("graph", "/graphs"): lambda: graph,

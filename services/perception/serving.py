@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import logging
 
-from cbfocus.graph.builder import FocusError, GraphBuilder, Perception, perceive_scene
+from cbfocus.graph.builder import FocusError, GraphBuilder, Perception, ScenePointsBuilder, perceive_scene
 from cbfocus.perception.segment import SegmentationError
 from services.common.protocol import ServiceError
 from services.common.backends import make_builder
 from services.common.settings import StackSettings
 from services.common.observation import tcp_of, to_camera_frames
-from services.perception.protocol import NodeOut, SegmentRequest, SegmentResponse, to_focus_objects
+from services.perception.protocol import (
+    NodeOut, ScenePointsRequest, ScenePointsResponse, SegmentRequest, SegmentResponse, to_focus_objects,
+)
 
 
 log = logging.getLogger("cbfocus.services")
@@ -35,6 +37,13 @@ class PerceptionServing:
     def __init__(self, settings: StackSettings) -> None:
         self.settings = settings
         self.builder = make_builder(settings)
+
+    def scene_points(self, req: ScenePointsRequest) -> ScenePointsResponse:
+        try:
+            node = ScenePointsBuilder(req.lo, req.hi, req.points).node(to_camera_frames(req.frames))
+        except FocusError as exc:
+            raise ServiceError(422, str(exc), exc.field or "frames") from None
+        return ScenePointsResponse(points=node.points, mask_area=node.mask_area)
 
     def segment(self, req: SegmentRequest) -> SegmentResponse:
         p = perceive(self.builder, req)

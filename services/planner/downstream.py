@@ -17,7 +17,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from cbfocus import wire
-from cbfocus.graph.builder import FocusObject, infer_edges
+from cbfocus.graph.builder import SCENE, FocusObject, infer_edges
 from cbfocus.graph.scene_graph import Edge, Node, SceneGraph
 from cbfocus.planner.completion import CompletionContext, CompletionResult
 from cbfocus.relations.base import RelationBackend
@@ -124,6 +124,21 @@ class HttpStages:
                 exc.field = f"observation.{exc.field}"
             raise
         return [Node(n["name"], n["role"], n["points"], n["mask_area"], n.get("color")) for n in seg["nodes"]]
+
+    def scene_points(self, obs: Observation) -> Node:
+        info = self.info()
+        if info.workspace is None:
+            raise ServiceError(503, f"the policy service's {info.type!r} policy names no workspace: it is not "
+                                    "served points")
+        body = {"frames": _frames(obs), "points": info.points_per_node,
+                "lo": list(info.workspace.lo), "hi": list(info.workspace.hi)}
+        try:
+            out = self.down.call("perception", "POST", "/scene_points", body, self.rid)
+        except ServiceError as exc:
+            if exc.field and exc.field.split(".")[0] == "frames":
+                exc.field = f"observation.{exc.field}"
+            raise
+        return Node(SCENE, "object", out["points"], out["mask_area"])
 
     def relate(self, nodes: list[Node], obs: Observation) -> list[Edge]:
         if self.relations is not None:   # goals checked as the relations service checks them

@@ -135,6 +135,22 @@ class RetryConfig(_Cfg):
     attempts: int = Field(1, ge=1)   # further attempts of each failed sub-goal
 
 
+class WorkspaceConfig(_Cfg):
+    """The box, in world metres, that a ``points`` observation keeps of the whole scene (DP3's
+    workspace crop): every camera's valid pixels inside it, the table's surface below ``lo``'s z
+    left out, then farthest-point sampled to the policy's ``points_per_node``. The benchmark's
+    table top is z = 0 and the robot's base stands at x = -0.615."""
+
+    lo: tuple[float, float, float] = (-0.45, -0.5, 0.004)
+    hi: tuple[float, float, float] = (0.45, 0.5, 0.6)
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if not all(a < b for a, b in zip(self.lo, self.hi)):
+            raise ValueError(f"workspace lo {self.lo} must lie below hi {self.hi} on every axis")
+        return self
+
+
 class PolicyConfig(_Cfg):
     # the policy type (cbfocus.policies): which network this config builds and which observation
     # the stack serves it; a checkpoint or training state from before types read as "scene_graph"
@@ -167,6 +183,8 @@ class PolicyConfig(_Cfg):
     text: TextConfig = Field(default_factory=TextConfig)
     unet: UNetConfig = Field(default_factory=UNetConfig)
     diffusion: DiffusionConfig = Field(default_factory=DiffusionConfig)
+    # the crop of a "points" observation (a policy type served the whole scene's points: DP3)
+    workspace: WorkspaceConfig = Field(default_factory=WorkspaceConfig)
 
     @model_validator(mode="before")
     @classmethod

@@ -71,11 +71,11 @@ def _ones_normalizer(cfg):
 
 def test_the_library_type_and_unknown_names(monkeypatch):
     monkeypatch.delenv("CBF_POLICY_TYPES", raising=False)
-    assert policy_types() == ["scene_graph"]
+    assert policy_types() == ["dp3", "scene_graph"]
     sg = get_policy_type("scene_graph")
     assert sg.observation == "graph" and sg.observation in OBSERVATIONS
     assert type(build_policy_net(preset("tiny"))) is FocusPolicyNet
-    with pytest.raises(UnknownPolicyType, match="known: scene_graph.*CBF_POLICY_TYPES"):
+    with pytest.raises(UnknownPolicyType, match="known: dp3, scene_graph.*CBF_POLICY_TYPES"):
         get_policy_type("diffusion_policy")
     monkeypatch.setenv("CBF_POLICY_TYPES", "no_package")
     with pytest.raises(UnknownPolicyType, match="name=package"):

@@ -173,6 +173,27 @@ def test_real_cameras_pass(perception):
     assert {n["name"] for n in wire.unpackb(r.content)["nodes"]} >= {"blue cube", "bin"}
 
 
+def scene_points(perception, o, **kw):
+    body = {"frames": o["frames"], "points": 64, "lo": [-0.45, -0.5, 0.004], "hi": [0.45, 0.5, 0.6], **kw}
+    return perception.post("/scene_points", content=wire.packb(body), headers=MP)
+
+
+def test_scene_points_and_its_bad_input(perception):
+    """The whole scene's points (a dp3 policy's observation): the box's points, and a 422 naming
+    the field for a box turned inside out, one that holds nothing, too many points or a bad camera."""
+    o = obs()
+    r = scene_points(perception, o)
+    assert r.status_code == 200, r.text
+    d = wire.unpackb(r.content)
+    assert d["points"].shape == (64, 3) and d["mask_area"] > 64 and (d["points"][:, 2] >= 0.004).all()
+    check(scene_points(perception, o, lo=[0.5, -0.5, 0.0], hi=[0.4, 0.5, 0.6]), 422, "hi")
+    body = check(scene_points(perception, o, lo=[2.0, 2.0, 2.0], hi=[3.0, 3.0, 3.0]), 422, "frames")
+    assert "workspace" in body["error"]
+    check(scene_points(perception, o, points=100_000), 422, "points")
+    o["frames"][0]["extrinsics"] = _edit(o["frames"][0]["extrinsics"], (3, 0), 0.2)
+    check(scene_points(perception, o), 422, "frames.0.extrinsics")
+
+
 def test_unknown_episode(planner):
     check(post_act(planner, "no-such-episode", obs()), 404, "episode_id")
     check(planner.get("/episodes/no-such-episode"), 404, "episode_id")

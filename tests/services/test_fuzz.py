@@ -10,7 +10,7 @@ def test_no_5xx_and_every_rejection_names_its_field(stack):
     assert not tally.problems, tally.problems[:20]
     c = tally.counts
     assert c["5xx"] == c["unnamed"] == c["timeouts"] == c["dead"] == c["valid_refused"] == 0
-    assert c["valid_2xx"] == 14 and c["4xx"] > 100, c    # 7 routes' valid bodies, twice each; most mutations refused
+    assert c["valid_2xx"] == 16 and c["4xx"] > 100, c    # 8 routes' valid bodies, twice each; most mutations refused
 
 
 def test_the_fuzzer_sees_what_it_looks_for():

@@ -16,10 +16,12 @@ from cbfocus.graph.scene_graph import FrameMeta, Node, Role, SceneGraph
 from cbfocus.perception.camera import Camera, depth_to_points
 from cbfocus.perception.fps import farthest_point_sample
 from cbfocus.perception.gripper import gripper_model_points
+from cbfocus.perception.scene_points import EmptyWorkspace, sample_cloud, workspace_cloud
 from cbfocus.perception.segment import Segmenter, SegmentationError, color_name, id_mask
 from cbfocus.relations.base import GripperState, ObjectCloud, RelationBackend, RelationQuery, RelationResult
 
 GRIPPER = "gripper"
+SCENE = "scene"   # the one node of a "points" observation: the whole scene's cropped points
 
 
 class FocusError(ValueError):
@@ -253,6 +255,42 @@ class GraphBuilder:
         return BuildResult(graph, p.masks, res.backend, res.fallback_reason)
 
 
+class NoSegmenter:
+    """What segments a ``points`` observation's frames: nothing (the store records its name)."""
+
+    name = "none"
+
+
+class ScenePointsBuilder:
+    """The ``points`` observation (DP3's) in :class:`GraphBuilder`'s place: the whole scene's
+    points inside the workspace box as one node (:data:`SCENE`), no segmentation and no edges.
+    :meth:`build` takes the focus path's arguments and ignores the objects, so the data set's
+    conversion and the episode runner call it as they call the focus path."""
+
+    segmenter = NoSegmenter()
+    include_gripper = False
+
+    def __init__(self, lo, hi, points_per_node: int = 512, seed: int = 0) -> None:
+        self.lo, self.hi = tuple(map(float, lo)), tuple(map(float, hi))
+        self.points_per_node, self.seed = points_per_node, seed
+
+    def node(self, frames: list[CameraFrame]) -> Node:
+        """The one node of ``frames``' cropped points; :class:`FocusError` (field ``frames``) when the box is empty."""
+        if not frames:
+            raise FocusError("at least one camera frame is needed", "frames")
+        try:
+            cloud = workspace_cloud([f.depth for f in frames], [f.camera for f in frames], self.lo, self.hi)
+        except EmptyWorkspace as exc:
+            raise FocusError(str(exc), "frames") from None
+        # mask_area: the pixels inside the box (every camera's), as a focused node counts its mask's
+        return Node(SCENE, Role.OBJECT, sample_cloud(cloud, self.points_per_node, self.seed), mask_area=len(cloud))
+
+    def build(self, frames: list[CameraFrame], objects: list[FocusObject] | None = None, *,
+              robot_state: np.ndarray | None = None, meta: FrameMeta | None = None, **_focus) -> BuildResult:
+        graph = SceneGraph(nodes=[self.node(frames)], edges=[], meta=meta or FrameMeta(), robot_state=robot_state)
+        return BuildResult(graph, [], "none")
+
+
 def perceive_scene(builder: GraphBuilder, frames: list[CameraFrame], names: list[str] | None = None, *,
                    tcp_pose: np.ndarray | None = None, gripper_width: float = 0.08) -> Perception:
     """The nodes (and masks) of every object of the observation (``names``, or those the segmenter finds in
@@ -299,4 +337,4 @@ def infer_edges(backend: RelationBackend, nodes: list[Node], gripper: GripperSta
 
 
 __all__ = ["BuildResult", "CameraFrame", "FocusError", "FocusObject", "GraphBuilder", "GRIPPER", "NodeMemory", "Perception",
-           "SegmentationError", "describe", "infer_edges", "perceive_scene"]
+           "SCENE", "ScenePointsBuilder", "SegmentationError", "describe", "infer_edges", "perceive_scene"]

@@ -26,6 +26,7 @@ OBSERVATIONS = ("graph", "rgb", "points")
 # type name -> the package that defines it (one line per policy type)
 BUILTIN: dict[str, str] = {
     "scene_graph": "cbfocus.policies.scene_graph",
+    "dp3": "cbfocus.policies.dp3",
 }
 ENV = "CBF_POLICY_TYPES"   # "name=package[,name=package...]": types of packages outside this library
 NAME = re.compile(r"^[a-z][a-z0-9_]{0,63}$")   # PolicyConfig.type's pattern
@@ -42,6 +43,14 @@ class PolicyType:
     observation: str                                  # one of OBSERVATIONS
     build_net: Callable[["PolicyConfig"], "nn.Module"]  # the network of a config (seeded by the caller)
     description: str = ""
+    # the type's own settings on a config the trainer made from a preset and a store (e.g. DP3's
+    # one node, no edges); the identity for a type that takes the config as it is
+    configure: Callable[["PolicyConfig"], "PolicyConfig"] | None = None
+
+    def configured(self, cfg: "PolicyConfig") -> "PolicyConfig":
+        """``cfg`` with this type's name and own settings."""
+        cfg = cfg.model_copy(update={"type": self.name}) if cfg.type != self.name else cfg
+        return self.configure(cfg) if self.configure is not None else cfg
 
     def __post_init__(self) -> None:
         if not NAME.match(self.name):

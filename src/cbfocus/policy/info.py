@@ -15,7 +15,7 @@ from typing import Any, Mapping
 
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, computed_field, model_validator
 
-from cbfocus.config import PolicyConfig, history_offsets
+from cbfocus.config import PolicyConfig, WorkspaceConfig, history_offsets
 
 ORACLE_MASKS = "oracle"
 
@@ -57,6 +57,8 @@ class PolicyInfo(BaseModel):
     type: str = Field("scene_graph", description="the policy type (the checkpoint's config.json names it)")
     observation: str = Field("graph", description=(
         "what the stack serves this policy type each frame: 'graph' (the focused scene graph), 'rgb' or 'points'"))
+    workspace: WorkspaceConfig | None = Field(None, description=(
+        "a 'points' policy's crop of the whole scene (world metres), which perception repeats at serving"))
     checkpoint_id: str = Field(description="the start of the sha256 of the checkpoint's weights file")
     fresh: bool = Field(False, description="untrained, seeded weights: no checkpoint was given")
     preset: str = "cpu"
@@ -95,8 +97,9 @@ class PolicyInfo(BaseModel):
            backend: str = "torch", fresh: bool = False, masks: str = ORACLE_MASKS) -> "PolicyInfo":
         from cbfocus.policies.registry import get_policy_type
 
-        return cls(type=cfg.type, observation=get_policy_type(cfg.type).observation, checkpoint_id=checkpoint_id,
-                   fresh=fresh, preset=cfg.preset, backend=backend,
+        observation = get_policy_type(cfg.type).observation
+        return cls(type=cfg.type, observation=observation, checkpoint_id=checkpoint_id,
+                   workspace=cfg.workspace if observation == "points" else None, fresh=fresh, preset=cfg.preset, backend=backend,
                    state_dim=cfg.state_dim, action_dim=cfg.action_dim, graph_feature_dim=cfg.gat.out_dim,
                    horizon=cfg.horizon, n_obs_steps=cfg.n_obs_steps, n_action_steps=cfg.n_action_steps,
                    obs_stride=cfg.obs_stride, max_nodes=cfg.gat.max_nodes, points_per_node=cfg.points_per_node,

@@ -38,14 +38,19 @@ class ActionChunk:
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
+# the observations this class is given as scene graphs: the focused graph, or the whole scene's
+# points as one node (cbfocus.graph.builder.ScenePointsBuilder)
+GRAPH_OBSERVATIONS = ("graph", "points")
+
+
 def check_graph_observation(cfg: PolicyConfig) -> None:
-    """Raise :class:`CheckpointError` unless ``cfg``'s policy type is served the focused scene
-    graph, the observation this class stacks (types of other observations need their own
-    processor and are refused here rather than fed graphs)."""
+    """Raise :class:`CheckpointError` unless ``cfg``'s policy type is served an observation this
+    class stacks as scene graphs (:data:`GRAPH_OBSERVATIONS`); a type of another observation
+    (``rgb``) needs its own processor and is refused here rather than fed graphs."""
     obs = get_policy_type(cfg.type).observation
-    if obs != "graph":
+    if obs not in GRAPH_OBSERVATIONS:
         raise CheckpointError(f"a {cfg.type!r} policy is served {obs!r} observations; this policy class stacks "
-                              f"focused scene graphs, so serve it with its own type's processor")
+                              f"scene graphs ({', '.join(GRAPH_OBSERVATIONS)}), so serve it with its own type's processor")
 
 
 def smooth_joint_targets(actions: np.ndarray, width: int) -> np.ndarray:

@@ -250,8 +250,9 @@ class EpisodeRunner:
             timings["total"] = round((time.perf_counter() - t0) * 1e3, 3)
             return ActOutcome(np.zeros((0, info.action_dim), np.float32), st.sub_goal_index, None, sub_goal_done, True,
                               completion, timings_ms=timings)
+        served = self.policy_input(obs, graph, info, timings)
         with self._timed("graph", timings):
-            enc = self.stages.encode(graph)
+            enc = self.stages.encode(served)
         st.history.append({"step": step, "feature": np.asarray(enc.feature, np.float32), "state": state})
         window = history_window(st.history, step, info)
         text = info.conditioning_text(sg)
@@ -266,6 +267,20 @@ class EpisodeRunner:
         timings["total"] = round((time.perf_counter() - t0) * 1e3, 3)
         return ActOutcome(np.asarray(actions, np.float32), st.sub_goal_index, sg.text, sub_goal_done, False, completion,
                           graph, enc.key, [int(h["step"]) for h in window], enc.cached, timings, text)
+
+    def policy_input(self, obs: Observation, graph: SceneGraph, info: PolicyInfo,
+                     timings: dict[str, float]) -> SceneGraph:
+        """What the policy is given for this step (its type's ``observation``): the focused graph,
+        or for a ``points`` type (DP3) the whole scene's points as one node, with no segmentation.
+        The focused graph still decides when the sub-goal is done, for every type."""
+        if info.observation == "graph":
+            return graph
+        if info.observation == "points":
+            with self._timed("perception", timings):
+                node = self.stages.scene_points(obs)
+            return SceneGraph([node], [], graph.meta, obs.robot_state)
+        raise RunnerError(f"the {info.type!r} policy is served {info.observation!r} observations, which this stack "
+                          "does not build yet (graph and points only)", "policy")
 
     def _go_back(self, st: EpisodeState, step: int, state: np.ndarray, info: PolicyInfo) -> np.ndarray | None:
         """After a sub-goal ended at ``step``: the first chunk back to the start pose when the episode

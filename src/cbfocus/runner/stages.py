@@ -1,7 +1,8 @@
 """The stages of one composed step, as a typed interface, and their in-process implementation.
 
 perceive (segment, lift, sample: nodes) -> relate (typed edges) -> encode (GAT feature of the
-focused graph) -> predict (action chunk from the feature history, the robot states and the
+focused graph; for a policy type served the whole scene's points, of ``scene_points``' one node)
+-> predict (action chunk from the feature history, the robot states and the
 atomic skill's text) -> complete (is the sub-goal achieved?). :class:`~cbfocus.runner.episode.EpisodeRunner`
 runs them; :class:`LocalStages` calls the library in this process, and the planner service has
 an implementation that calls the other services over HTTP.
@@ -14,7 +15,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from cbfocus.graph.builder import CameraFrame, FocusObject, GraphBuilder, infer_edges, perceive_scene
+from cbfocus.graph.builder import (
+    CameraFrame, FocusObject, GraphBuilder, ScenePointsBuilder, infer_edges, perceive_scene,
+)
 from cbfocus.graph.scene_graph import Edge, Node, SceneGraph
 from cbfocus.planner.completion import CompletionContext, CompletionDetector, CompletionResult, default_detector
 from cbfocus.policy.info import PolicyInfo
@@ -62,12 +65,23 @@ class Stages(Protocol):
 
     def relate(self, nodes: list[Node], obs: Observation) -> list[Edge]: ...
 
+    def scene_points(self, obs: Observation) -> Node:
+        """The whole scene's points inside the policy's workspace box, as one node, with no
+        segmentation: the observation of a ``points`` policy type (DP3)."""
+
     def encode(self, graph: SceneGraph) -> Encoded: ...
 
     def predict(self, features: np.ndarray, states: np.ndarray, text: str, options: PredictOptions) -> np.ndarray:
         """The executable actions (n_action_steps, action_dim) for a (T_o, G) feature history."""
 
     def complete(self, ctx: CompletionContext) -> CompletionResult: ...
+
+
+def scene_points_builder(info: PolicyInfo) -> ScenePointsBuilder:
+    """The ``points`` observation of the policy ``info`` describes: its workspace box and point count."""
+    if info.workspace is None:
+        raise ValueError(f"the {info.type!r} policy is not served points: it names no workspace")
+    return ScenePointsBuilder(info.workspace.lo, info.workspace.hi, info.points_per_node)
 
 
 class LocalStages:
@@ -95,6 +109,9 @@ class LocalStages:
     def relate(self, nodes: list[Node], obs: Observation) -> list[Edge]:
         gripper = obs.gripper if self.builder.include_gripper else None
         return infer_edges(self.builder.relations, nodes, gripper, obs.goals, obs.rgb).edges
+
+    def scene_points(self, obs: Observation) -> Node:
+        return scene_points_builder(self.info()).node(obs.frames)
 
     def encode(self, graph: SceneGraph) -> Encoded:
         feature, cached = self.policy.graph_feature(graph)

@@ -81,8 +81,9 @@ def _convert(args) -> int:
 
     try:
         stats = convert_demos(args.demo_dir, args.out, args.skill, args.points, limit=args.limit, workers=args.workers,
-                              frame_stride=args.frame_stride, segmenter_checkpoint=args.segmenter_checkpoint)
-    except ValueError as exc:   # another segmenter's store, a missing checkpoint
+                              frame_stride=args.frame_stride, segmenter_checkpoint=args.segmenter_checkpoint,
+                              observation=args.observation)
+    except ValueError as exc:   # another segmenter's or observation's store, a missing checkpoint
         print(f"error: {exc}", file=sys.stderr)
         return 1
     print(json.dumps(stats))
@@ -94,7 +95,8 @@ def _dataset(args) -> int:
 
     try:
         m = build_dataset(args.out, args.n, args.workers, args.frame_stride, args.points, args.skills,
-                          composition_layouts=args.composition_layouts, segmenter_checkpoint=args.segmenter_checkpoint)
+                          composition_layouts=args.composition_layouts, segmenter_checkpoint=args.segmenter_checkpoint,
+                          observation=args.observation)
     except (ValueError, RuntimeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -148,6 +150,8 @@ def _positive(text: str) -> int:
     return value
 
 
+OBSERVATION_HELP = ("the frames' observation: focused scene graphs, or the whole scene's points in the workspace "
+                    "box with no segmentation (a dp3 policy's; --points sets their count, 512 say)")
 SEGMENTER_HELP = ("segment the frames with this learned segmenter checkpoint (e.g. checkpoints/segmenter), as "
                   "CBF_SEGMENTER=learned serves, instead of the simulator's ids (default: the oracle)")
 
@@ -181,6 +185,7 @@ def main(argv=None) -> int:
     c.add_argument("--workers", type=int, default=2, help="render processes")
     c.add_argument("--frame-stride", type=_positive, default=1, help="render every k-th step")
     c.add_argument("--segmenter-checkpoint", help=SEGMENTER_HELP)
+    c.add_argument("--observation", choices=["graph", "points"], default="graph", help=OBSERVATION_HELP)
     d = sub.add_parser("dataset", help="demonstrations of every atomic skill -> one episode store (resumable)")
     d.add_argument("--out", default="data")
     d.add_argument("-n", type=int, default=100, help="demonstrations per skill")
@@ -192,6 +197,7 @@ def main(argv=None) -> int:
                    help="also N demonstrations of each tool skill in the composition layout (its cube where "
                         "the composition scene puts it; seeds from 30000), into the same store")
     d.add_argument("--segmenter-checkpoint", help=SEGMENTER_HELP)
+    d.add_argument("--observation", choices=["graph", "points"], default="graph", help=OBSERVATION_HELP)
     le = sub.add_parser("lengths", help="the experts' demonstration lengths per skill beside the step budgets")
     le.add_argument("--demos", default="data/demos", help="a data set's demos/ folder (one folder per skill)")
     le.add_argument("--out", help="also write the table as JSON here")

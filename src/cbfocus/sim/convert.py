@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cbfocus.graph.builder import FocusObject, GraphBuilder, NodeMemory, describe
+from cbfocus.config import WorkspaceConfig
+from cbfocus.graph.builder import FocusObject, GraphBuilder, NodeMemory, ScenePointsBuilder, describe
 from cbfocus.graph.scene_graph import FrameMeta, Role, SceneGraph
 from cbfocus.perception.segment import OracleSegmenter
 from cbfocus.planner.skills import SKILLS
@@ -16,9 +17,19 @@ from cbfocus.relations.geometric import GeometricRelations
 from cbfocus.sim.env import camera_frames, gripper_state, make_env, robot_state
 
 
-def default_builder(points_per_node: int = 100, segmenter_checkpoint: str | Path | None = None) -> GraphBuilder:
+def default_builder(points_per_node: int = 100, segmenter_checkpoint: str | Path | None = None,
+                    observation: str = "graph") -> GraphBuilder | ScenePointsBuilder:
     """The data set's focus path: the oracle's masks, or with ``segmenter_checkpoint`` the learned
-    segmenter's (``CBF_SEGMENTER=learned`` at serving), so that a policy trains on the masks it is served."""
+    segmenter's (``CBF_SEGMENTER=learned`` at serving), so that a policy trains on the masks it is
+    served. ``observation="points"``: the whole scene's points in the default workspace box
+    (:class:`~cbfocus.config.WorkspaceConfig`), no segmentation, for a ``points`` policy type (DP3)."""
+    if observation == "points":
+        if segmenter_checkpoint is not None:
+            raise ValueError("a points observation is not segmented: give no segmenter checkpoint")
+        ws = WorkspaceConfig()
+        return ScenePointsBuilder(ws.lo, ws.hi, points_per_node)
+    if observation != "graph":
+        raise ValueError(f"the data set's observation is graph or points, not {observation!r}")
     if segmenter_checkpoint is None:
         seg = OracleSegmenter()
     else:
@@ -28,10 +39,17 @@ def default_builder(points_per_node: int = 100, segmenter_checkpoint: str | Path
     return GraphBuilder(seg, GeometricRelations(), points_per_node=points_per_node)
 
 
-def segmenter_record(builder: GraphBuilder) -> dict:
+def segmenter_record(builder: GraphBuilder | ScenePointsBuilder) -> dict:
     """What segments ``builder``'s frames, as an episode store records it."""
     record = getattr(builder.segmenter, "record", None)
     return record() if record is not None else {"name": builder.segmenter.name}
+
+
+def observation_record(builder: GraphBuilder | ScenePointsBuilder) -> dict:
+    """What ``builder``'s graphs are, as an episode store records it (:attr:`EpisodeStore.observation`)."""
+    if isinstance(builder, ScenePointsBuilder):
+        return {"kind": "points", "lo": list(builder.lo), "hi": list(builder.hi)}
+    return {"kind": "graph"}
 
 
 def skill_scene(skill: str, names: dict[str, str]) -> list[str]:
@@ -191,7 +209,7 @@ def _restore_job(job) -> tuple:
     """One demonstration in a worker process (one SAPIEN scene per env id, kept for the next
     job); frames travel as msgpack bytes. A demonstration that cannot be converted (e.g. an
     object the camera never sees) comes back as its error, to be counted and skipped."""
-    h5, ep, skill, points, stride, env_info, seg_ckpt = job
+    h5, ep, skill, points, stride, env_info, seg_ckpt, observation = job
     key = (env_info["env_id"], json.dumps(env_info.get("env_kwargs", {}), sort_keys=True))
     try:
         if key not in _WORKER_ENVS:
@@ -199,10 +217,10 @@ def _restore_job(job) -> tuple:
                 old.close()
             _WORKER_ENVS.clear()
             _WORKER_ENVS[key] = convert_env(env_info)
-        bkey = (points, seg_ckpt)
+        bkey = (points, seg_ckpt, observation)
         if bkey not in _WORKER_BUILDERS:   # a learned segmenter's session, loaded once a worker
             _WORKER_BUILDERS.clear()
-            _WORKER_BUILDERS[bkey] = default_builder(points, seg_ckpt)
+            _WORKER_BUILDERS[bkey] = default_builder(points, seg_ckpt, observation)
         frames = restore_episode(_WORKER_ENVS[key], h5, ep, skill, _WORKER_BUILDERS[bkey], stride)
     except ValueError as exc:   # FocusError, SegmentationError: this demonstration's data
         return str(h5), ep, None, f"{type(exc).__name__}: {exc}"
@@ -219,12 +237,13 @@ def _worker_init() -> None:
 def convert_demos(demo_dir: str | Path, store_path: str | Path, skill: str, points_per_node: int = 100,
                   max_nodes: int = 4, limit: int | None = None, workers: int = 1, progress: bool = True,
                   frame_stride: int = 1, max_episodes: int | None = None,
-                  segmenter_checkpoint: str | Path | None = None) -> dict:
+                  segmenter_checkpoint: str | Path | None = None, observation: str = "graph") -> dict:
     """The successful demonstrations of ``skill`` in ``demo_dir`` into an
     :class:`~cbfocus.training.dataset.EpisodeStore` of focused scene-graph frames, through
     :func:`restore_episode` (every ``frame_stride``-th step observed), segmented by the oracle or,
     with ``segmenter_checkpoint``, by the learned segmenter (the store records which, and holds
-    one segmenter's frames only). The node memory starts as a served episode's does
+    one segmenter's frames only). ``observation="points"``: each observed frame is the whole
+    scene's points instead (:func:`default_builder`; a store of one node). The node memory starts as a served episode's does
     (:func:`remember_scene`); a demonstration with an object that neither its first frame's
     focused masks nor that scene hold is counted as failed (``stats["errors"]``) and left out.
 
@@ -239,12 +258,15 @@ def convert_demos(demo_dir: str | Path, store_path: str | Path, skill: str, poin
 
     from cbfocus.training.dataset import EpisodeInfo, EpisodeStore, Frame
 
-    builder = default_builder(points_per_node, segmenter_checkpoint)   # a bad checkpoint fails before any store is made
+    builder = default_builder(points_per_node, segmenter_checkpoint, observation)   # a bad checkpoint fails first
     seg = None if segmenter_checkpoint is None else str(segmenter_checkpoint)
     _WORKER_BUILDERS.clear()
-    _WORKER_BUILDERS[(points_per_node, seg)] = builder   # in this process (one worker): loaded once
+    _WORKER_BUILDERS[(points_per_node, seg, observation)] = builder   # in this process (one worker): loaded once
+    if observation == "points":
+        max_nodes = 1
     store = EpisodeStore(store_path, "a", max_nodes=max_nodes, points_per_node=points_per_node, state_dim=9, action_dim=8)
     store.set_segmenter(segmenter_record(builder))
+    store.set_observation(observation_record(builder))
     have = {(e.get("source"), e.get("episode_id")) for e in store.episodes}
     mine = sum(1 for e in store.episodes if e["skill"] == skill)
     todo = []
@@ -260,7 +282,7 @@ def convert_demos(demo_dir: str | Path, store_path: str | Path, skill: str, poin
     if frame_stride < 1:
         raise ValueError(f"frame_stride must be >= 1, got {frame_stride}")
     stats = {"converted": 0, "failed": 0, "frames": 0, "observed_frames": 0, "carried_nodes": 0}
-    jobs = [(str(h5), ep, skill, points_per_node, frame_stride, env_info, seg) for h5, ep, env_info in todo]
+    jobs = [(str(h5), ep, skill, points_per_node, frame_stride, env_info, seg, observation) for h5, ep, env_info in todo]
     if workers > 1 and len(jobs) > 1:
         pool = mp.get_context("spawn").Pool(min(workers, len(jobs)), initializer=_worker_init)
         results = pool.imap(_restore_job, jobs)   # in order: the store's episode order does not depend on timing

@@ -35,10 +35,12 @@ LAYOUT_SEED_BASE = 30_000   # the composition-layout demonstrations' seeds: apar
 
 def build_dataset(out: str | Path = "data", n: int = 100, workers: int = 2, frame_stride: int = DEFAULT_FRAME_STRIDE,
                   points_per_node: int = 100, skills: list[str] | None = None, progress: bool = True,
-                  composition_layouts: int = 0, segmenter_checkpoint: str | Path | None = None) -> dict:
+                  composition_layouts: int = 0, segmenter_checkpoint: str | Path | None = None,
+                  observation: str = "graph") -> dict:
     """Demonstrations, then the store; returns the manifest written to ``<out>/dataset.json``.
-    ``segmenter_checkpoint``: the frames segmented by that learned segmenter, not the oracle."""
-    from cbfocus.sim.convert import convert_demos, default_builder, segmenter_record
+    ``segmenter_checkpoint``: the frames segmented by that learned segmenter, not the oracle.
+    ``observation="points"``: the frames are the whole scene's points (a DP3 store), not focused graphs."""
+    from cbfocus.sim.convert import convert_demos, default_builder, observation_record, segmenter_record
     from cbfocus.sim.demos import TOOL_SKILLS, generate, recorded_seeds
     from cbfocus.training.dataset import EpisodeStore
 
@@ -49,10 +51,14 @@ def build_dataset(out: str | Path = "data", n: int = 100, workers: int = 2, fram
         raise ValueError(f"no training scene for {unknown}; skills: {sorted(TRAINING)}")
     store_path = out / "skills.zarr"
     # a bad segmenter checkpoint, or a store of another segmenter's frames, before any demonstration
-    record = segmenter_record(default_builder(points_per_node, segmenter_checkpoint))
+    builder = default_builder(points_per_node, segmenter_checkpoint, observation)
+    record = segmenter_record(builder)
     if (store_path / "zarr.json").exists():
         have = EpisodeStore(store_path)
         have.check_segmenter(record)
+        if have.n_episodes and have.observation != observation_record(builder):
+            raise ValueError(f"{store_path} holds {have.observation} frames, not {observation_record(builder)}: "
+                             "use another --out")
         strides = {e.get("frame_stride", 1) for e in have.episodes}
         if have.points_per_node != points_per_node or strides - {frame_stride}:
             raise ValueError(f"{store_path} holds {have.points_per_node} points per node at frame strides {sorted(strides)}; "
@@ -66,7 +72,7 @@ def build_dataset(out: str | Path = "data", n: int = 100, workers: int = 2, fram
         t1 = time.perf_counter()
         stats = convert_demos(out / "demos" / skill, store_path, skill, points_per_node, workers=workers,
                               progress=progress, frame_stride=frame_stride, max_episodes=n,
-                              segmenter_checkpoint=segmenter_checkpoint)
+                              segmenter_checkpoint=segmenter_checkpoint, observation=observation)
         t2 = time.perf_counter()
         timings[skill] = {"demos_s": round(t1 - t0, 1), "convert_s": round(t2 - t1, 1), **stats}
         if composition_layouts > 0 and skill in TOOL_SKILLS:
@@ -79,7 +85,7 @@ def build_dataset(out: str | Path = "data", n: int = 100, workers: int = 2, fram
             t3 = time.perf_counter()
             stats = convert_demos(where, store_path, skill, points_per_node, workers=workers, progress=progress,
                                   frame_stride=frame_stride, max_episodes=n + composition_layouts,
-                                  segmenter_checkpoint=segmenter_checkpoint)
+                                  segmenter_checkpoint=segmenter_checkpoint, observation=observation)
             timings[skill]["composition_layout"] = {"demos_s": round(t3 - t2, 1),
                                                     "convert_s": round(time.perf_counter() - t3, 1), **stats}
     store = EpisodeStore(store_path)
@@ -87,6 +93,7 @@ def build_dataset(out: str | Path = "data", n: int = 100, workers: int = 2, fram
         "store": str(store_path), "frame_stride": frame_stride, "points_per_node": points_per_node,
         "demos_per_skill": n, "episodes": store.n_episodes, "frames": int(store.episode_ends[-1]) if store.n_episodes else 0,
         "composition_layouts": composition_layouts, "segmenter": store.segmenter,
+        "observation": store.observation,
         "seeds": {s: sorted(recorded_seeds(out / "demos" / s, s)
                             | (recorded_seeds(out / "demos-composition" / s, s) if composition_layouts else set()))
                   for s in skills},

@@ -124,6 +124,10 @@ def main(argv=None) -> int:
         cfg = cfg.model_copy(update={"gat": type(cfg.gat).model_validate({**cfg.gat.model_dump(), **gat})})
     except ValueError as exc:
         ap.error(str(exc))
+    obs = store.observation
+    if obs["kind"] == "points":   # the crop the store's frames had, which serving repeats
+        cfg = cfg.model_copy(update={"workspace": type(cfg.workspace)(lo=obs["lo"], hi=obs["hi"])})
+    cfg = get_policy_type(cfg.type).configured(cfg)   # the type's own settings (DP3: one node, no edges)
     try:
         tc = TrainConfig(num_steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                          checkpoint_every=args.checkpoint_every, seed=args.seed, device=args.device,

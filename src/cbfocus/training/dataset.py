@@ -15,7 +15,8 @@ without this library. Layout of one store (a zarr v3 group)::
     attrs: format, max_nodes, points_per_node, state_dim, action_dim, texts, frame_stride,
            episode_ends (cumulative frame counts), episodes (per-episode skill, seed, node names,
            and ``first_target`` where the episode's first frames are history only), segmenter
-           (what made the masks; absent: the oracle)
+           (what made the masks; absent: the oracle), observation (focused graphs, or the whole
+           scene's points in a workspace box; absent: graphs)
 
 Every control step of a demonstration is a frame (its action and robot state), but only the
 observed ones hold a graph: conversion may render every k-th step only (``frame_stride``), as
@@ -114,6 +115,20 @@ class EpisodeStore:
         if self.n_episodes and key(self.segmenter) != key(segmenter):
             raise ValueError(f"{str(self.path)!r} holds frames segmented by {self.segmenter}, not by {dict(segmenter)}: "
                              "use another store")
+
+    @property
+    def observation(self) -> dict[str, Any]:
+        """What the frames' graphs are: ``{"kind": "graph"}`` (focused scene graphs, the default of a
+        store that does not say) or ``{"kind": "points", "lo": [...], "hi": [...]}`` (one node of the
+        whole scene's points inside that workspace box: :class:`~cbfocus.graph.builder.ScenePointsBuilder`)."""
+        return dict(self.root.attrs.get("observation") or {"kind": "graph"})
+
+    def set_observation(self, observation: dict[str, Any]) -> None:
+        """Record what the frames' graphs are; a store holds one observation's frames only."""
+        if self.n_episodes and self.observation != dict(observation):
+            raise ValueError(f"{str(self.path)!r} holds {self.observation} frames, not {dict(observation)}: "
+                             "use another store")
+        self.root.attrs["observation"] = dict(observation)
 
     def set_segmenter(self, segmenter: dict[str, Any]) -> None:
         """Record what segmented the frames; a store holds one segmenter's frames only."""

@@ -126,6 +126,9 @@ class ReachStages:
     def relate(self, nodes, obs) -> list:
         return []
 
+    def scene_points(self, obs: Observation) -> Node:
+        raise NotImplementedError("the reach task has no camera: its policies are served focused graphs")
+
     def encode(self, graph: SceneGraph) -> Encoded:
         feature, cached = self.policy.graph_feature(graph)
         return Encoded(feature, cached=cached)

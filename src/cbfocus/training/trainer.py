@@ -37,7 +37,7 @@ from tqdm.auto import tqdm
 from cbfocus.config import GATConfig, PolicyConfig, TrainConfig, UNetConfig
 from cbfocus.graph.tensors import NUM_RELATIONS, edges_from_bits
 from cbfocus.models.policy_net import Denoiser, FocusPolicyNet, check_history_growth, longer_history
-from cbfocus.policies.registry import build_policy_net
+from cbfocus.policies.registry import build_policy_net, get_policy_type
 from cbfocus.models.text import TextEncoder
 from cbfocus.policy.checkpoint import save_checkpoint
 from cbfocus.policy.diffusion import training_scheduler
@@ -183,6 +183,21 @@ def with_graph_features(net: FocusPolicyNet, data: dict[str, np.ndarray], device
     return {**keep, "feature": feats}
 
 
+def store_observation(cfg: PolicyConfig) -> dict:
+    """The store record (:attr:`EpisodeStore.observation`) of the frames ``cfg``'s policy type is served."""
+    kind = get_policy_type(cfg.type).observation
+    if kind == "points":
+        return {"kind": kind, "lo": list(cfg.workspace.lo), "hi": list(cfg.workspace.hi)}
+    return {"kind": kind}
+
+
+def check_store_observation(store: EpisodeStore, cfg: PolicyConfig) -> None:
+    """Raise ValueError unless ``store``'s frames are the observation ``cfg``'s type is served (train as you serve)."""
+    if store.observation != store_observation(cfg):
+        raise ValueError(f"a {cfg.type!r} policy is served {store_observation(cfg)} observations; "
+                         f"{str(store.path)!r} holds {store.observation} frames")
+
+
 class Trainer:
     def __init__(self, store: EpisodeStore, cfg: PolicyConfig, tcfg: TrainConfig, out_dir: str | os.PathLike,
                  text_encoder: TextEncoder, progress: bool = True, episodes: Sequence[int] | None = None,
@@ -214,6 +229,7 @@ class Trainer:
                              f"the config (max_nodes={cfg.gat.max_nodes}, points={cfg.points_per_node})")
         if store.state_dim != cfg.state_dim or store.action_dim != cfg.action_dim:
             raise ValueError("store state/action dims differ from the config")
+        check_store_observation(store, cfg)
         if cfg.obs_stride % store.frame_stride:
             raise ValueError(f"the store was observed every {store.frame_stride} steps: the history spacing "
                              f"(obs_stride {cfg.obs_stride}) must be a multiple of it")
@@ -292,6 +308,7 @@ class Trainer:
         self.groups = [np.flatnonzero(seq_text == k) for k in np.unique(seq_text)]
         self.step = 0
         self.meta = {"texts": self.texts, "skill_texts": skill_texts, "store": str(store.path), "segmenter": store.segmenter,
+                     "observation": store.observation,
                      "episodes": store.n_episodes if episodes is None else [int(e) for e in episodes],
                      "train": json.loads(tcfg.model_dump_json()), "processes": self.dist.world,
                      "precision": str(self.amp).replace("torch.", "") if self.amp else "float32"}
@@ -447,6 +464,33 @@ class Trainer:
 
         return denoising_loss(unet, None, batch["action"], self.noise_sched, noise=noise, timesteps=t)
 
+    def train_step(self, rows: slice | None = None) -> float:
+        """One optimizer step at :attr:`step` (then advanced): its batch drawn from the step's seed,
+        forward, backward, AdamW, the schedule and the EMA; returns the loss (averaged over the
+        processes). ``rows``: this process's rows of the global batch (default: its share)."""
+        tc = self.tcfg
+        rows = self.dist.rows(tc.batch_size) if rows is None else rows
+        rng = np.random.default_rng([tc.seed, self.step])
+        gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        # the global batch's rows (the draw of SequenceSampler.sample), noise and timesteps, the
+        # same in every process; each decodes only its own rows
+        picks, noise, t = self.draw(rng, gen)
+        nb = self.sampler.batch(picks[rows])
+        if self.relative:
+            nb["action"] = self.normalizer.normalize_chunks(nb["action"], self.sampler.absolute_rows(picks[rows]))
+        batch = self._tensor_batch(nb)
+        text = self.text_table[torch.from_numpy(nb["text_id"]).long().to(self.device)]
+        with torch.autocast(self.device.type, dtype=self.amp or torch.float32, enabled=self.amp is not None):
+            loss = self._loss(batch, text, noise[rows], t[rows])
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        self.lr_sched.step()
+        if self.dist.main:
+            self.ema.step(self.net.parameters())
+        self.step += 1
+        return self.dist.mean(loss.detach())
+
     def train(self, resume: bool = True, stop_at: int | None = None) -> Path:
         """Train to ``num_steps`` (resuming a saved state), or only to ``stop_at``: the state and
         policy at that step of the ``num_steps`` schedule, as an uninterrupted run passes it."""
@@ -468,26 +512,7 @@ class Trainer:
         running = []
         try:
             while self.step < end:
-                rng = np.random.default_rng([tc.seed, self.step])
-                gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
-                # the global batch's rows (the draw of SequenceSampler.sample), noise and timesteps, the
-                # same in every process; each decodes only its own rows
-                picks, noise, t = self.draw(rng, gen)
-                nb = self.sampler.batch(picks[rows])
-                if self.relative:
-                    nb["action"] = self.normalizer.normalize_chunks(nb["action"], self.sampler.absolute_rows(picks[rows]))
-                batch = self._tensor_batch(nb)
-                text = self.text_table[torch.from_numpy(nb["text_id"]).long().to(self.device)]
-                with torch.autocast(self.device.type, dtype=self.amp or torch.float32, enabled=self.amp is not None):
-                    loss = self._loss(batch, text, noise[rows], t[rows])
-                self.opt.zero_grad(set_to_none=True)
-                loss.backward()
-                self.opt.step()
-                self.lr_sched.step()
-                if main:
-                    self.ema.step(self.net.parameters())
-                self.step += 1
-                running.append(self.dist.mean(loss.detach()))
+                running.append(self.train_step(rows))
                 if main and (self.step % tc.log_every == 0 or self.step == end):
                     writer.writerow([self.step, float(np.mean(running)), self.lr_sched.get_last_lr()[0],
                                      round(time.time() - t0, 2)])
