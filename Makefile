@@ -85,6 +85,7 @@ bench: venv sim-setup
 	$(PY) bench/experts.py
 	$(PY) bench/synthetic_steps.py
 	$(PY) bench/composition_expert.py
+	$(PY) bench/method_cost.py
 
 bench-train: venv
 	$(PY) bench/train_speed.py --store $(DATA)/skills.zarr

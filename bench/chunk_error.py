@@ -59,6 +59,7 @@ def main(argv=None) -> int:
     points = policy.cfg.points_per_node
     work = Path(args.work)
     skills = args.skills or list(TRAINING)
+    observation = policy.info().observation   # a points policy (DP3) is scored on the points it is served
     for skill in skills:
         train_dir = Path(args.demos) / skill
         if len(recorded_seeds(train_dir, skill)) < args.n:
@@ -69,7 +70,8 @@ def main(argv=None) -> int:
             print(f"error: the expert made fewer than {args.n} fresh demonstrations of {skill}", file=sys.stderr)
             return 1
         for src, store in ((train_dir, work / "train.zarr"), (fresh_dir, work / "fresh.zarr")):
-            convert_demos(src, store, skill, points, workers=args.workers, frame_stride=4, max_episodes=args.n)
+            convert_demos(src, store, skill, points, workers=args.workers, frame_stride=4, max_episodes=args.n,
+                          observation=observation)
     rows = {}
     stores = {name: EpisodeStore(work / f"{name}.zarr") for name in ("train", "fresh")}
     for skill in skills:

@@ -6,8 +6,8 @@ shapes, so that "equal compute" (the same samples, steps x batch) can be priced 
 Each method trains with :meth:`~cbfocus.training.trainer.Trainer.train_step` (what ``python -m
 cbfocus.training`` runs: batch draw, forward, backward, AdamW, schedule, EMA) of the ``cpu``
 preset, in float32 or with ``precision auto`` as the trainer would, on a synthetic store of its
-observation's shape: the scene-graph policy and its ablations on 3 of 4 node slots of 100 points
-(the benchmark store's), DP3 on one node of the whole scene's points (``--dp3-points``). The
+observation's shape: the scene-graph policy and its ablations on 3 present nodes of 100 points (the
+benchmark store's), padded to the preset's 8 slots, DP3 on one node of the whole scene's points (``--dp3-points``). The
 methods run interleaved, round by round, so that machine noise falls on all of them alike;
 medians over the rounds. The last line gives each method's milliseconds a step and its ratio to
 the scene-graph policy's, measured in the same run.

@@ -17,8 +17,8 @@ draws its own. ``--min-seed`` / ``--max-seed`` keep a range of seeds: leave out 
 was chosen on, say, so that the comparison rests on seeds that did not pick it. The last line
 printed is ``single_diff: <d> se: <s> composition_diff: <d> se: <s>``.
 
-It needs numpy and this package (httpx), never torch: the scenes' kinds come from the runs'
-``summary.json``.
+It needs numpy and the harness's own modules, never torch or the simulator: the scenes' kinds come
+from the runs' ``summary.json``.
 """
 
 from __future__ import annotations

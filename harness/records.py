@@ -13,7 +13,7 @@ wins), and compacting folds it into the ``.gz`` and removes its files.
 
     python -m harness.records DIR [DIR ...]    compact each run folder (an older one converted)
 
-Standard library only: the client distribution carries it.
+Standard library only: it reads and compacts a run's records wherever the harness's runs were copied.
 """
 
 from __future__ import annotations

@@ -6,7 +6,8 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = {"cbfocus": ROOT / "src" / "cbfocus", "services": ROOT / "services", "clients": ROOT / "clients"}
+PACKAGES = {"cbfocus": ROOT / "src" / "cbfocus", "services": ROOT / "services", "clients": ROOT / "clients",
+            "harness": ROOT / "harness"}
 
 
 def _modules() -> dict[str, Path]:

@@ -137,6 +137,8 @@ class HttpStages:
         except ServiceError as exc:
             if exc.field and exc.field.split(".")[0] == "frames":
                 exc.field = f"observation.{exc.field}"
+            elif exc.status < 500:   # the box or the count: the policy's, not anything the client sent
+                raise ServiceError(502, f"perception refused the policy's points request: {exc}") from None
             raise
         return Node(SCENE, "object", out["points"], out["mask_area"])
 

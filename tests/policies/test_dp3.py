@@ -51,18 +51,30 @@ def test_dp3_trains_serves_and_sees_what_it_was_trained_on(points_store, tmp_pat
     from cbfocus.sim.env import observation
     from cbfocus.training.__main__ import main
 
+    from cbfocus.training.release import model_card, training_command
+
     store = points_store / "points.zarr"
     base = ["--store", str(store), "--preset", "tiny", "--steps", "2", "--batch-size", "4"]
     with pytest.raises(SystemExit):   # a scene-graph policy is not trained on points
         main([*base, "--out", str(tmp_path / "sg")])
+    with pytest.raises(SystemExit):   # DP3 sets its own graph encoder
+        main([*base, "--out", str(tmp_path / "gat"), "--policy-type", "dp3", "--graph-encoder", "gat"])
     assert main([*base, "--out", str(tmp_path / "run"), "--policy-type", "dp3"]) == 0
+    with pytest.raises(SystemExit):   # a state of one type is resumed as that type only
+        main([*base, "--steps", "3", "--out", str(tmp_path / "run"), "--policy-type", "scene_graph"])
     ck = load_checkpoint(tmp_path / "run" / "checkpoint")
     cfg = ck.config
     assert (cfg.type, cfg.gat.max_nodes, cfg.gat.encoder, cfg.gat.relations) == ("dp3", 1, "concat", False)
     assert list(cfg.workspace.lo) == EpisodeStore(store).observation["lo"] and cfg.points_per_node == POINTS
+    assert ck.meta["observation"]["kind"] == "points"
     policy = FocusPolicy.from_checkpoint(tmp_path / "run" / "checkpoint")
     info = policy.info()
     assert (info.type, info.observation, info.workspace) == ("dp3", "points", cfg.workspace)
+    assert info.segmenter_mismatch("learned") == info.segmenter_mismatch("oracle") == ""   # no masks to mismatch
+    command = training_command(ck.meta, cfg, "runs/dp3")     # the card's command trains the same type
+    assert "--policy-type dp3" in command and "--graph-encoder" not in command and "--no-relations" not in command
+    card = model_card(ck, tmp_path / "run", None, None, None)
+    assert "DP3" in card and "no segmentation" in card and "CBF_SEGMENTER=none" not in card
 
     # the first stored frame, and what the stack's loop serves the policy for that observation
     first = EpisodeStore(store).episodes[0]
@@ -116,3 +128,19 @@ def test_dp3_acts_through_every_service(points_store, tmp_path):
         env.close()
     assert r.actions.shape == (8, 8) and np.isfinite(r.actions).all()
     assert (meta["type"], meta["observation"], meta["points_per_node"]) == ("dp3", "points", POINTS)
+
+
+def test_dp3_refuses_a_store_of_focused_graphs(tmp_path, minilm):
+    """Train as you serve: a points policy on a store of focused graphs is refused by what differs
+    (the observation), before any shape check."""
+    from cbfocus.config import TrainConfig, preset
+    from cbfocus.policies import get_policy_type
+    from cbfocus.training.synthetic import make_dataset, task_config
+    from cbfocus.training.trainer import Trainer
+
+    make_dataset(str(tmp_path / "data"), 2, True, task_config())
+    store = EpisodeStore(tmp_path / "data")
+    cfg = get_policy_type("dp3").configured(preset("tiny", state_dim=store.state_dim, action_dim=store.action_dim,
+                                                   points_per_node=store.points_per_node))
+    with pytest.raises(ValueError, match="'dp3' policy is served .*points.* holds .*'graph'"):
+        Trainer(store, cfg, TrainConfig(num_steps=1, batch_size=2), tmp_path / "run", minilm)

@@ -15,7 +15,7 @@ from cbfocus import wire
 from cbfocus.config import preset
 from cbfocus.models.policy_net import FocusPolicyNet
 from cbfocus.policies import (
-    OBSERVATIONS, PolicyType, UnknownPolicyType, build_policy_net, get_policy_type, policy_types,
+    OBSERVATIONS, PolicyType, UnknownPolicyType, build_policy_net, get_policy_type, policy_types, register_policy_type,
 )
 from cbfocus.policy.checkpoint import CheckpointError, build_net, load_checkpoint, save_checkpoint
 from cbfocus.policy.normalizer import PolicyNormalizer, RangeNormalizer
@@ -42,6 +42,7 @@ TOY = textwrap.dedent('''
 
     POLICY_TYPE = PolicyType("toy_graph", "graph", ShiftedNet, "the paper's network, its graph feature shifted")
 ''')
+BROKEN = "raise RuntimeError('this package is broken')\n"
 TOY_RGB = textwrap.dedent('''
     from cbfocus.models.policy_net import FocusPolicyNet
     from cbfocus.policies.registry import PolicyType
@@ -56,11 +57,13 @@ def toy_types(tmp_path, monkeypatch):
     (tmp_path / "toy_policies").mkdir()
     (tmp_path / "toy_policies" / "__init__.py").write_text(TOY)
     (tmp_path / "toy_policies" / "rgb.py").write_text(TOY_RGB)
+    (tmp_path / "toy_policies" / "broken.py").write_text(BROKEN)
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path), *filter(None, [os.environ.get("PYTHONPATH")])]))
-    monkeypatch.setenv("CBF_POLICY_TYPES", "toy_graph=toy_policies, toy_rgb=toy_policies.rgb")
+    monkeypatch.setenv("CBF_POLICY_TYPES", "toy_graph=toy_policies, toy_rgb=toy_policies.rgb, "
+                                           "toy_broken=toy_policies.broken")
     yield tmp_path
-    for m in ("toy_policies", "toy_policies.rgb"):
+    for m in ("toy_policies", "toy_policies.rgb", "toy_policies.broken"):
         sys.modules.pop(m, None)
 
 
@@ -86,6 +89,12 @@ def test_the_library_type_and_unknown_names(monkeypatch):
     monkeypatch.setenv("CBF_POLICY_TYPES", "other=cbfocus.policies.scene_graph")   # defines scene_graph, not other
     with pytest.raises(UnknownPolicyType, match="does not define"):
         get_policy_type("other")
+    monkeypatch.setenv("CBF_POLICY_TYPES", "scene_graph=somewhere_else")   # the library's own stay its own
+    with pytest.raises(UnknownPolicyType, match="cannot redefine"):
+        policy_types()
+    monkeypatch.delenv("CBF_POLICY_TYPES")
+    with pytest.raises(ValueError, match="library's own"):
+        register_policy_type("dp3", "somewhere_else")
     with pytest.raises(ValueError, match="observation"):
         PolicyType("mine", "depth", FocusPolicyNet)
     with pytest.raises(ValueError, match="lower-case"):
@@ -120,10 +129,16 @@ def test_a_checkpoint_is_built_by_its_type(tmp_path, toy_types):
     # a type no registry names, and a config at odds with its checkpoint, are refused by name
     nowhere = {**doc, "type": "nowhere", "policy": {**doc["policy"], "type": "nowhere"}}
     at_odds = {**doc, "policy": {**doc["policy"], "type": "scene_graph"}}
-    for bad, match in ((nowhere, "unknown policy type 'nowhere'"), (at_odds, "not the checkpoint's 'toy_graph'")):
+    for bad, match in ((nowhere, "unknown policy type 'nowhere'"), (at_odds, "not the checkpoint's 'toy_graph'"),
+                       ({**doc, "type": ["toy_graph"]}, "must be a name")):
         (tmp_path / "toy" / "config.json").write_text(json.dumps(bad))
         with pytest.raises(CheckpointError, match=match):
             load_checkpoint(tmp_path / "toy")
+
+
+def test_a_package_that_fails_to_import_is_named(toy_types):
+    with pytest.raises(UnknownPolicyType, match="toy_broken.*RuntimeError: this package is broken"):
+        get_policy_type("toy_broken")
 
 
 def test_a_type_served_another_observation_is_refused_by_the_graph_policy(tmp_path, toy_types):

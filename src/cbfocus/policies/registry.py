@@ -66,6 +66,8 @@ def _from_env() -> dict[str, str]:
         name, sep, module = item.partition("=")
         if not sep or not NAME.match(name.strip()) or not module.strip():
             raise UnknownPolicyType(f"{ENV} entries are name=package, got {item!r}")
+        if name.strip() in BUILTIN:
+            raise UnknownPolicyType(f"{ENV} cannot redefine this library's policy type {name.strip()!r}")
         out[name.strip()] = module.strip()
     return out
 
@@ -83,6 +85,8 @@ def register_policy_type(name: str, module: str) -> None:
     """Make the policy type ``name`` of package ``module`` known to this process."""
     if not NAME.match(name):
         raise ValueError(f"a policy type's name is lower-case letters, digits and _, got {name!r}")
+    if name in BUILTIN:
+        raise ValueError(f"{name!r} is this library's own policy type: register another name")
     _REGISTERED[name] = module
 
 
@@ -94,8 +98,9 @@ def get_policy_type(name: str) -> PolicyType:
                                 f"(register another with {ENV}=name=package)")
     try:
         module = importlib.import_module(table[name])
-    except ImportError as exc:
-        raise UnknownPolicyType(f"policy type {name!r}: cannot import its package {table[name]!r} ({exc})") from None
+    except Exception as exc:   # noqa: BLE001 - whatever a package's import raises, said as this type's
+        raise UnknownPolicyType(f"policy type {name!r}: cannot import its package {table[name]!r} "
+                                f"({type(exc).__name__}: {exc})") from None
     pt = getattr(module, "POLICY_TYPE", None)
     if not isinstance(pt, PolicyType) or pt.name != name:
         raise UnknownPolicyType(f"policy type {name!r}: package {table[name]!r} does not define POLICY_TYPE "

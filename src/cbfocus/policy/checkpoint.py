@@ -125,6 +125,8 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
         raise CheckpointError(f"{cfg_file}: checkpoint version {doc.get('version')} is not supported "
                               f"(this library reads version {VERSION})")
     kind = doc.get("type", DEFAULT_TYPE)
+    if not isinstance(kind, str):
+        raise CheckpointError(f"{cfg_file}: the policy type must be a name, got {kind!r}")
     try:
         get_policy_type(kind)
     except UnknownPolicyType as exc:

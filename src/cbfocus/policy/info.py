@@ -133,6 +133,8 @@ class PolicyInfo(BaseModel):
         """A warning when the stack's segmenter (``CBF_SEGMENTER``: oracle, learned, …) is another
         kind than the one whose masks this policy was trained on ("" when they agree). Only the
         kind is compared: the planner does not see a learned segmenter's weights."""
+        if self.observation == "points":   # no masks: the whole scene's points, whatever segments the focus
+            return ""
         trained = (self.masks.split() or [ORACLE_MASKS])[0]
         if trained == segmenter:
             return ""

@@ -82,11 +82,11 @@ def main(argv=None) -> int:
         except (CheckpointError, OSError) as exc:
             ap.error(str(exc))
     kind = args.policy_type or (init_cfg.type if init_cfg is not None else None)
+    try:
+        get_policy_type(kind or "scene_graph")   # also reads CBF_POLICY_TYPES: a malformed one is a usage error
+    except UnknownPolicyType as exc:
+        ap.error(str(exc))
     if kind is not None:
-        try:
-            get_policy_type(kind)
-        except UnknownPolicyType as exc:
-            ap.error(str(exc))
         if init_cfg is not None and init_cfg.type != kind:
             ap.error(f"--init-from is a {init_cfg.type!r} policy, not a {kind!r} one")
         overrides["type"] = kind
@@ -127,7 +127,15 @@ def main(argv=None) -> int:
     obs = store.observation
     if obs["kind"] == "points":   # the crop the store's frames had, which serving repeats
         cfg = cfg.model_copy(update={"workspace": type(cfg.workspace)(lo=obs["lo"], hi=obs["hi"])})
-    cfg = get_policy_type(cfg.type).configured(cfg)   # the type's own settings (DP3: one node, no edges)
+    try:
+        configured = get_policy_type(cfg.type).configured(cfg)   # the type's own settings (DP3: one node, no edges)
+    except (UnknownPolicyType, ValueError) as exc:
+        ap.error(str(exc))
+    if (args.graph_encoder is not None and configured.gat.encoder != args.graph_encoder) or \
+            (args.no_relations and configured.gat.relations):
+        ap.error(f"a {cfg.type!r} policy sets its own graph encoder ({configured.gat.encoder}, relations "
+                 f"{configured.gat.relations}): drop --graph-encoder / --no-relations")
+    cfg = configured
     try:
         tc = TrainConfig(num_steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                          checkpoint_every=args.checkpoint_every, seed=args.seed, device=args.device,

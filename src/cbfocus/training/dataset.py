@@ -34,13 +34,16 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 import zarr
 
 from cbfocus.graph.scene_graph import SceneGraph
 from cbfocus.graph.tensors import NUM_RELATIONS, edge_bits, edges_from_bits, graph_arrays
+
+if TYPE_CHECKING:
+    from cbfocus.config import PolicyConfig
 
 STORE_FORMAT = "cbfocus-episodes-v2"
 OLD_FORMATS = ("cbfocus-episodes-v1",)   # read as every frame observed
@@ -307,6 +310,23 @@ def with_joint_ref(data: dict[str, np.ndarray], cfg, texts: Sequence[str] = (),
         by_id = np.array([t in keep for t in texts], bool)
         out["absolute"] = by_id[np.asarray(data["text_id"], np.int64)]
     return out
+
+
+def store_observation(cfg: PolicyConfig) -> dict:
+    """The store record (:attr:`EpisodeStore.observation`) of the frames ``cfg``'s policy type is served."""
+    from cbfocus.policies.registry import get_policy_type
+
+    kind = get_policy_type(cfg.type).observation
+    if kind == "points":
+        return {"kind": kind, "lo": list(cfg.workspace.lo), "hi": list(cfg.workspace.hi)}
+    return {"kind": kind}
+
+
+def check_store_observation(store: EpisodeStore, cfg: PolicyConfig) -> None:
+    """Raise ValueError unless ``store``'s frames are the observation ``cfg``'s type is served (train as you serve)."""
+    if store.observation != store_observation(cfg):
+        raise ValueError(f"a {cfg.type!r} policy is served {store_observation(cfg)} observations; "
+                         f"{str(store.path)!r} holds {store.observation} frames")
 
 
 class SequenceSampler:

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from cbfocus.policy.policy import FocusPolicy
-from cbfocus.training.dataset import EpisodeStore, SequenceSampler, with_joint_ref
+from cbfocus.training.dataset import EpisodeStore, SequenceSampler, check_store_observation, with_joint_ref
 
 
 @dataclass
@@ -33,6 +33,7 @@ class ChunkError:
 def chunk_error(policy: FocusPolicy, store: EpisodeStore, episodes: Sequence[int], sampler: str | None = None,
                 steps: int | None = None, stride: int = 4, batch_size: int = 128, seed: int = 0) -> ChunkError:
     cfg = policy.cfg
+    check_store_observation(store, cfg)   # a points policy is scored on the points it is served, not on graphs
     data, ends = store.load_episodes(episodes)
     # raw states: relative chunks as trained (and a per-skill action space's absolute ones)
     seqs = SequenceSampler.for_policy(with_joint_ref(data, cfg, store.texts, policy.skill_texts), ends, cfg)

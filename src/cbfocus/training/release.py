@@ -122,10 +122,13 @@ def training_command(meta: dict, cfg, run: Path | str) -> str:
         extra.append(f"--cond-rank {cfg.unet.cond_rank}")
     if cfg.unet.diffusion_step_embed_dim != base_unet.diffusion_step_embed_dim:
         extra.append(f"--step-embed-dim {cfg.unet.diffusion_step_embed_dim}")
-    if cfg.gat.encoder != preset(cfg.preset).gat.encoder:   # the paper's ablations of the graph encoder
-        extra.append(f"--graph-encoder {cfg.gat.encoder}")
-    if not cfg.gat.relations:
-        extra.append("--no-relations")
+    if cfg.type != "scene_graph":   # another policy type sets its own graph encoder (DP3: one node, no edges)
+        extra.append(f"--policy-type {cfg.type}")
+    else:
+        if cfg.gat.encoder != preset(cfg.preset).gat.encoder:   # the paper's ablations of the graph encoder
+            extra.append(f"--graph-encoder {cfg.gat.encoder}")
+        if not cfg.gat.relations:
+            extra.append("--no-relations")
     line = f"python -m cbfocus.training {' '.join(flags + extra)}"
     if extra or meta.get("store") != "data/skills.zarr" or str(run) != "runs/cbf-cpu" or cfg.preset != "cpu":
         return line
@@ -136,7 +139,7 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
     meta, cfg = ckpt.meta, ckpt.config
     train = meta.get("train", {})
     lines = [f"# Compose by Focus policy `{ckpt.checkpoint_id}`", "",
-             f"One scene-graph diffusion policy over the benchmark's atomic skills ({len(meta.get('texts', []))} skill "
+             f"One {_kind(cfg)} diffusion policy over the benchmark's atomic skills ({len(meta.get('texts', []))} skill "
              f"texts), preset `{cfg.preset}`, trained by this project's pipeline only. Weights: the EMA, stored in "
              "float16.", "", "## How it was made", ""]
     command = command or training_command(meta, cfg, run)
@@ -165,9 +168,11 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
     if dataset:
         layouts = dataset.get("composition_layouts") or 0
         seg = dataset.get("segmenter") or {"name": "oracle"}
-        learned = seg.get("name") != "oracle"
+        points = (dataset.get("observation") or {}).get("kind") == "points"
+        learned = seg.get("name") not in ("oracle", "none")
         flags = (f" --composition-layouts {layouts}" if layouts else "") + \
-            (f" --segmenter-checkpoint {seg.get('checkpoint')}" if learned else "")
+            (f" --segmenter-checkpoint {seg.get('checkpoint')}" if learned else "") + \
+            (f" --observation points --points {dataset.get('points_per_node')}" if points else "")
         lines += ["## Data", "", f"`python -m cbfocus.sim dataset{flags}`: "
                   f"{dataset['demos_per_skill']} scripted-expert demonstrations per skill in its plain training scene"
                   + (f", and {layouts} more of each tool skill in its composition layout (the cube where the family's "
@@ -185,8 +190,17 @@ def model_card(ckpt, run: Path, dataset: dict | None, results: dict | None, comm
     return "\n".join(lines)
 
 
+def _kind(cfg) -> str:
+    """The card's words for a policy type."""
+    return {"scene_graph": "scene-graph", "dp3": "DP3 (whole-scene points)"}.get(cfg.type, f"`{cfg.type}`")
+
+
 def _masks(meta: dict) -> str:
     """What segmented the frames the run trained on (a run recorded before the store said: the oracle)."""
+    obs = meta.get("observation") or {"kind": "graph"}
+    if obs.get("kind") == "points":
+        return (f"none: the whole scene's points inside the workspace box {obs.get('lo')}..{obs.get('hi')}, "
+                "with no segmentation (the checkpoint carries the box; any `CBF_SEGMENTER` serves it alike)")
     seg = meta.get("segmenter") or {"name": "oracle"}
     if seg.get("name") == "oracle":
         return "the oracle's (the simulator's ids); serve with `CBF_SEGMENTER=oracle` for the observations it trained on"

@@ -34,15 +34,15 @@ from diffusers.training_utils import EMAModel
 from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
-from cbfocus.config import GATConfig, PolicyConfig, TrainConfig, UNetConfig
+from cbfocus.config import GATConfig, PolicyConfig, TrainConfig, UNetConfig, WorkspaceConfig
 from cbfocus.graph.tensors import NUM_RELATIONS, edges_from_bits
 from cbfocus.models.policy_net import Denoiser, FocusPolicyNet, check_history_growth, longer_history
-from cbfocus.policies.registry import build_policy_net, get_policy_type
+from cbfocus.policies.registry import build_policy_net
 from cbfocus.models.text import TextEncoder
 from cbfocus.policy.checkpoint import save_checkpoint
 from cbfocus.policy.diffusion import training_scheduler
 from cbfocus.policy.normalizer import PolicyNormalizer, RangeNormalizer
-from cbfocus.training.dataset import EpisodeStore, SequenceSampler, with_joint_ref
+from cbfocus.training.dataset import EpisodeStore, SequenceSampler, check_store_observation, with_joint_ref
 
 STATE_FILE, STATE_JSON = "train_state.safetensors", "train_state.json"
 
@@ -183,21 +183,6 @@ def with_graph_features(net: FocusPolicyNet, data: dict[str, np.ndarray], device
     return {**keep, "feature": feats}
 
 
-def store_observation(cfg: PolicyConfig) -> dict:
-    """The store record (:attr:`EpisodeStore.observation`) of the frames ``cfg``'s policy type is served."""
-    kind = get_policy_type(cfg.type).observation
-    if kind == "points":
-        return {"kind": kind, "lo": list(cfg.workspace.lo), "hi": list(cfg.workspace.hi)}
-    return {"kind": kind}
-
-
-def check_store_observation(store: EpisodeStore, cfg: PolicyConfig) -> None:
-    """Raise ValueError unless ``store``'s frames are the observation ``cfg``'s type is served (train as you serve)."""
-    if store.observation != store_observation(cfg):
-        raise ValueError(f"a {cfg.type!r} policy is served {store_observation(cfg)} observations; "
-                         f"{str(store.path)!r} holds {store.observation} frames")
-
-
 class Trainer:
     def __init__(self, store: EpisodeStore, cfg: PolicyConfig, tcfg: TrainConfig, out_dir: str | os.PathLike,
                  text_encoder: TextEncoder, progress: bool = True, episodes: Sequence[int] | None = None,
@@ -224,12 +209,12 @@ class Trainer:
         if not tcfg.min_timestep < cfg.diffusion.num_train_timesteps:
             raise ValueError(f"min_timestep {tcfg.min_timestep} must be below num_train_timesteps "
                              f"{cfg.diffusion.num_train_timesteps}")
+        check_store_observation(store, cfg)   # first: a store of another observation, said as such
         if store.max_nodes > cfg.gat.max_nodes or store.points_per_node != cfg.points_per_node:
             raise ValueError(f"store (max_nodes={store.max_nodes}, points={store.points_per_node}) does not fit "
                              f"the config (max_nodes={cfg.gat.max_nodes}, points={cfg.points_per_node})")
         if store.state_dim != cfg.state_dim or store.action_dim != cfg.action_dim:
             raise ValueError("store state/action dims differ from the config")
-        check_store_observation(store, cfg)
         if cfg.obs_stride % store.frame_stride:
             raise ValueError(f"the store was observed every {store.frame_stride} steps: the history spacing "
                              f"(obs_stride {cfg.obs_stride}) must be a multiple of it")
@@ -374,13 +359,14 @@ class Trainer:
 
     def _recipe(self) -> dict:
         """What a resumed run must share with the state it goes on from, beside the encoder setting:
-        the targets (the action space), the U-Net's FiLM conditioning and how batches and
-        timesteps are drawn."""
+        the policy type and its crop, the targets (the action space), the U-Net's FiLM conditioning
+        and how batches and timesteps are drawn."""
         return {"action_space": self.cfg.action_space, "absolute_skills": list(self.cfg.absolute_skills),
                 "cond_rank": self.cfg.unet.cond_rank,
                 "step_embed_dim": self.cfg.unet.diffusion_step_embed_dim, "min_timestep": self.tcfg.min_timestep,
                 "balance_skills": self.tcfg.balance_skills, "graph_encoder": self.cfg.gat.encoder,
-                "relations": self.cfg.gat.relations}
+                "relations": self.cfg.gat.relations, "type": self.cfg.type,
+                "workspace": [list(self.cfg.workspace.lo), list(self.cfg.workspace.hi)]}
 
     def _check_saved_state(self) -> None:
         """Refuse to go on from a state made with another graph encoder setting, action space, FiLM
@@ -393,7 +379,9 @@ class Trainer:
         defaults = {"graph_encoder": gat["encoder"].default, "relations": gat["relations"].default,
                     "action_space": PolicyConfig.model_fields["action_space"].default, "absolute_skills": [],
                     "cond_rank": unet["cond_rank"].default, "step_embed_dim": unet["diffusion_step_embed_dim"].default,
-                    **{k: TrainConfig.model_fields[k].default for k in ("min_timestep", "balance_skills")}}
+                    **{k: TrainConfig.model_fields[k].default for k in ("min_timestep", "balance_skills")},
+                    "type": PolicyConfig.model_fields["type"].default,
+                    "workspace": [list(WorkspaceConfig().lo), list(WorkspaceConfig().hi)]}
         differ = {k: (doc.get(k, defaults[k]), v) for k, v in self._recipe().items() if doc.get(k, defaults[k]) != v}
         if differ:
             what = ", ".join(f"{k} {a!r} (this run: {b!r})" for k, (a, b) in differ.items())
