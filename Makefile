@@ -66,8 +66,9 @@ eval: venv sim-setup
 	$(STACK_ENV) $(PY) -m services.launch --log results/stack.log -- \
 	  $(PY) -m harness.evaluate --suite table --split test --seeds $(SEEDS) --workers 2 --checkpoint $(CKPT) --out results
 
-## install + tests
+## install + tests (Debian's nginx and docker-compose too, where this runs as root: scripts/setup_test_tools.sh)
 test: venv sim-setup
+	@scripts/setup_test_tools.sh
 	$(PY) -m pytest -q
 
 ## schema fuzzing of every service of a real stack, JSON and msgpack (tests/fuzzing.py); the last line counts the answers

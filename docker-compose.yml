@@ -1,5 +1,8 @@
-# The whole stack: redis + five services from one image. CPU by default; for a GPU add
+# The whole stack: redis + five services from one image, the planner and the policy as replicas
+# behind a balancer (the official nginx image, deploy/nginx.conf). CPU by default; for a GPU add
 #   docker compose -f docker-compose.yml -f docker-compose.gpu.yml up
+# Replicas: CBF_PLANNER_REPLICAS and CBF_POLICY_REPLICAS (2 and 1); the planners keep every
+# episode's state in Redis, so the balancer may send any request to any of them.
 # Bearer-token auth is on, and compose refuses to start without a token: set CBF_AUTH_TOKEN to a
 # secret (see the README's config table).
 x-service: &service
@@ -68,7 +71,8 @@ services:
   policy:
     <<: *service
     command: ["python", "-m", "services.policy"]
-    ports: ["127.0.0.1:8004:8004"]
+    deploy:
+      replicas: ${CBF_POLICY_REPLICAS:-1}
     healthcheck: *health
     environment:
       <<: *env
@@ -77,12 +81,16 @@ services:
   planner:
     <<: *service
     command: ["python", "-m", "services.planner"]
-    ports: ["127.0.0.1:8000:8000"]
+    deploy:
+      replicas: ${CBF_PLANNER_REPLICAS:-2}
     healthcheck: *health
     environment:
       <<: *env
       PORT: "8000"
+      CBF_POLICY_URL: http://balancer:8004   # the policy replicas, through the balancer
     depends_on:
+      balancer:
+        condition: service_started
       redis:
         condition: service_healthy
       perception:
@@ -91,6 +99,21 @@ services:
         condition: service_healthy
       graph:
         condition: service_healthy
+      policy:
+        condition: service_healthy
+
+  balancer:
+    image: nginx:1.27-alpine       # 1.27.3 or newer: `resolve` finds replicas again as they come and go
+    volumes:
+      - ./deploy/nginx.conf:/etc/nginx/nginx.conf:ro
+    ports: ["127.0.0.1:8000:8000", "127.0.0.1:8004:8004"]
+    restart: unless-stopped
+    healthcheck:
+      test: ["CMD", "nginx", "-t", "-q"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+    depends_on:
       policy:
         condition: service_healthy
 

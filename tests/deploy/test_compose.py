@@ -23,25 +23,46 @@ def load(name):
 def test_compose_structure_matches_the_launcher():
     c = load("docker-compose.yml")
     svc = c["services"]
-    assert set(svc) == {"redis", *SERVICES}
+    assert set(svc) == {"redis", "balancer", *SERVICES}
     defaults = StackSettings()
+    replicated = {"planner": "CBF_PLANNER_REPLICAS", "policy": "CBF_POLICY_REPLICAS"}
     for name in SERVICES:
         s = svc[name]
         assert s["command"] == ["python", "-m", f"services.{name}"]  # launcher: [python, -m, services.<name>]
         assert "/readyz" in " ".join(s["healthcheck"]["test"])
         port = defaults.port(name)
-        assert s["ports"] == [f"127.0.0.1:{port}:{port}"] and s["environment"]["PORT"] == str(port)
+        assert s["environment"]["PORT"] == str(port)
+        if name in replicated:   # replicas share no host port: the balancer publishes theirs
+            assert "ports" not in s and re.fullmatch(r"\$\{%s:-\d+\}" % replicated[name], str(s["deploy"]["replicas"]))
+            assert f"127.0.0.1:{port}:{port}" in svc["balancer"]["ports"]
+        else:
+            assert s["ports"] == [f"127.0.0.1:{port}:{port}"]
         assert s["environment"]["CBF_HOST"] == "0.0.0.0"
         # auth on in compose, with no default token: compose refuses to start without one
         assert re.fullmatch(r"\$\{CBF_AUTH_TOKEN:\?[^}]+\}", s["environment"]["CBF_AUTH_TOKEN"])
         assert any(v.endswith(":/checkpoints") for v in s["volumes"])
         assert s["image"] == svc["planner"]["image"]  # one image
     deps = svc["planner"]["depends_on"]
-    assert set(deps) == {"redis", "perception", "relations", "graph", "policy"}
-    assert all(d["condition"] == "service_healthy" for d in deps.values())
+    assert set(deps) == {"redis", "perception", "relations", "graph", "policy", "balancer"}
+    assert svc["planner"]["environment"]["CBF_POLICY_URL"] == f"http://balancer:{defaults.port('policy')}"
+    assert all(d["condition"] == "service_healthy" for k, d in deps.items() if k != "balancer")
     assert svc["graph"]["depends_on"]["redis"]["condition"] == "service_healthy"
     assert "healthcheck" in svc["redis"] and "checkpoints" in c["volumes"]
     assert set(ORDER) == set(SERVICES)
+
+
+def test_the_balancer_is_the_official_nginx_with_the_shipped_config():
+    bal = load("docker-compose.yml")["services"]["balancer"]
+    image, version = bal["image"].split(":")
+    assert image == "nginx"
+    major, minor, *_ = (int(x) for x in re.findall(r"\d+", version))
+    assert (major, minor) >= (1, 27)   # the upstream `resolve` flag of deploy/nginx.conf: 1.27.3 or newer
+    assert "./deploy/nginx.conf:/etc/nginx/nginx.conf:ro" in bal["volumes"]
+    conf = (ROOT / "deploy" / "nginx.conf").read_text()
+    for name, port in (("planner", StackSettings().port("planner")), ("policy", StackSettings().port("policy"))):
+        assert re.search(rf"server {name}:{port} resolve;", conf) and f"listen {port};" in conf
+    limit = float(re.search(r"client_max_body_size (\d+)m;", conf).group(1))
+    assert limit > StackSettings().max_body_mb   # the services refuse an oversized body themselves, with its field
 
 
 def test_gpu_override_and_dockerfile():
