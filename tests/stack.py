@@ -36,7 +36,8 @@ def running_stack(log_dir, env: dict[str, str]):
     """Every service on free loopback ports with ``env`` set (restored afterwards), as `make up` starts them."""
     # only the variables set here are put back afterwards: a library imported meanwhile may set its
     # own (SAPIEN points SAPIEN_VULKAN_LIBRARY_PATH at its Vulkan loader on import), and they stay
-    changes = {**dict(zip(PORT_VARS, map(str, free_ports(len(PORT_VARS))))), **env}
+    changes = {**dict(zip(PORT_VARS, map(str, free_ports(len(PORT_VARS))))),
+               "CBF_STATE_DIR": str(log_dir / "episodes"), **env}
     saved = {k: os.environ.get(k) for k in changes}
     log = open(log_dir / "stack.log", "w")
     os.environ.update(changes)
@@ -75,7 +76,8 @@ def two_planners(tmp_path, monkeypatch):
     first owns Redis."""
     pa, pb, r = free_ports(3)
     for k, v in {"CBF_REDIS_PORT": r, "CBF_PLANNER_MODE": "embedded", "CBF_POLICY_PRESET": "tiny",
-                 "CBF_CHECKPOINT": "fresh", "CBF_POINTS_PER_NODE": 32, "CBF_TORCH_THREADS": 1}.items():
+                 "CBF_CHECKPOINT": "fresh", "CBF_POINTS_PER_NODE": 32, "CBF_TORCH_THREADS": 1,
+                 "CBF_STATE_DIR": tmp_path / "episodes"}.items():
         monkeypatch.setenv(k, str(v))
     for k in ("CBF_PERCEPTION_PORT", "CBF_RELATIONS_PORT", "CBF_GRAPH_PORT", "CBF_POLICY_PORT"):
         monkeypatch.setenv(k, str(free_ports(1)[0]))   # not running: each planner runs its stages itself

@@ -41,6 +41,9 @@ class StackSettings(BaseSettings):
     torch_threads: int = 1                 # per service process; set deliberately on shared boxes
     cache_ttl_s: int = 3600
     episode_ttl_s: int = 24 * 3600
+    # the planner's folder for episode states Redis did not take (a restart while Redis is down
+    # finds them); unset: $CBF_CACHE/episodes; "off": memory only
+    state_dir: str | None = None
     request_timeout_s: float = 10.0        # planner -> service calls
     retries: int = 2                       # bounded retries of idempotent internal calls
 
@@ -86,6 +89,14 @@ class StackSettings(BaseSettings):
         if self.checkpoint:
             return self.checkpoint
         return str(SHIPPED_CHECKPOINT) if (SHIPPED_CHECKPOINT / "config.json").is_file() else None
+
+    def spill_dir(self) -> str | None:
+        if self.state_dir == "off":
+            return None
+        if self.state_dir:
+            return self.state_dir
+        from cbfocus.policy.backends import cache_dir
+        return str(cache_dir() / "episodes")
 
     def port(self, service: str) -> int:
         return getattr(self, f"{service}_port")

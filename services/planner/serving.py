@@ -61,7 +61,7 @@ class PlannerServing:
     def __init__(self, settings: StackSettings, metrics: Metrics) -> None:
         self.settings, self.metrics = settings, metrics
         self.redis = RedisStore(settings.redis())
-        self.episodes = EpisodeStateStore(self.redis, settings.episode_ttl_s)
+        self.episodes = EpisodeStateStore(self.redis, settings.episode_ttl_s, settings.spill_dir())
         self.decomposer, self.detector = make_backends(settings)
         self.executor = InferenceExecutor(settings.inference_workers, settings.inference_queue)
         self.meta = PolicyMeta(settings.segmenter)

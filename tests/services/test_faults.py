@@ -1,6 +1,7 @@
 """Faults: Redis dies mid-episode (the episode finishes, degraded), or dies and comes back empty
 (the episode goes on from the planner's newer copy, which is written back); the graph service dies
-(/act answers 503 naming it; after a restart the episode goes on with no state lost)."""
+(/act answers 503 naming it; after a restart the episode goes on with no state lost); the planner
+is killed and restarted while Redis is down (the episode goes on from its spilled state)."""
 
 import httpx
 
@@ -86,3 +87,35 @@ def test_redis_killed_mid_episode(planner, stack):
     # a new episode works without Redis too
     eid2 = planner.post("/episodes", json={"instruction": INSTRUCTION}).json()["episode_id"]
     assert act(planner, eid2, 0, bin_scene()).status_code == 200
+
+
+def test_planner_restarted_while_redis_is_down(planner, stack):
+    """Redis down, then the planner killed (SIGKILL) and started again: the episode goes on from
+    the state the planner spilled to its folder, and is written back once Redis returns."""
+    if "redis" not in stack.procs:   # an earlier test left it stopped
+        stack.start_redis()
+    eid = planner.post("/episodes", json={"instruction": INSTRUCTION}).json()["episode_id"]
+    scene = bin_scene()
+    assert act(planner, eid, 0, scene).status_code == 200
+    stack.stop("redis")
+    scene.move("red cube", [0.0, -0.2, -0.005])
+    r = act(planner, eid, 8, scene)
+    assert r.status_code == 200 and wire.unpackb(r.content)["sub_goal_index"] == 1
+    stack.procs["planner"].kill()
+    stack.procs["planner"].wait(timeout=30)
+    stack.procs.pop("planner")
+    stack.start_service("planner")
+    status = planner.get(f"/episodes/{eid}").json()
+    assert status["sub_goal_index"] == 1 and status["last_step"] == 8 and status["state_backend"] == "memory"
+    scene.move("blue cube", [-0.17, -0.12, 0.005])
+    d = wire.unpackb(act(planner, eid, 16, scene).content)
+    assert d["episode_done"]
+    stack.start_redis()
+    import time
+
+    for _ in range(200):
+        if planner.get("/readyz").json()["status"] == "ready":
+            break
+        time.sleep(0.1)
+    status = planner.get(f"/episodes/{eid}").json()
+    assert status["score"] == 1.0 and status["last_step"] == 16

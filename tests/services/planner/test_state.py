@@ -93,3 +93,48 @@ def test_redis_down_keeps_the_process_copy(redis_url):
         assert (await a.take("e1")).last_step == 3
         await a.redis.close()
     asyncio.run(go())
+
+
+def test_a_restart_while_redis_is_down_finds_the_spilled_state(redis_url, tmp_path):
+    """The write Redis did not take is on disk: a new store (the planner restarted) over the same
+    folder reads it while Redis is still down, and prefers it to Redis's older copy once Redis is
+    back; the file goes when Redis takes a later write."""
+    url, stack = redis_url
+    spill = tmp_path / "episodes"
+
+    async def go():
+        a = EpisodeStateStore(RedisStore(url), 60, spill)
+        st = episode("robot/1 ü")                                     # any text: the file is named by its hash
+        assert await a.put(st) == "redis" and not list(spill.iterdir())
+        # Redis unreachable (not restarted: it keeps the older copy)
+        a.redis.client = RedisStore("redis://127.0.0.1:1/0").client
+        st2 = await a.take("robot/1 ü")
+        st2.last_step = 5
+        assert await a.put(st2) == "memory" and len(list(spill.glob("*.msgpack"))) == 1
+        await a.redis.close()
+        down = EpisodeStateStore(RedisStore("redis://127.0.0.1:1/0"), 60, spill)   # restarted, Redis still down
+        got = await down.take("robot/1 ü")
+        assert got is not None and got.last_step == 5 and got.version == 2
+        await down.redis.close()
+        back = EpisodeStateStore(RedisStore(url), 60, spill)                # restarted again, Redis back (v1)
+        got = await back.take("robot/1 ü")
+        assert got.last_step == 5 and got.version == 2                      # the spilled copy is newer
+        got.last_step = 6
+        assert await back.put(got) == "redis" and not list(spill.glob("*.msgpack"))
+        assert (await EpisodeStateStore(RedisStore(url), 60).take("robot/1 ü")).last_step == 6
+        await back.redis.close()
+    asyncio.run(go())
+
+
+def test_spilled_states_older_than_the_ttl_are_removed(tmp_path):
+    import os
+
+    from services.planner.state import Spill
+
+    s = Spill(tmp_path, ttl_s=60)
+    assert s.write("old", b"x") and s.write("new", b"y")
+    old = tmp_path / Spill.name("old")
+    os.utime(old, (old.stat().st_atime - 120, old.stat().st_mtime - 120))
+    again = Spill(tmp_path, ttl_s=60)
+    assert not old.exists() and again.read("old") is None and again.read("new") == b"y"
+    assert Spill(None, 60).write("e", b"z") is False and Spill(None, 60).read("e") is None
