@@ -13,6 +13,12 @@ log = logging.getLogger("cbfocus.services")
 
 def load_policy(s: StackSettings) -> FocusPolicy:
     """The configured checkpoint's policy, or a seeded untrained one (its ``untrained`` set)."""
+    policy = _load(s)
+    policy.serve_batched(s.policy_batch)
+    return policy
+
+
+def _load(s: StackSettings) -> FocusPolicy:
     path = s.policy_checkpoint()
     if path:
         return FocusPolicy.from_checkpoint(path, backend=s.policy_backend, device=s.device)

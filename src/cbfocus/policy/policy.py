@@ -38,6 +38,17 @@ class ActionChunk:
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class ChunkRequest:
+    """One episode's call of :meth:`FocusPolicy.predict_from_features`."""
+    features: np.ndarray       # (t, G) GAT features, oldest first
+    states: np.ndarray         # (t, S) robot states
+    text: str
+    sampler: str | None = None
+    steps: int | None = None
+    seed: int | None = None
+
+
 # the observations this class is given as scene graphs: the focused graph, or the whole scene's
 # points as one node (cbfocus.graph.builder.ScenePointsBuilder)
 GRAPH_OBSERVATIONS = ("graph", "points")
@@ -117,6 +128,7 @@ class FocusPolicy:
         self.feature_cache = feature_cache
         self._features: LRU[np.ndarray] = LRU(feature_cache)
         self._text_parts: LRU[np.ndarray] = LRU(256)  # the text's share of the FiLM conditioning
+        self.batcher = None                            # serve_batched
 
     @property
     def text_encoder(self) -> TextEncoder:
@@ -224,43 +236,85 @@ class FocusPolicy:
                               sampler: str | None = None, steps: int | None = None,
                               seed: int | None = None) -> ActionChunk:
         """features (t, G) and robot states (t, S) for the last t <= T_o frames (oldest first;
-        a shorter history is padded by repeating its first frame)."""
+        a shorter history is padded by repeating its first frame). With :meth:`serve_batched`
+        on, the call joins other threads' calls in one pass of the networks."""
+        req = ChunkRequest(features, states, text, sampler, steps, seed)
+        if self.batcher is not None:
+            return self.batcher(req)
+        return self.predict_many([req])[0]
+
+    def serve_batched(self, max_batch: int) -> None:
+        """Gather concurrent :meth:`predict_from_features` calls (other episodes' threads) into
+        batches of at most ``max_batch`` (:class:`~cbfocus.policy.batching.MicroBatcher`); 1: off."""
+        from cbfocus.policy.batching import MicroBatcher
+
+        self.batcher = MicroBatcher(self.predict_many, max_batch, name="policy") if max_batch > 1 else None
+
+    def _checked(self, r: ChunkRequest) -> ChunkRequest:
         cfg = self.cfg
-        t0 = time.perf_counter()
-        features = np.asarray(features, np.float32)
-        states = np.asarray(states, np.float32)
+        features = np.asarray(r.features, np.float32)
+        states = np.asarray(r.states, np.float32)
         if features.ndim != 2 or features.shape[1] != cfg.gat.out_dim or len(features) == 0:
             raise PolicyInputError(f"features must have shape (t, {cfg.gat.out_dim}), got {features.shape}")
         if states.shape != (len(features), cfg.state_dim):
             raise PolicyInputError(f"states must have shape ({len(features)}, {cfg.state_dim}), got {states.shape}")
         if not (np.isfinite(features).all() and np.isfinite(states).all()):
             raise PolicyInputError("features or states contain NaN or inf")
-        if not isinstance(text, str) or not text.strip():
+        if not isinstance(r.text, str) or not r.text.strip():
             raise PolicyInputError("the sub-goal text must be a non-empty string")
-        sampler = sampler or cfg.diffusion.sampler
-        steps = int(steps or cfg.diffusion.num_inference_steps)
+        sampler = r.sampler or cfg.diffusion.sampler
+        steps = int(r.steps or cfg.diffusion.num_inference_steps)
         try:
-            sched = self.schedulers.get(sampler, steps)
+            self.schedulers.get(sampler, steps)
         except ValueError as exc:
             raise PolicyInputError(str(exc)) from None
-        feats = self._pad_history(features)[None]
-        st = self.normalizer.state.normalize(self._pad_history(states))[None]
-        tpart = self.text_parts([text])
+        return ChunkRequest(features, states, r.text, sampler, steps, r.seed)
+
+    def predict_many(self, requests: Sequence[ChunkRequest]) -> list[ActionChunk]:
+        """Each request's chunk, as :meth:`predict_from_features` gives it alone, for several
+        episodes in one pass of the conditioning and the denoiser: each draws its own initial
+        noise (from its seed), and the batched samplers add none after it (DDIM). Requests of
+        another sampler or step count form their own batch; DDPM's run one at a time, since its
+        steps draw noise for the whole batch. A bad request raises :class:`PolicyInputError`."""
+        reqs = [self._checked(r) for r in requests]
+        out: list[ActionChunk | None] = [None] * len(reqs)
+        groups: dict[tuple, list[int]] = {}
+        for i, r in enumerate(reqs):
+            key = (r.sampler, r.steps) if r.sampler == "ddim" else (r.sampler, r.steps, i)
+            groups.setdefault(key, []).append(i)
+        for idx in groups.values():
+            for i, chunk in zip(idx, self._predict_group([reqs[i] for i in idx])):
+                out[i] = chunk
+        return out
+
+    def _predict_group(self, reqs: list[ChunkRequest]) -> list[ActionChunk]:
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        sched = self.schedulers.get(reqs[0].sampler, reqs[0].steps)
+        feats = np.stack([self._pad_history(r.features) for r in reqs])
+        st = np.stack([self.normalizer.state.normalize(self._pad_history(r.states)) for r in reqs])
+        tpart = self.text_parts([r.text for r in reqs])
         t1 = time.perf_counter()
         cache = self.backend.cond_cache(feats, st, tpart)
         t2 = time.perf_counter()
-        gen = torch.Generator().manual_seed(int(seed)) if seed is not None else None
-        x = self.sample(cache, sched, gen)
+        gens = [torch.Generator().manual_seed(int(r.seed)) if r.seed is not None else None for r in reqs]
+        noise = torch.cat([torch.randn((1, cfg.horizon, cfg.action_dim), generator=g) for g in gens])
+        x = self.sample(cache, sched, gens[0] if len(reqs) == 1 else None, noise=noise)
         t3 = time.perf_counter()
-        absolute = cfg.action_space == "absolute" or text in self.absolute_texts
-        actions = self.normalizer.unnormalize_chunk(x[0].numpy(), absolute)
-        if not absolute:   # offsets from the newest frame's joints: add them back
-            J = cfg.action_dim - 1
-            actions[:, :J] += states[-1, :J]
-        actions = smooth_joint_targets(actions, cfg.action_smoothing)
+        timings = {"text_ms": (t1 - t0) * 1e3, "cond_ms": (t2 - t1) * 1e3, "denoise_ms": (t3 - t2) * 1e3,
+                   "batch": float(len(reqs))}
+        chunks = []
         start = cfg.n_obs_steps - 1
-        return ActionChunk(actions, actions[start:start + cfg.n_action_steps], sampler, steps,
-                           {"text_ms": (t1 - t0) * 1e3, "cond_ms": (t2 - t1) * 1e3, "denoise_ms": (t3 - t2) * 1e3})
+        for r, xi in zip(reqs, x.numpy()):
+            absolute = cfg.action_space == "absolute" or r.text in self.absolute_texts
+            actions = self.normalizer.unnormalize_chunk(xi, absolute)
+            if not absolute:   # offsets from the newest frame's joints: add them back
+                J = cfg.action_dim - 1
+                actions[:, :J] += r.states[-1, :J]
+            actions = smooth_joint_targets(actions, cfg.action_smoothing)
+            chunks.append(ActionChunk(actions, actions[start:start + cfg.n_action_steps], r.sampler, r.steps,
+                                      dict(timings)))
+        return chunks
 
     def text_parts(self, texts: Sequence[str]) -> np.ndarray:
         """(len(texts), K): each text's share of the FiLM conditioning, computed once per text."""
@@ -272,11 +326,12 @@ class FocusPolicy:
             found.update(new)
         return np.stack([found[t] for t in texts])
 
-    def sample(self, cache, sched, gen: torch.Generator | None = None) -> torch.Tensor:
+    def sample(self, cache, sched, gen: torch.Generator | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
         """The reverse diffusion: (B, horizon, action_dim) normalized action chunks for the
-        conditioning ``cache`` (B, K) from the backend's ``cond_cache``."""
+        conditioning ``cache`` (B, K) from the backend's ``cond_cache``, from ``noise`` (drawn
+        from ``gen`` when not given)."""
         B = len(cache)
-        x = torch.randn((B, self.cfg.horizon, self.cfg.action_dim), generator=gen)
+        x = noise if noise is not None else torch.randn((B, self.cfg.horizon, self.cfg.action_dim), generator=gen)
         for t in sched.timesteps:
             out = self.backend.denoise(x, torch.full((B,), int(t), dtype=torch.long), cache)
             x = sched.step(out.cpu(), int(t), x, generator=gen).prev_sample
