@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
+from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 SERVICES = ("planner", "perception", "relations", "graph", "policy")
@@ -32,6 +33,8 @@ class StackSettings(BaseSettings):
     graph_url: str | None = None
     policy_url: str | None = None
     redis_url: str | None = None
+    # every Redis key under "<namespace>:": deployments sharing one Redis keep apart
+    redis_namespace: str = Field("cbf", pattern=r"^[A-Za-z0-9_.-]{1,64}$")
 
     auth_token: str | None = None          # bearer token; off when unset (loopback dev)
     max_body_mb: float = 32.0
@@ -39,6 +42,9 @@ class StackSettings(BaseSettings):
     inference_workers: int = 1             # threads running model calls off the event loop
     inference_queue: int = 8               # waiting calls beyond the workers before 503
     torch_threads: int = 1                 # per service process; set deliberately on shared boxes
+    # concurrent episodes' action chunks in one pass of the policy, at most this many (1: off;
+    # cbfocus.policy.batching: a call never waits for company)
+    policy_batch: int = 1
     cache_ttl_s: int = 3600
     episode_ttl_s: int = 24 * 3600
     # the planner's folder for episode states Redis did not take (a restart while Redis is down

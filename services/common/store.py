@@ -1,5 +1,7 @@
 """Redis access that degrades instead of failing: on a connection error the cache is
-bypassed (reads miss, writes are dropped) and a reconnect is tried every few seconds."""
+bypassed (reads miss, writes are dropped) and a reconnect is tried every few seconds. Every key
+is under the deployment's namespace (``CBF_REDIS_NAMESPACE``, default ``cbf``): two deployments
+may share one Redis without reading each other's episodes, graphs or features."""
 
 from __future__ import annotations
 
@@ -20,8 +22,8 @@ def graph_key(episode_id: str, frame: int, sub_goal: str, digest: str) -> str:
 
 
 class RedisStore:
-    def __init__(self, url: str, timeout_s: float = 0.25) -> None:
-        self.url = url
+    def __init__(self, url: str, timeout_s: float = 0.25, namespace: str = "cbf") -> None:
+        self.url, self.namespace = url, namespace
         self.client = aioredis.Redis.from_url(url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s)
         self._down_until = 0.0
         self.last_error: str | None = None
@@ -52,18 +54,22 @@ class RedisStore:
             self._fail(exc)
             return default
 
+    def key(self, name: str) -> str:
+        """The Redis key of ``name`` in this deployment's namespace."""
+        return f"{self.namespace}:{name}"
+
     async def get(self, key: str) -> bytes | None:
-        return await self._guard(lambda: self.client.get(key), None)
+        return await self._guard(lambda: self.client.get(self.key(key)), None)
 
     async def set(self, key: str, value: bytes, ttl_s: int) -> bool:
-        return bool(await self._guard(lambda: self.client.set(key, value, ex=ttl_s), False))
+        return bool(await self._guard(lambda: self.client.set(self.key(key), value, ex=ttl_s), False))
 
     async def set_many(self, items: list[tuple[str, bytes, int]]) -> bool:
         """``(key, value, ttl_s)`` writes in one round trip (not a transaction)."""
         async def op():
             async with self.client.pipeline(transaction=False) as pipe:
                 for key, value, ttl_s in items:
-                    pipe.set(key, value, ex=ttl_s)
+                    pipe.set(self.key(key), value, ex=ttl_s)
                 return all(await pipe.execute())
         return bool(await self._guard(op, False))
 

@@ -39,7 +39,7 @@ class GraphServing:
         """``policy``: share an already loaded policy."""
         self.settings, self.metrics = settings, metrics
         self.policy = policy or load_policy(settings)
-        self.redis = RedisStore(settings.redis())
+        self.redis = RedisStore(settings.redis(), namespace=settings.redis_namespace)
         self.ttl = settings.cache_ttl_s
 
     @property
@@ -52,10 +52,10 @@ class GraphServing:
             raise ServiceError(422, f"at most {self.policy.cfg.gat.max_nodes} nodes", f"{field}.nodes")
         digest = g.digest()
         key = graph_key(req.episode_id, req.frame, req.sub_goal, digest)
-        stored = await self.redis.set(f"cbf:graph:{key}", g.to_msgpack(), self.ttl)
+        stored = await self.redis.set(f"graph:{key}", g.to_msgpack(), self.ttl)
         if req.overlay is not None and stored:
             png = self.render_overlay(g, req, field)
-            await self.redis.set(f"cbf:png:{key}", png, self.ttl)
+            await self.redis.set(f"png:{key}", png, self.ttl)
         return g, GraphResponse(key=key, digest=digest, stored=stored)
 
     def render_overlay(self, g: SceneGraph, req: GraphRequest, field: str) -> bytes:
@@ -66,13 +66,13 @@ class GraphServing:
         return overlay_png(g, rgb, Camera(K, T))
 
     async def load(self, key: str) -> SceneGraph:
-        raw = await self.redis.get(f"cbf:graph:{key}")
+        raw = await self.redis.get(f"graph:{key}")
         if raw is None:
             raise ServiceError(404, f"no graph {key!r} (expired, never stored, or Redis is down)", "key")
         return SceneGraph.from_msgpack(raw)
 
     async def png(self, key: str) -> bytes:
-        raw = await self.redis.get(f"cbf:png:{key}")
+        raw = await self.redis.get(f"png:{key}")
         return raw if raw is not None else topdown_png(await self.load(key))
 
     def _encode(self, g: SceneGraph) -> np.ndarray:
@@ -82,7 +82,7 @@ class GraphServing:
             raise ServiceError(422, str(exc), "graph") from None
 
     async def feature(self, g: SceneGraph, key: str, run) -> tuple[np.ndarray, bool]:
-        fkey = f"cbf:feat:{self.policy.checkpoint_id}:{g.digest()}"
+        fkey = f"feat:{self.policy.checkpoint_id}:{g.digest()}"
         raw = await self.redis.get(fkey)
         if raw is not None:
             self.metrics.cache.labels("feature", "hit").inc()

@@ -60,7 +60,7 @@ def to_observation(obs: ObservationIn, field: str = "observation") -> Observatio
 class PlannerServing:
     def __init__(self, settings: StackSettings, metrics: Metrics) -> None:
         self.settings, self.metrics = settings, metrics
-        self.redis = RedisStore(settings.redis())
+        self.redis = RedisStore(settings.redis(), namespace=settings.redis_namespace)
         self.episodes = EpisodeStateStore(self.redis, settings.episode_ttl_s, settings.spill_dir())
         self.decomposer, self.detector = make_backends(settings)
         self.executor = InferenceExecutor(settings.inference_workers, settings.inference_queue)
@@ -139,7 +139,7 @@ class PlannerServing:
             key = graph_key(st.episode_id, req.step, out.sub_goal or "", out.graph.digest())
             graph_bytes = out.graph.to_msgpack()
         with self.metrics.time_stage("state", out.timings_ms):   # the episode state (and graph): one round trip
-            also = [] if graph_bytes is None else [(f"cbf:graph:{key}", graph_bytes, self.settings.cache_ttl_s)]
+            also = [] if graph_bytes is None else [(f"graph:{key}", graph_bytes, self.settings.cache_ttl_s)]
             await self.episodes.put(st, also)   # RedisStore never raises: a write that fails is dropped, degraded
         for stage, ms in out.timings_ms.items():
             if stage not in ("total", "state"):

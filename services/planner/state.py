@@ -94,7 +94,7 @@ class EpisodeStateStore:
 
     @staticmethod
     def _key(eid: str) -> str:
-        return f"cbf:episode:{eid}"
+        return f"episode:{eid}"
 
     def _load(self, raw: bytes | None) -> EpisodeState | None:
         if raw is None:

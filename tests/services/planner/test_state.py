@@ -47,8 +47,8 @@ def test_take_hands_over_the_written_state_once(redis_url):
     async def go():
         a = EpisodeStateStore(RedisStore(redis_url[0]), 60)
         st = episode()
-        assert await a.put(st, [("cbf:graph:x", b"graph", 60)]) == "redis"
-        assert await a.redis.get("cbf:graph:x") == b"graph"          # the extra write, same round trip
+        assert await a.put(st, [("graph:x", b"graph", 60)]) == "redis"
+        assert await a.redis.get("graph:x") == b"graph"              # the extra write, same round trip
         got = await a.take("e1")
         assert got is st and a.decodes == 0                          # no decode: the object written
         # the request fails after changing it: nothing is put back, so the next one decodes
@@ -138,3 +138,26 @@ def test_spilled_states_older_than_the_ttl_are_removed(tmp_path):
     again = Spill(tmp_path, ttl_s=60)
     assert not old.exists() and again.read("old") is None and again.read("new") == b"y"
     assert Spill(None, 60).write("e", b"z") is False and Spill(None, 60).read("e") is None
+
+
+def test_deployments_sharing_a_redis_keep_apart(redis_url):
+    """Each deployment's keys are under its namespace (CBF_REDIS_NAMESPACE): another one's
+    episode is not found, and the key in Redis says whose it is."""
+    import redis
+    from pydantic import ValidationError
+
+    url, _ = redis_url
+
+    async def go():
+        a = EpisodeStateStore(RedisStore(url, namespace="cell-a"), 60)
+        b = EpisodeStateStore(RedisStore(url, namespace="cell-b"), 60)
+        await a.put(episode("e1"))
+        assert await b.get("e1") is None and (await a.get("e1")).episode_id == "e1"
+        await a.redis.close()
+        await b.redis.close()
+    asyncio.run(go())
+    assert [k.decode() for k in redis.Redis.from_url(url).keys("*")] == ["cell-a:episode:e1"]
+    assert StackSettings().redis_namespace == "cbf"
+    for bad in ("", "a b", "x" * 65, "a:b"):
+        with pytest.raises(ValidationError):
+            StackSettings(redis_namespace=bad)
