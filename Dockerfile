@@ -23,6 +23,12 @@ COPY harness harness
 COPY checkpoints checkpoints
 RUN PYTHON=python3 scripts/setup.sh /opt/venv
 
+# the services run as an unprivileged user; it owns only what they write: the cache (ONNX exports,
+# the planner's spilled episode states) and the checkpoints volume
+RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin cbf \
+    && mkdir -p /app/.cache /checkpoints && chown -R cbf:cbf /app/.cache /checkpoints
+USER cbf
+
 EXPOSE 8000 8001 8002 8003 8004
 # Overridden per service in docker-compose.yml: python -m services.<name>
 CMD ["python", "-m", "services.planner"]

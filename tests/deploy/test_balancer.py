@@ -21,10 +21,16 @@ NGINX = shutil.which("nginx") or next((p for p in ("/usr/sbin/nginx",) if os.acc
 pytestmark = pytest.mark.skipif(NGINX is None, reason="nginx is not installed (.ci/run installs Debian's)")
 
 
-def local_config(folder: Path, planners: list[int], port: int, policy_port: int) -> Path:
+def local_config(folder: Path, planners: list[int], port: int, policy_port: int, name: str = "nginx.conf",
+                 rate: tuple[str, int] | None = None) -> Path:
     """deploy/nginx.conf with loopback upstreams: Docker's resolver and the `resolve` flag (nginx
-    1.27.3 or newer, compose's image) dropped, every other directive kept as compose runs it."""
+    1.27.3 or newer, compose's image) dropped, every other directive kept as compose runs it;
+    ``rate``: another (rate, burst) for the per-client limit."""
     text = (ROOT / "deploy" / "nginx.conf").read_text()
+    if rate is not None:
+        text, n = re.subn(r"rate=\d+r/s", f"rate={rate[0]}", text)
+        text, m = re.subn(r"burst=\d+", f"burst={rate[1]}", text)
+        assert n == 1 and m == 2, "deploy/nginx.conf no longer limits the rate as this test expects"
     text = re.sub(r"^\s*resolver .*$", "", text, flags=re.M)
     text = re.sub(r"^\s*zone .*$", "", text, flags=re.M)
     servers = "\n".join(f"        server 127.0.0.1:{p};" for p in planners)
@@ -35,7 +41,7 @@ def local_config(folder: Path, planners: list[int], port: int, policy_port: int)
     text = text.replace("listen 8000;", f"listen 127.0.0.1:{port};").replace("listen 8004;",
                                                                              f"listen 127.0.0.1:{policy_port + 1};")
     text = text.replace("/tmp/", f"{folder}/")
-    conf = folder / "nginx.conf"
+    conf = folder / name
     conf.write_text(text)
     return conf
 
@@ -47,6 +53,21 @@ def served(client: httpx.Client) -> int:
     return int(float(m.group(1))) if m else 0
 
 
+def start_nginx(folder: Path, conf: Path, port: int) -> tuple[subprocess.Popen, httpx.Client]:
+    check = subprocess.run([NGINX, "-t", "-q", "-p", str(folder), "-c", str(conf)], capture_output=True, text=True)
+    assert check.returncode == 0, check.stderr
+    proc = subprocess.Popen([NGINX, "-p", str(folder), "-c", str(conf), "-g", "daemon off;"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    lb = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60)
+    for _ in range(300):
+        try:
+            lb.get("/healthz")
+            break
+        except httpx.TransportError:
+            time.sleep(0.1)
+    return proc, lb
+
+
 def test_two_planners_behind_nginx_answer_as_one(tmp_path, monkeypatch):
     # nginx's workers (user nobody when the master is root) write a large body's temporary file
     # here: a folder they can reach, not under pytest's private tmp_path
@@ -55,18 +76,9 @@ def test_two_planners_behind_nginx_answer_as_one(tmp_path, monkeypatch):
     with two_planners(tmp_path, monkeypatch) as (a, b):
         port, policy_port = free_ports(2)
         conf = local_config(folder, [a.s.port("planner"), b.s.port("planner")], port, policy_port)
-        check = subprocess.run([NGINX, "-t", "-q", "-p", str(folder), "-c", str(conf)], capture_output=True, text=True)
-        assert check.returncode == 0, check.stderr
-        proc = subprocess.Popen([NGINX, "-p", str(folder), "-c", str(conf), "-g", "daemon off;"],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        proc, lb = start_nginx(folder, conf, port)
+        strict = None
         try:
-            lb = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60)
-            for _ in range(100):
-                try:
-                    if lb.get("/healthz").status_code == 200:
-                        break
-                except httpx.TransportError:
-                    time.sleep(0.1)
             ca = httpx.Client(base_url=a.s.url("planner"), timeout=60)
             cb = httpx.Client(base_url=b.s.url("planner"), timeout=60)
             one, one_subs, one_status = alternated_episode([ca], "one-planner")
@@ -84,7 +96,18 @@ def test_two_planners_behind_nginx_answer_as_one(tmp_path, monkeypatch):
             # planner refuses it with its own error body
             big = lb.post("/act", content=b"\0" * int(32.5 * 1024 * 1024), headers={"Content-Type": "application/msgpack"})
             assert big.status_code == 413 and "error" in big.json(), big.text
-        finally:
+            # the per-client rate limit, with a rate no test outruns (one a minute) and a burst of 5:
+            # the first 6 pass, the rest get 429
             proc.terminate()
             proc.wait(timeout=30)
+            port2, policy2 = free_ports(2)
+            conf2 = local_config(folder, [a.s.port("planner")], port2, policy2, "strict.conf", ("1r/m", 5))
+            strict, lb2 = start_nginx(folder, conf2, port2)
+            codes = [lb2.get("/healthz").status_code for _ in range(12)]
+            assert codes.count(429) >= 5 and set(codes) <= {200, 429}, codes
+        finally:
+            for p in (proc, strict):
+                if p is not None and p.poll() is None:
+                    p.terminate()
+                    p.wait(timeout=30)
             shutil.rmtree(folder, ignore_errors=True)

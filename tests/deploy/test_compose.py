@@ -74,6 +74,9 @@ def test_gpu_override_and_dockerfile():
     docker = (ROOT / "Dockerfile").read_text()
     assert re.search(r"RUN .*scripts/setup\.sh /opt/venv", docker)
     assert 'CMD ["python", "-m", "services.planner"]' in docker
+    # the services run as an unprivileged user, set after the install and before the command
+    users = re.findall(r"^USER (\S+)$", docker, flags=re.M)
+    assert users and users[-1] not in ("root", "0") and docker.rindex("USER ") > docker.rindex("scripts/setup.sh")
 
 
 @pytest.mark.skipif(shutil.which("docker-compose") is None, reason="Debian's docker-compose is not installed")

@@ -1,4 +1,4 @@
-"""Optional bearer-token auth: on when CBF_AUTH_TOKEN is set, health endpoints stay open."""
+"""Optional bearer-token auth: on when CBF_AUTH_TOKEN is set, health endpoints stay open; CORS is off."""
 
 import httpx
 import numpy as np
@@ -29,5 +29,11 @@ def test_bearer_token(tmp_path, monkeypatch):
         r = httpx.post(url + "/relations", content=body, headers={**h, "Authorization": "Bearer s3cret"})
         assert r.status_code == 200 and r.json()["backend"] == "geometric"
         assert httpx.get(url + "/healthz").status_code == 200 and httpx.get(url + "/readyz").status_code == 200
+        # CORS is off: no origin is allowed, so a browser page elsewhere cannot read any answer
+        origin = {"Origin": "http://elsewhere.example"}
+        for resp in (httpx.get(url + "/healthz", headers=origin),
+                     httpx.post(url + "/relations", content=body, headers={**h, **origin, "Authorization": "Bearer s3cret"}),
+                     httpx.options(url + "/relations", headers={**origin, "Access-Control-Request-Method": "POST"})):
+            assert not any(k.lower().startswith("access-control-allow") for k in resp.headers), resp.headers
     finally:
         st.stop()
