@@ -20,6 +20,7 @@ x-service: &service
     CBF_GRAPH_URL: http://graph:8003
     CBF_POLICY_URL: http://policy:8004
     CBF_CHECKPOINT: ${CBF_CHECKPOINT:-}
+    CBF_MODEL_DIRS: /checkpoints:/app/checkpoints   # model files only from the volume and the image's own
     CBF_SEGMENTER: ${CBF_SEGMENTER:-oracle}
     CBF_RELATIONS_BACKEND: ${CBF_RELATIONS_BACKEND:-geometric}
     CBF_TORCH_THREADS: ${CBF_TORCH_THREADS:-1}

@@ -31,7 +31,7 @@ import threading
 import time
 import urllib.request
 
-from services.common.settings import StackSettings
+from services.common.settings import ModelPathError, StackSettings
 
 ORDER = ("perception", "relations", "graph", "policy", "planner")  # the planner needs the others
 
@@ -216,6 +216,10 @@ class Stack:
 
     def start(self) -> None:
         self.check_ports()
+        try:
+            self.s.model_paths()     # a model file outside CBF_MODEL_DIRS: refused before anything starts
+        except ModelPathError as exc:
+            raise RuntimeError(str(exc)) from None
         if self.with_redis:
             self.start_redis()
         self.start_service(*ORDER[:-1])

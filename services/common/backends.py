@@ -10,7 +10,7 @@ from cbfocus.graph.builder import GraphBuilder
 from cbfocus.perception.factory import make_segmenter
 from cbfocus.relations.base import RelationBackend
 from cbfocus.relations.geometric import GeometricRelations
-from services.common.settings import SHIPPED_SEGMENTER, StackSettings
+from services.common.settings import StackSettings
 
 log = logging.getLogger("cbfocus.services")
 
@@ -19,11 +19,11 @@ def make_builder(s: StackSettings) -> GraphBuilder:
     if s.segmenter == "oracle":
         log.warning("CBF_SEGMENTER=oracle: object masks come from the simulator's segmentation ids, which no real "
                     "camera has; a robot needs CBF_SEGMENTER=learned (or color, onnx)")
-    kw = {}
+    kw, paths = {}, s.model_paths()   # each confined to the model folders (CBF_MODEL_DIRS)
     if s.segmenter == "onnx":
-        kw = {"encoder_path": s.sam_encoder or "", "decoder_path": s.sam_decoder or ""}
+        kw = {"encoder_path": paths.get("CBF_SAM_ENCODER", ""), "decoder_path": paths.get("CBF_SAM_DECODER", "")}
     elif s.segmenter == "learned":
-        kw = {"checkpoint": s.segmenter_checkpoint or str(SHIPPED_SEGMENTER)}
+        kw = {"checkpoint": paths["CBF_SEGMENTER_CHECKPOINT"]}
     return GraphBuilder(make_segmenter(s.segmenter, **kw), GeometricRelations(), points_per_node=s.points_per_node)
 
 

@@ -14,6 +14,9 @@ log = logging.getLogger("cbfocus.services")
 def load_policy(s: StackSettings) -> FocusPolicy:
     """The configured checkpoint's policy, or a seeded untrained one (its ``untrained`` set)."""
     policy = _load(s)
+    clip = policy.cfg.text.open_clip_checkpoint   # a file the checkpoint's config names: confined too
+    if clip:
+        s.confined(clip, "the checkpoint's text.open_clip_checkpoint")
     policy.serve_batched(s.policy_batch)
     return policy
 

@@ -3,6 +3,7 @@ every service and the launcher read the same names; the README's config table li
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Literal
 
@@ -15,6 +16,10 @@ SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "cbf-
 # the learned segmenter this repository ships (python -m cbfocus.training.segmenter; its MODEL_CARD.md)
 SHIPPED_SEGMENTER = Path(__file__).resolve().parents[2] / "checkpoints" / "segmenter"
 FRESH = "fresh"
+
+
+class ModelPathError(ValueError):
+    """A model file named outside the configured model folders."""
 
 
 class StackSettings(BaseSettings):
@@ -66,6 +71,9 @@ class StackSettings(BaseSettings):
     vlm_api_key: str | None = None
     vlm_timeout_s: float = 5.0
 
+    # the folders every model file must lie in, after symlinks (os.pathsep-separated; compose: the
+    # checkpoints volume and the image's shipped ones); unset: anywhere
+    model_dirs: str | None = None
     # policy checkpoint folder; unset: the shipped one (SHIPPED_CHECKPOINT) when it is there;
     # "fresh": an untrained policy of policy_preset (a stand-in, only when asked for)
     checkpoint: str | None = None
@@ -93,8 +101,36 @@ class StackSettings(BaseSettings):
         if self.checkpoint == FRESH:
             return None
         if self.checkpoint:
-            return self.checkpoint
-        return str(SHIPPED_CHECKPOINT) if (SHIPPED_CHECKPOINT / "config.json").is_file() else None
+            return self.confined(self.checkpoint, "CBF_CHECKPOINT")
+        shipped = (SHIPPED_CHECKPOINT / "config.json").is_file()
+        return self.confined(str(SHIPPED_CHECKPOINT), "the shipped checkpoint") if shipped else None
+
+    def confined(self, path: str, var: str) -> str:
+        """``path`` itself, when it lies in one of the model folders (``CBF_MODEL_DIRS``) once
+        symlinks and ``..`` are resolved, or when none are set; otherwise :class:`ModelPathError`."""
+        if not self.model_dirs:
+            return path
+        real = os.path.realpath(path)
+        roots = [os.path.realpath(r) for r in self.model_dirs.split(os.pathsep) if r]
+        if any(os.path.commonpath([real, r]) == r for r in roots):
+            return path
+        raise ModelPathError(f"{var}={path!r} lies outside the model folders (CBF_MODEL_DIRS={self.model_dirs!r})"
+                             + (f": it resolves to {real!r}" if real != os.path.abspath(path) else ""))
+
+    def model_paths(self) -> dict[str, str]:
+        """The model files this configuration loads, by the variable that names them (each confined)."""
+        out = {}
+        ckpt = self.policy_checkpoint()
+        if ckpt:
+            out["CBF_CHECKPOINT"] = ckpt
+        if self.segmenter == "learned":
+            out["CBF_SEGMENTER_CHECKPOINT"] = self.confined(self.segmenter_checkpoint or str(SHIPPED_SEGMENTER),
+                                                            "CBF_SEGMENTER_CHECKPOINT")
+        if self.segmenter == "onnx":
+            for var, p in (("CBF_SAM_ENCODER", self.sam_encoder), ("CBF_SAM_DECODER", self.sam_decoder)):
+                if p:
+                    out[var] = self.confined(p, var)
+        return out
 
     def spill_dir(self) -> str | None:
         if self.state_dir == "off":

@@ -41,6 +41,7 @@ def test_compose_structure_matches_the_launcher():
         # auth on in compose, with no default token: compose refuses to start without one
         assert re.fullmatch(r"\$\{CBF_AUTH_TOKEN:\?[^}]+\}", s["environment"]["CBF_AUTH_TOKEN"])
         assert any(v.endswith(":/checkpoints") for v in s["volumes"])
+        assert s["environment"]["CBF_MODEL_DIRS"].split(":") == ["/checkpoints", "/app/checkpoints"]
         assert s["image"] == svc["planner"]["image"]  # one image
     deps = svc["planner"]["depends_on"]
     assert set(deps) == {"redis", "perception", "relations", "graph", "policy", "balancer"}
