@@ -58,9 +58,14 @@ class InferenceExecutor:
         self.limit = max(1, workers) + max(0, queue)
         self.inflight = 0
 
-    async def run(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    def refuse_if_full(self) -> None:
+        """503 at once when no call may wait: checked before a body is read and decoded, so a
+        refused request costs the server next to nothing."""
         if self.inflight >= self.limit:
             raise ServiceError(503, "busy: the inference queue is full, retry later")
+
+    async def run(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+        self.refuse_if_full()
         self.inflight += 1
         try:
             return await asyncio.get_running_loop().run_in_executor(self.pool, partial(fn, *args, **kwargs))
@@ -75,6 +80,7 @@ def add_model_route(router: APIRouter, path: str, model, handler: Callable[[Any]
 
     @router.post(path, openapi_extra=body_schema(model), tags=tags, name=stage)
     async def route(request: Request):
+        executor.refuse_if_full()
         req = parse(model, await read_body(request, settings.max_body_bytes, settings.max_array_elements))
         timings: dict[str, float] = {}
         with metrics.time_stage(stage, timings):

@@ -40,6 +40,7 @@ def make_app(settings: StackSettings):
 
     @router.post("/act", openapi_extra=body_schema(ActRequest), tags=["planner"])
     async def act(request: Request):
+        serving.executor.refuse_if_full()
         req = parse(ActRequest, await body(request))
         return encode(await serving.act(req, request.state.request_id), request)
 

@@ -54,3 +54,27 @@ def test_request_id_errors_metrics_and_auth():
     r = call(app, "GET", "/fine", headers={"Authorization": "Bearer s3cret"})
     assert r.status_code == 200 and "X-Request-ID" in r.headers
     assert call(app, "GET", "/healthz").status_code == 200
+
+
+def test_a_full_queue_refuses_before_the_body_is_read():
+    """With every worker and queue slot taken, a model route answers 503 at once, even to a body
+    it would have refused as malformed or oversized: the body is neither read nor decoded."""
+    from pydantic import BaseModel
+
+    from services.common.app import InferenceExecutor, add_model_route
+
+    class Req(BaseModel):
+        x: int
+
+    router, settings = APIRouter(), StackSettings(max_body_mb=0.001)
+    executor = InferenceExecutor(workers=1, queue=0)
+    add_model_route(router, "/model", Req, lambda r: {"x": r.x}, settings=settings, metrics=Metrics("m"),
+                    executor=executor, stage="model", tags=["unit"])
+    app, _ = app_with(router, max_body_mb=0.001)
+    h = {"Content-Type": "application/json"}
+    assert call(app, "POST", "/model", content=b'{"x": 1}', headers=h).status_code == 200
+    assert call(app, "POST", "/model", content=b"\xff" * 4096, headers=h).status_code == 413   # read: too big
+    executor.inflight = executor.limit            # every slot taken
+    for body in (b'{"x": 1}', b"\xff" * 4096, b"{not json"):
+        r = call(app, "POST", "/model", content=body, headers=h)
+        assert r.status_code == 503 and "queue is full" in r.json()["error"], r.text
