@@ -1,6 +1,10 @@
 # One image for every service; the services differ only in their command.
-# The install is scripts/setup.sh, the same one `make demo` / `make test` run.
+# The install is scripts/setup.sh, the same one `make demo` / `make test` run, with the serving
+# extras only: no simulator (the services import none, tests/test_imports.py), no test tools, and
+# PyTorch's CPU build (the GPU override builds with TORCH_INDEX empty: PyPI's CUDA build).
 FROM python:3.11-slim-bookworm
+ARG EXTRAS=model,serve,client
+ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
 
 ENV PYTHONUNBUFFERED=1 \
     HF_HUB_OFFLINE=1 \
@@ -21,7 +25,7 @@ COPY clients clients
 COPY harness harness
 # the shipped checkpoint, served by default (CBF_CHECKPOINT overrides it; "fresh" asks for the untrained stand-in)
 COPY checkpoints checkpoints
-RUN PYTHON=python3 scripts/setup.sh /opt/venv
+RUN PYTHON=python3 EXTRAS=$EXTRAS TORCH_INDEX=$TORCH_INDEX scripts/setup.sh /opt/venv
 
 # the services run as an unprivileged user; it owns only what they write: the cache (ONNX exports,
 # the planner's spilled episode states) and the checkpoints volume

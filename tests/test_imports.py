@@ -96,3 +96,26 @@ def test_services_share_only_through_common():
                       for n in deps if n.startswith("services.") and n.split(".")[1] not in (m.split(".")[1], "common")
                       and m.split(".")[1] != "launch")
     assert crossing == []
+
+
+def test_the_services_need_no_simulator():
+    """Nothing a service imports, through any chain of the project's modules (imports inside
+    functions included), is the benchmark (``cbfocus.sim``, ``harness``) or imports ManiSkill,
+    SAPIEN or gymnasium: the serving image needs no simulator (scripts/setup.sh's ``serve``)."""
+    graph, mods = import_graph(), _modules()
+    seen, todo = set(), [m for m in graph if m.startswith("services")]
+    while todo:
+        m = todo.pop()
+        if m not in seen:
+            seen.add(m)
+            todo.extend(graph[m])
+    assert not [m for m in seen if m.startswith(("cbfocus.sim", "harness"))], sorted(
+        m for m in seen if m.startswith(("cbfocus.sim", "harness")))
+    sim = ("mani_skill", "sapien", "gymnasium")
+    found = []
+    for m in seen:
+        for node in ast.walk(ast.parse(mods[m].read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module] if isinstance(node, ast.ImportFrom) and node.module and node.level == 0 else [])
+            found += [f"{m}: {n}" for n in names if n.split(".")[0] in sim]
+    assert not found, found

@@ -72,8 +72,14 @@ def test_gpu_override_and_dockerfile():
         dev = g[name]["deploy"]["resources"]["reservations"]["devices"][0]
         assert dev["driver"] == "nvidia" and "gpu" in dev["capabilities"]
         assert g[name]["environment"]["CBF_DEVICE"] == "cuda"
+        # PyPI's CUDA build of torch, in an image of its own (the base image has the CPU build)
+        assert g[name]["build"]["args"]["TORCH_INDEX"] == "" and g[name]["image"].endswith("-cuda")
     docker = (ROOT / "Dockerfile").read_text()
     assert re.search(r"RUN .*scripts/setup\.sh /opt/venv", docker)
+    # the serving extras only: no simulator, no test tools; PyTorch's CPU build by default
+    extras = re.search(r"^ARG EXTRAS=(\S+)$", docker, flags=re.M).group(1).split(",")
+    assert "sim" not in extras and "all" not in extras and "dev" not in extras and {"model", "serve"} <= set(extras)
+    assert re.search(r"^ARG TORCH_INDEX=https://download\.pytorch\.org/whl/cpu$", docker, flags=re.M)
     assert 'CMD ["python", "-m", "services.planner"]' in docker
     # the services run as an unprivileged user, set after the install and before the command
     users = re.findall(r"^USER (\S+)$", docker, flags=re.M)
