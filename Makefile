@@ -4,7 +4,7 @@ export OMP_NUM_THREADS ?= 2
 export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 
-.PHONY: venv sim-setup demo demo-synthetic test fuzz bench bench-denoiser bench-train up dataset train release eval
+.PHONY: venv sim-setup demo demo-synthetic test fuzz faults bench bench-denoiser bench-train up dataset train release eval
 
 venv:
 	scripts/setup.sh $(VENV)
@@ -75,6 +75,10 @@ test: venv sim-setup
 FUZZ_EXAMPLES ?= 500
 fuzz: venv
 	$(PY) -m tests.fuzzing --examples $(FUZZ_EXAMPLES)
+
+## the fault tests (processes killed, stopped, restarted), every HTTP call counted; the last line counts them
+faults: venv
+	$(PY) -m tests.faults
 
 ## the whole stack on loopback, in the foreground (Ctrl-C stops it)
 up: venv

@@ -18,7 +18,8 @@ from tests.stack import alternated_episode, free_ports, two_planners
 
 ROOT = Path(__file__).resolve().parents[2]
 NGINX = shutil.which("nginx") or next((p for p in ("/usr/sbin/nginx",) if os.access(p, os.X_OK)), None)
-pytestmark = pytest.mark.skipif(NGINX is None, reason="nginx is not installed (.ci/run installs Debian's)")
+pytestmark = [pytest.mark.fault,
+              pytest.mark.skipif(NGINX is None, reason="nginx is not installed (make test installs Debian's)")]
 
 
 def local_config(folder: Path, planners: list[int], port: int, policy_port: int, name: str = "nginx.conf",

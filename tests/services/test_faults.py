@@ -4,12 +4,15 @@
 is killed and restarted while Redis is down (the episode goes on from its spilled state)."""
 
 import httpx
+import pytest
 
 from cbfocus import wire
 from cbfocus.scenes import bin_scene, default_cameras, observation
 
 MP = {"Content-Type": "application/msgpack", "Accept": "application/msgpack"}
 INSTRUCTION = "put the blue cube into the bin so that only the blue cube remains inside"
+
+pytestmark = pytest.mark.fault
 
 
 def act(planner, eid, step, scene):

@@ -13,6 +13,7 @@ import sys
 import time
 
 import httpx
+import pytest
 
 from tests.stack import PORT_VARS, free_ports
 
@@ -131,6 +132,7 @@ def test_launcher_refuses_a_taken_port(tmp_path):
                 assert not _listens(port), f"{var} {port} listens"
 
 
+@pytest.mark.fault
 def test_launcher_restarts_the_dead_and_dies_with_all_when_killed(tmp_path):
     ports = dict(zip(PORT_VARS, map(str, free_ports(len(PORT_VARS)))))
     planner = f"http://127.0.0.1:{ports['CBF_PLANNER_PORT']}"

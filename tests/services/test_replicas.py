@@ -3,11 +3,14 @@ state of their own, so one episode's requests alternated between them give what 
 gives, and when one replica is killed mid-episode the other goes on from the state in Redis."""
 
 import httpx
+import pytest
 import numpy as np
 
 from cbfocus import wire
 from cbfocus.scenes import bin_scene, default_cameras, observation
 from tests.stack import BIN_INSTRUCTION as INSTRUCTION, MP, alternated_episode, two_planners
+
+pytestmark = pytest.mark.fault
 
 
 def test_planners_share_episodes_through_redis(tmp_path, monkeypatch):

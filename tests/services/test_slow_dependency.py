@@ -7,6 +7,7 @@ import os
 import signal
 
 import httpx
+import pytest
 
 from cbfocus import wire
 from cbfocus.scenes import bin_scene, default_cameras, observation
@@ -14,6 +15,8 @@ from tests.stack import running_stack
 
 MP = {"Content-Type": "application/msgpack", "Accept": "application/msgpack"}
 INSTRUCTION = "put the blue cube into the bin so that only the blue cube remains inside"
+
+pytestmark = pytest.mark.fault
 
 
 def test_a_hanging_policy_service(tmp_path):
