@@ -4,7 +4,7 @@ export OMP_NUM_THREADS ?= 2
 export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 
-.PHONY: venv sim-setup demo demo-synthetic test fuzz faults bench bench-denoiser bench-train up dataset train release eval
+.PHONY: venv sim-setup demo demo-synthetic test fuzz faults bench bench-load bench-denoiser bench-train up dataset train release eval
 
 venv:
 	scripts/setup.sh $(VENV)
@@ -91,6 +91,10 @@ bench: venv sim-setup
 	$(PY) bench/synthetic_steps.py
 	$(PY) bench/composition_expert.py
 	$(PY) bench/method_cost.py
+
+## 1, 4, 16 and 64 concurrent episodes against the local stack, the defaults against the settings before (about 20 min)
+bench-load: venv
+	$(PY) bench/load.py --variant "before:CBF_INFERENCE_WORKERS=1,CBF_INFERENCE_QUEUE=8" --variant "batched:CBF_POLICY_BATCH=8" --variant "after:"
 
 bench-train: venv
 	$(PY) bench/train_speed.py --store $(DATA)/skills.zarr

@@ -58,6 +58,8 @@ def running_stack(log_dir, env: dict[str, str]):
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
     with running_stack(tmp_path_factory.mktemp("stack"), {
+            # a queue of 8 the busy test (tests/services/test_act_episode.py) can fill with 24 calls
+            "CBF_INFERENCE_QUEUE": "8",
             "CBF_MAX_BODY_MB": "4", "CBF_CHECKPOINT": "fresh", "CBF_POLICY_PRESET": "tiny",
             "CBF_POINTS_PER_NODE": "32", "CBF_TORCH_THREADS": "1", "HF_HUB_OFFLINE": "1"}) as st:
         yield st

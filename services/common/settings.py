@@ -44,8 +44,12 @@ class StackSettings(BaseSettings):
     auth_token: str | None = None          # bearer token; off when unset (loopback dev)
     max_body_mb: float = 32.0
     max_array_elements: int = 16 * 1024 * 1024
-    inference_workers: int = 1             # threads running model calls off the event loop
-    inference_queue: int = 8               # waiting calls beyond the workers before 503
+    # threads running model calls (the planner: whole /act steps) off the event loop; two use both
+    # cores of the reference machine, and the queue holds 64 episodes' requests before a 503
+    # (bench/load.py: with one thread and 8 places the planner saturated at 4 episodes, and the
+    # clients' retries after 503s took the cores from the work itself)
+    inference_workers: int = 2
+    inference_queue: int = 64
     torch_threads: int = 1                 # per service process; set deliberately on shared boxes
     # concurrent episodes' action chunks in one pass of the policy, at most this many (1: off;
     # cbfocus.policy.batching: a call never waits for company)

@@ -121,7 +121,7 @@ def test_inference_off_the_event_loop_and_bounded(stack):
     # answered while chunks were still queued and being denoised (not after the backlog drained);
     # no wall-clock bound: on a loaded 2-core box the absolute time says nothing
     assert sum(t > t_health for c, t in ends if c == 200) >= 2, (t_health - t0, ends)
-    assert 200 in codes and 503 in codes     # 1 worker + 8 queued; the rest are told to retry
+    assert 200 in codes and 503 in codes     # 2 workers + 8 queued; the rest are told to retry
     assert set(codes) <= {200, 503}
 
 
