@@ -198,12 +198,13 @@ def plot(results: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), dpi=120)
-    for r in results:
+    variants = list(dict.fromkeys(r["variant"] for r in results))
+    for r in results:   # colour: the variant; line: the pace; marker: the planner's mode
         rows = sorted(r["rows"], key=lambda x: x["episodes"])
-        label = f"{r['variant']} {r['mode']} {r['pace']}"
-        style = "-" if r["pace"] == "back-to-back" else "--"
-        axes[0].plot([x["episodes"] for x in rows], [x["throughput"] for x in rows], style, marker="o", label=label)
-        axes[1].plot([x["episodes"] for x in rows], [x["p99"] for x in rows], style, marker="o", label=label)
+        kw = dict(color=f"C{variants.index(r['variant'])}", linestyle="-" if r["pace"] == "back-to-back" else "--",
+                  marker="o" if r["mode"] == "embedded" else "s", label=f"{r['variant']} {r['mode']} {r['pace']}")
+        axes[0].plot([x["episodes"] for x in rows], [x["throughput"] for x in rows], **kw)
+        axes[1].plot([x["episodes"] for x in rows], [x["p99"] for x in rows], **kw)
     for ax, name in zip(axes, ("requests / s", "p99 ms")):
         ax.set_xscale("log", base=2)
         ax.set_xlabel("concurrent episodes")
