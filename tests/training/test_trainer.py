@@ -198,13 +198,13 @@ def test_relative_actions_train_as_they_serve(tmp_path, minilm):
     np.testing.assert_allclose(tr.sampler.chunks(rows)[..., :J], absolute[..., :J] - newest[:, None, :J], atol=1e-6)
     np.testing.assert_array_equal(tr.sampler.chunks(rows)[..., J:], absolute[..., J:])
     for r, y, want in zip(rows, target, absolute):
-        policy.sample = lambda cache, sched, gen=None, y=y: torch.from_numpy(y[None])
+        policy.sample = lambda cache, sched, gen=None, noise=None, y=y: torch.from_numpy(y[None])
         obs = tr.sampler.obs_indices[r]
         chunk = policy.predict_from_features(np.zeros((len(obs), cfg.gat.out_dim), np.float32), raw["state"][obs], "t")
         np.testing.assert_allclose(chunk.actions, want, atol=1e-5)
     # an absolute policy's chunk does not move with the joints; a relative one's does, by as much
     shifted = raw["state"][tr.sampler.obs_indices[rows[0]]] + np.r_[np.full(J, 0.1), np.zeros(cfg.state_dim - J)]
-    policy.sample = lambda cache, sched, gen=None: torch.from_numpy(target[0][None])
+    policy.sample = lambda cache, sched, gen=None, noise=None: torch.from_numpy(target[0][None])
     moved = policy.predict_from_features(np.zeros((cfg.n_obs_steps, cfg.gat.out_dim), np.float32), shifted, "t")
     np.testing.assert_allclose(moved.actions[:, :J], absolute[0][:, :J] + 0.1, atol=1e-5)
 
@@ -236,7 +236,7 @@ def test_a_per_skill_action_space_trains_as_it_serves(tmp_path, minilm):
     target = tr.normalizer.normalize_chunks(chunks, kept)     # what the loss fits
     assert not np.allclose(target[kept], tr.normalizer.action.normalize(chunks[kept]))
     for r in list(np.flatnonzero(kept)[::7]) + list(np.flatnonzero(~kept)[::7]):
-        policy.sample = lambda cache, sched, gen=None, y=target[r]: torch.from_numpy(y[None])
+        policy.sample = lambda cache, sched, gen=None, noise=None, y=target[r]: torch.from_numpy(y[None])
         obs = tr.sampler.obs_indices[r]
         text = texts[int(raw["text_id"][tr.sampler.indices[r, 0]])]
         chunk = policy.predict_from_features(np.zeros((len(obs), cfg.gat.out_dim), np.float32), raw["state"][obs], text)
