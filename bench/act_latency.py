@@ -37,8 +37,6 @@ import numpy as np
 
 from cbfocus import wire
 from cbfocus.scenes import bin_scene, default_cameras, observation
-from services.common.settings import StackSettings
-from services.launch import Stack
 
 INSTRUCTION = "put the blue cube into the bin so that only the blue cube remains inside"
 MP = {"Content-Type": "application/msgpack", "Accept": "application/msgpack"}
@@ -142,17 +140,13 @@ def measure(url, episodes, n, fmt, warm, size):
     return pct(out, 50), pct(out, 99), per_stage, sum(hits) / max(1, len(hits))
 
 
-def start(mode: str, log) -> Stack:
-    from tests.stack import PORT_VARS, free_ports  # noqa: F401 - ports helper shared with the tests
-    os.environ.update(dict(zip(PORT_VARS, map(str, free_ports(len(PORT_VARS))))))
-    os.environ["CBF_PLANNER_MODE"] = mode
-    st = Stack(StackSettings(), log=log)
-    if mode == "embedded":
-        st.start_redis()
-        st.start_service("planner")
-    else:
-        st.start()
-    return st
+def start(mode: str, log_dir: Path, env: dict[str, str] | None = None):
+    """The stack on free ports (the tests' running_stack: its environment restored afterwards);
+    an embedded planner alone beside Redis."""
+    from tests.stack import running_stack
+
+    folder = Path(tempfile.mkdtemp(dir=log_dir))
+    return running_stack(folder, {"CBF_PLANNER_MODE": mode, **(env or {})}, planner_only=mode == "embedded")
 
 
 def plot(rows, path: Path) -> None:
@@ -190,12 +184,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "act_latency.md"))
     args = ap.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    log = open(Path(tempfile.mkdtemp()) / "stack.log", "w")
+    log_dir = Path(tempfile.mkdtemp())
     rows = []
     for mode in ("http", "embedded"):
-        st = start(mode, log)
-        url = st.s.url("planner")
-        try:
+        with start(mode, log_dir) as st:
+            url = st.s.url("planner")
             configs = [("msgpack", False, 1), ("json", False, 1), ("msgpack", True, 1), ("msgpack", False, 4),
                        ("msgpack", False, 16)]
             for fmt, warm, eps in configs:
@@ -205,21 +198,14 @@ def main(argv=None) -> int:
                 rows.append((mode, fmt, frame, eps, p50, p99, stages, hit))
                 print(f"  {mode:8s} {fmt:7s} {frame} x{eps:<2d} p50 {p50:7.1f} ms  p99 {p99:7.1f} ms  "
                       f"feature cache hits {hit:.0%}", file=sys.stderr, flush=True)
-        finally:
-            st.stop()
     real = {}
     if args.real:
         every = 8
         instruction, frames = real_frames(args.requests, every)
         cams = len(frames[0]["frames"])
         for seg in ("oracle", "learned"):
-            os.environ["CBF_SEGMENTER"] = seg
-            st = start("embedded", log)
-            try:
+            with start("embedded", log_dir, {"CBF_SEGMENTER": seg}) as st:
                 out, stages, hits = run_real(st.s.url("planner"), instruction, frames, every)
-            finally:
-                st.stop()
-                os.environ.pop("CBF_SEGMENTER")
             per_stage = {s: statistics.median([t.get(s, 0.0) for t in stages]) for s in STAGES}
             real[seg] = per_stage["perception"]
             rows.append(("embedded", "msgpack", f"{REAL_SCENE} frames, {seg}", 1, pct(out, 50), pct(out, 99),

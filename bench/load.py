@@ -44,7 +44,6 @@ import numpy as np
 
 from cbfocus import wire
 from cbfocus.scenes import bin_scene, default_cameras, observation
-from services.common.settings import StackSettings
 from services.launch import Stack
 
 INSTRUCTION = "put the blue cube into the bin so that only the blue cube remains inside"
@@ -151,28 +150,6 @@ def peak_memory_mb(st: Stack) -> dict[str, float]:
     return out
 
 
-def start(mode: str, env: dict[str, str], log) -> tuple[Stack, dict[str, str | None]]:
-    from tests.stack import PORT_VARS, free_ports
-    changes = {**dict(zip(PORT_VARS, map(str, free_ports(len(PORT_VARS))))), "CBF_PLANNER_MODE": mode, **env}
-    saved = {k: os.environ.get(k) for k in changes}
-    os.environ.update(changes)
-    st = Stack(StackSettings(), log=log)
-    if mode == "embedded":
-        st.start_redis()
-        st.start_service("planner")
-    else:
-        st.start()
-    return st, saved
-
-
-def restore(saved: dict[str, str | None]) -> None:
-    for k, v in saved.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
-
-
 def knee(rows: list[dict], pace: str) -> int | None:
     rows = sorted(rows, key=lambda r: r["episodes"])
     for lo, hi in zip(rows, rows[1:]):
@@ -232,12 +209,15 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     variants = [parse_variant(v) for v in args.variant] or [("defaults", {})]
     concurrencies = [int(x) for x in args.episodes.split(",")]
-    log = open(Path(tempfile.mkdtemp()) / "stack.log", "w")
+    from tests.stack import running_stack
+
+    log_dir = Path(tempfile.mkdtemp())
     results, row_index = [], 0
     for name, env in variants:
         for mode in args.modes.split(","):
-            st, saved = start(mode, env, log)
-            try:
+            (log_dir / f"{name}-{mode}").mkdir()
+            with running_stack(log_dir / f"{name}-{mode}", {"CBF_PLANNER_MODE": mode, **env},
+                               planner_only=mode == "embedded") as st:
                 for pace in args.paces.split(","):
                     rows = []
                     for n in concurrencies:
@@ -258,9 +238,6 @@ def main(argv=None) -> int:
                 for r in results:
                     if r["variant"] == name and r["mode"] == mode:
                         r["peak_memory_mb"] = mem
-            finally:
-                st.stop()
-                restore(saved)
     lines = [f"`POST /act` under load over loopback: {args.size}x{args.size} RGB-D from 2 cameras, a new frame every "
              f"request, {os.cpu_count()} CPUs; robot pace = {ROBOT_PACE_S * 1e3:.0f} ms between an answer and the next "
              f"request. Stage columns: p50 / p99 ms (the planner's `timing_ms`; queue+wire = outside the runner).", "",

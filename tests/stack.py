@@ -32,8 +32,9 @@ def free_ports(n):
 
 
 @contextlib.contextmanager
-def running_stack(log_dir, env: dict[str, str]):
-    """Every service on free loopback ports with ``env`` set (restored afterwards), as `make up` starts them."""
+def running_stack(log_dir, env: dict[str, str], planner_only: bool = False):
+    """Every service on free loopback ports with ``env`` set (restored afterwards), as `make up` starts them;
+    ``planner_only``: Redis and the planner alone (an embedded planner runs every stage itself)."""
     # only the variables set here are put back afterwards: a library imported meanwhile may set its
     # own (SAPIEN points SAPIEN_VULKAN_LIBRARY_PATH at its Vulkan loader on import), and they stay
     changes = {**dict(zip(PORT_VARS, map(str, free_ports(len(PORT_VARS))))),
@@ -43,7 +44,11 @@ def running_stack(log_dir, env: dict[str, str]):
     os.environ.update(changes)
     st = Stack(StackSettings(), log=log)
     try:
-        st.start()
+        if planner_only:
+            st.start_redis()
+            st.start_service("planner")
+        else:
+            st.start()
         yield st
     finally:
         st.stop()
