@@ -21,6 +21,19 @@ def act(planner, eid, step, scene):
                         headers=MP)
 
 
+def first_sub_goal_without_redis(planner, stack):
+    """An episode's first step with Redis up, then Redis stopped and the second step (the first
+    sub-goal holds, the plan goes on, degraded): (episode id, its scene)."""
+    eid = planner.post("/episodes", json={"instruction": INSTRUCTION}).json()["episode_id"]
+    scene = bin_scene()
+    assert act(planner, eid, 0, scene).status_code == 200
+    stack.stop("redis")
+    scene.move("red cube", [0.0, -0.2, -0.005])
+    r = act(planner, eid, 8, scene)
+    assert r.status_code == 200 and wire.unpackb(r.content)["sub_goal_index"] == 1
+    return eid, scene
+
+
 def test_graph_service_killed_then_restarted(planner, stack):
     eid = planner.post("/episodes", json={"instruction": INSTRUCTION}).json()["episode_id"]
     scene = bin_scene()
@@ -70,13 +83,7 @@ def test_redis_restarted_empty_mid_episode(planner, stack):
 
 
 def test_redis_killed_mid_episode(planner, stack):
-    eid = planner.post("/episodes", json={"instruction": INSTRUCTION}).json()["episode_id"]
-    scene = bin_scene()
-    assert act(planner, eid, 0, scene).status_code == 200
-    stack.stop("redis")
-    scene.move("red cube", [0.0, -0.2, -0.005])
-    r = act(planner, eid, 8, scene)
-    assert r.status_code == 200 and wire.unpackb(r.content)["sub_goal_index"] == 1
+    eid, scene = first_sub_goal_without_redis(planner, stack)
     scene.move("blue cube", [-0.17, -0.12, 0.005])
     d = wire.unpackb(act(planner, eid, 16, scene).content)
     assert d["episode_done"]
@@ -97,13 +104,7 @@ def test_planner_restarted_while_redis_is_down(planner, stack):
     the state the planner spilled to its folder, and is written back once Redis returns."""
     if "redis" not in stack.procs:   # an earlier test left it stopped
         stack.start_redis()
-    eid = planner.post("/episodes", json={"instruction": INSTRUCTION}).json()["episode_id"]
-    scene = bin_scene()
-    assert act(planner, eid, 0, scene).status_code == 200
-    stack.stop("redis")
-    scene.move("red cube", [0.0, -0.2, -0.005])
-    r = act(planner, eid, 8, scene)
-    assert r.status_code == 200 and wire.unpackb(r.content)["sub_goal_index"] == 1
+    eid, scene = first_sub_goal_without_redis(planner, stack)
     stack.procs["planner"].kill()
     stack.procs["planner"].wait(timeout=30)
     stack.procs.pop("planner")
